@@ -1,0 +1,93 @@
+"""Dr.Jit / Mitsuba back end: choose a working libLLVM and set the Mitsuba variant once.
+
+Measured on Debian 12: Dr.Jit 1.5 finds the system LLVM 15 by itself, ``set_variant`` succeeds,
+and the first real render then aborts the process with ``LLVM ERROR: Cannot select: f32 =
+fminimum`` (LLVM 16 the same; 14 is refused). LLVM 19 (Debian ``libllvm19``) works. So we never
+rely on Dr.Jit's automatic search: :func:`select_llvm` sets ``DRJIT_LIBLLVM_PATH`` to the first
+library of a known-good major version, before Dr.Jit is imported.
+"""
+from __future__ import annotations
+
+import glob
+import os
+import re
+
+from mitsuface.errors import SetupError
+
+#: Oldest LLVM major version known to render correctly with Dr.Jit 1.5 on this code.
+MIN_LLVM_MAJOR = 17
+VARIANT = "llvm_ad_rgb"
+
+_CANDIDATE_GLOBS = (
+    "/usr/lib/x86_64-linux-gnu/libLLVM.so.*",
+    "/usr/lib/x86_64-linux-gnu/libLLVM-*.so",
+    "/usr/lib/aarch64-linux-gnu/libLLVM.so.*",
+    "/usr/lib/aarch64-linux-gnu/libLLVM-*.so",
+    "/usr/lib/llvm-*/lib/libLLVM*.so*",
+    "/usr/local/lib/libLLVM*.so*",
+    "/opt/homebrew/opt/llvm/lib/libLLVM.dylib",
+)
+
+FIX_HINT = ("install Debian's libllvm19 ('sudo apt-get install libllvm19', or 'make setup' as root) "
+            "or set MITSUFACE_LIBLLVM=/path/to/libLLVM.so (LLVM >= %d)" % MIN_LLVM_MAJOR)
+
+
+def _major(path: str) -> int:
+    m = re.search(r"libLLVM[-.]?(?:so\.)?(\d+)", os.path.basename(path))
+    if m:
+        return int(m.group(1))
+    m = re.search(r"llvm-(\d+)", path)
+    return int(m.group(1)) if m else 0
+
+
+def find_llvm() -> str | None:
+    """Return the path of a libLLVM of major version >= MIN_LLVM_MAJOR, newest first, or None.
+
+    ``MITSUFACE_LIBLLVM`` (a path) wins over the search when set.
+    """
+    user = os.environ.get("MITSUFACE_LIBLLVM")
+    if user:
+        return user if os.path.exists(user) else None
+    found = []
+    for pattern in _CANDIDATE_GLOBS:
+        for p in glob.glob(pattern):
+            if os.path.isfile(p) and _major(p) >= MIN_LLVM_MAJOR:
+                found.append(p)
+    found.sort(key=lambda p: (_major(p), len(p)), reverse=True)
+    return found[0] if found else None
+
+
+def select_llvm() -> str | None:
+    """Point Dr.Jit at a known-good libLLVM (sets ``DRJIT_LIBLLVM_PATH``). Returns the path.
+
+    Does nothing if Dr.Jit was already imported (the choice must precede import). Never raises:
+    :func:`mitsuba` raises :class:`SetupError` later if no usable LLVM exists.
+    """
+    path = find_llvm()
+    if path is not None:
+        os.environ["DRJIT_LIBLLVM_PATH"] = path
+    return path
+
+
+_MI = None
+
+
+def mitsuba():
+    """Import Mitsuba, set the ``llvm_ad_rgb`` variant once and return the module.
+
+    Raises :class:`SetupError` (one line, with the fix) if no working libLLVM is available.
+    """
+    global _MI
+    if _MI is not None:
+        return _MI
+    path = select_llvm()
+    if path is None:
+        raise SetupError("no working libLLVM found for Dr.Jit (LLVM 15/16 crash on render); " + FIX_HINT)
+    import drjit as dr  # noqa: F401
+    import mitsuba as mi
+    try:
+        mi.set_variant(VARIANT)
+    except Exception as exc:  # pragma: no cover - depends on the machine
+        raise SetupError(f"Mitsuba variant {VARIANT} unavailable with {path}: {exc}; " + FIX_HINT) from None
+    _MI = mi
+    return mi
