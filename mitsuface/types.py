@@ -162,3 +162,14 @@ class LightingSH:
     """
 
     coeffs: np.ndarray
+
+
+#: Semantic face regions every template labels (index = label id in ``Template.region``).
+#: "left"/"right" are the subject's own left/right (left = +X).
+REGION_NAMES = (
+    "skin", "scalp", "nose", "upper_lip", "lower_lip", "mouth_interior",
+    "brow_left", "brow_right", "eye_left", "eye_right", "ears", "neck",
+)
+
+#: Joint names every template skeleton provides (more may follow).
+REQUIRED_JOINTS = ("neck", "head", "jaw", "eye_left", "eye_right")
