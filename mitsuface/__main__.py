@@ -1,0 +1,5 @@
+import sys
+
+from mitsuface.cli import main
+
+sys.exit(main())
