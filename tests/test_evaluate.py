@@ -1,0 +1,294 @@
+"""Evaluation harness: synthetic ground truth with known answers (mitsuface.evaluate)."""
+import json
+
+import cv2
+import numpy as np
+import pytest
+import trimesh
+
+from mitsuface import evaluate as ev
+from mitsuface.errors import InputError
+from mitsuface.types import REGION_NAMES, Mesh
+
+
+def _mesh(v, f):
+    f = np.asarray(f, np.int32)
+    return Mesh(np.asarray(v, np.float32), f, np.zeros((1, 2), np.float32), np.zeros_like(f))
+
+
+def _random_rotation(rng, max_deg=180.0):
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    return ev._rodrigues(axis * np.deg2rad(rng.uniform(0.5, 1.0) * max_deg))
+
+
+@pytest.fixture(scope="module")
+def head():
+    """Ellipsoidal 'head' (metres, face along +Z) with a nose bump: rigidly well posed."""
+    s = trimesh.creation.icosphere(subdivisions=5)
+    v = s.vertices * [0.075, 0.10, 0.09]
+    front = np.clip(v[:, 2] / 0.09, 0, 1)
+    v[:, 2] += 0.025 * front ** 4 * np.exp(-(v[:, 0] ** 2 + (v[:, 1] + 0.01) ** 2) / (2 * 0.012 ** 2))
+    v[:, 1] += 0.01 * np.maximum(v[:, 0], 0) / 0.075  # break the left/right symmetry a little
+    return _mesh(v, s.faces)
+
+
+def _head_labels(m):
+    """Geometric stand-in for a template's per-vertex REGION_NAMES labels."""
+    v = m.vertices.astype(np.float64)
+    nose_tip = v[np.argmax(v[:, 2])]
+    d = v - nose_tip
+    lab = np.full(len(v), REGION_NAMES.index("skin"))
+    lab[v[:, 1] > 0.06] = REGION_NAMES.index("scalp")
+    lab[v[:, 1] < -0.085] = REGION_NAMES.index("neck")
+    lab[(np.abs(v[:, 0]) > 0.068) & (np.abs(v[:, 2]) < 0.02) & (np.abs(v[:, 1]) < 0.03)] = \
+        REGION_NAMES.index("ears")
+    lab[np.linalg.norm(d, axis=1) < 0.02] = REGION_NAMES.index("nose")
+    lips = (v[:, 2] > 0.04) & (np.abs(v[:, 0]) < 0.025)
+    lab[lips & (d[:, 1] > -0.050) & (d[:, 1] <= -0.040)] = REGION_NAMES.index("upper_lip")
+    lab[lips & (d[:, 1] > -0.060) & (d[:, 1] <= -0.050)] = REGION_NAMES.index("lower_lip")
+    return lab, nose_tip
+
+
+# ----------------------------------------------------------------------------- alignment
+def test_umeyama_recovers_similarity():
+    rng = np.random.default_rng(0)
+    P = rng.normal(size=(12, 3)) * 0.05
+    R, t, s = _random_rotation(rng), rng.normal(size=3) * 0.1, 1.3
+    R2, t2, s2 = ev.align_rigid_landmarks(P, s * P @ R.T + t, scale=True)
+    assert np.allclose(R2, R, atol=1e-10) and np.allclose(t2, t, atol=1e-10)
+    assert abs(s2 - s) < 1e-10
+    R3, t3 = ev.align_rigid_landmarks(P, P @ R.T + t)
+    assert np.allclose(R3, R, atol=1e-10) and np.allclose(t3, t, atol=1e-10)
+    with pytest.raises(InputError, match="at least 3"):
+        ev.align_rigid_landmarks(P[:2], P[:2])
+
+
+def test_closest_point_matches_trimesh_reference():
+    rng = np.random.default_rng(1)
+    tri = rng.normal(size=(5000, 3, 3))
+    p = rng.normal(size=(5000, 3)) * 2
+    mine = ev._closest_on_triangles(p, tri[:, 0], tri[:, 1], tri[:, 2])
+    ref = trimesh.triangles.closest_point(tri, p)
+    assert np.abs(np.linalg.norm(mine - p, axis=1) - np.linalg.norm(ref - p, axis=1)).max() < 1e-12
+
+
+def test_scan_to_mesh_exact_against_brute_force(head):
+    rng = np.random.default_rng(2)
+    q = rng.normal(size=(200, 3)) * 0.08
+    tri = head.vertices.astype(np.float64)[head.faces]
+    brute = np.array([np.linalg.norm(trimesh.triangles.closest_point(tri, np.repeat(p[None], len(tri), 0))
+                                     - p, axis=1).min() for p in q])
+    got = ev.scan_to_mesh(q, head.vertices, head.faces)
+    assert np.abs(got - brute).max() < 1e-12
+
+
+# ----------------------------------------------------------------------------- geometry
+def test_self_evaluation_is_zero(head):
+    out = ev.evaluate_geometry(head, head)
+    assert out["median_mm"] < 1e-4 and out["p95_mm"] < 1e-4
+    assert out["n"] > 1000
+    json.dumps(out, allow_nan=False)
+
+
+def test_random_rigid_transform_is_undone(head):
+    rng = np.random.default_rng(3)
+    R, t = _random_rotation(rng), np.array([0.05, -0.02, 0.1])
+    moved = head.with_vertices(head.vertices.astype(np.float64) @ R.T + t)
+    lm_idx = rng.choice(head.n_vertices, 12, replace=False)
+    truth_lm, pred_lm = head.vertices[lm_idx], moved.vertices[lm_idx]
+    start = ev.evaluate_geometry(moved, head, icp_iters=0)
+    assert start["median_mm"] > 20                      # the start was far off
+    out = ev.evaluate_geometry(moved, head, truth_lm, pred_lm)
+    assert out["median_mm"] < 0.005 and out["p95_mm"] < 0.005
+    assert out["alignment"]["landmark_rmse_mm"] < 0.01
+
+
+def test_icp_alone_and_noisy_landmarks(head):
+    rng = np.random.default_rng(4)
+    R = ev._rodrigues(np.deg2rad(4.0) * np.array([0.3, 0.9, 0.3]) / np.linalg.norm([0.3, 0.9, 0.3]))
+    moved = head.with_vertices(head.vertices.astype(np.float64) @ R.T + [0.004, -0.003, 0.002])
+    assert ev.evaluate_geometry(moved, head, icp_iters=0)["median_mm"] > 2
+    assert ev.evaluate_geometry(moved, head)["median_mm"] < 0.01       # ICP from identity
+    lm_idx = rng.choice(head.n_vertices, 10, replace=False)
+    noisy = moved.vertices[lm_idx] + rng.normal(size=(10, 3)) * 0.002  # 2 mm landmark noise
+    out = ev.evaluate_geometry(moved, head, head.vertices[lm_idx], noisy)
+    assert out["alignment"]["landmark_rmse_mm"] > 1
+    assert out["median_mm"] < 0.01
+
+
+@pytest.mark.parametrize("rotate_truth", [False, True])
+def test_sphere_one_millimetre(rotate_truth):
+    r = 0.1
+    pred = trimesh.creation.icosphere(subdivisions=6, radius=r)
+    truth = trimesh.creation.icosphere(subdivisions=6, radius=r + 0.001)
+    tv = truth.vertices
+    if rotate_truth:  # truth vertices land mid-facet: adds the facet sagitta (≈ 4.5 µm max)
+        tv = tv @ _random_rotation(np.random.default_rng(5)).T
+    d = ev.scan_to_mesh(tv, pred.vertices, pred.faces) * 1000
+    assert abs(np.median(d) - 1.0) < 0.01 and d.min() > 0.9999 and d.max() < 1.01
+    # through the protocol with alignment disabled (ICP on a 95 mm cap of a larger sphere
+    # would legitimately slide the smaller sphere forward into the cap)
+    out = ev.evaluate_geometry(_mesh(pred.vertices, pred.faces), _mesh(tv, truth.faces),
+                               nose_tip=[0, 0, r + 0.001], icp_iters=0)
+    assert abs(out["median_mm"] - 1.0) < 0.01
+    assert abs(out["mean_mm"] - 1.0) < 0.01 and out["p95_mm"] < 1.01
+
+
+def _grid(half, n, z):
+    x = np.linspace(-half, half, n)
+    X, Y = np.meshgrid(x, x)
+    v = np.stack([X.ravel(), Y.ravel(), np.full(X.size, z)], 1)
+    i = np.arange(n * n).reshape(n, n)
+    a, b, c, d = i[:-1, :-1].ravel(), i[:-1, 1:].ravel(), i[1:, :-1].ravel(), i[1:, 1:].ravel()
+    return v, np.concatenate([np.stack([a, b, d], 1), np.stack([a, d, c], 1)])
+
+
+def test_known_translation_without_alignment():
+    pv, pf = _grid(0.15, 31, 0.0)
+    tv, tf = _grid(0.08, 41, 0.0)
+    tv = tv + [0.007, -0.003, 0.0025]                   # in-plane shift + 2.5 mm off the plane
+    out = ev.evaluate_geometry(_mesh(pv, pf), _mesh(tv, tf), nose_tip=tv[len(tv) // 2],
+                               icp_iters=0)
+    assert abs(out["median_mm"] - 2.5) < 1e-4 and out["std_mm"] < 1e-4
+
+
+def test_regions(head):
+    lab, nose_tip = _head_labels(head)
+    reg = ev.evaluation_regions(lab, REGION_NAMES, head.vertices, nose_tip)
+    assert set(reg) == set(ev.EVAL_REGIONS)
+    v = head.vertices.astype(np.float64)
+    assert np.array_equal(reg["nose"], lab == REGION_NAMES.index("nose"))
+    assert np.array_equal(reg["ears"], lab == REGION_NAMES.index("ears"))
+    for k, m in reg.items():
+        assert m.dtype == bool and m.shape == (head.n_vertices,) and m.any(), k
+    assert reg["central_face"][np.argmax(v[:, 2])]
+    assert np.all(np.abs(v[reg["cheeks_side"], 0] - nose_tip[0]) > 0.045)
+    assert not (reg["cheeks_side"] & reg["jaw_profile"]).any()
+    assert np.all(v[reg["jaw_profile"], 1] < nose_tip[1] - 0.03)
+    out = ev.evaluate_geometry(head, head, truth_regions=reg)
+    assert set(out["regions"]) == set(reg)
+    assert all(r["n"] > 0 and r["median_mm"] < 1e-4 for r in out["regions"].values())
+
+
+def test_vertex_labels_majority():
+    faces = np.array([[0, 1, 2], [0, 2, 3], [0, 3, 4]])
+    assert ev.vertex_labels(faces, [5, 2, 2], 6).tolist() == [2, 5, 2, 2, 2, -1]
+
+
+def test_bad_geometry_input(head):
+    empty = _mesh(np.zeros((0, 3)), np.zeros((0, 3)))
+    with pytest.raises(InputError, match="pred_mesh: mesh is empty"):
+        ev.evaluate_geometry(empty, head)
+    with pytest.raises(InputError, match="truth_mesh: mesh is empty"):
+        ev.evaluate_geometry(head, empty)
+    with pytest.raises(InputError, match="region 'nose'"):
+        ev.evaluate_geometry(head, head, truth_regions={"nose": np.ones(3, bool)})
+    with pytest.raises(InputError, match="no truth vertex"):
+        ev.evaluate_geometry(head, head, nose_tip=[5, 5, 5])
+
+
+# ----------------------------------------------------------------------------- texture
+def _albedo(seed=0, hw=(48, 64)):
+    rng = np.random.default_rng(seed)
+    base = np.array([0.55, 0.35, 0.25])
+    return np.clip(base * (0.7 + 0.6 * rng.random(hw + (3,))), 0, 1).astype(np.float32)
+
+
+def test_texture_identical_and_scaled():
+    a = _albedo()
+    mask = np.ones(a.shape[:2], bool)
+    mask[:5] = False
+    same = ev.evaluate_texture(a, a, mask)
+    assert same["delta_e2000_mean"] < 1e-6 and same["psnr_db"] == ev.PSNR_CAP_DB
+    assert same["n_texels"] == mask.sum()
+    scaled = ev.evaluate_texture(2 * a, a, mask)
+    assert scaled["delta_e2000_mean"] < 1e-4 and scaled["psnr_db"] > 80
+    assert np.allclose(scaled["gain"], 0.5, atol=1e-6)
+    other = ev.evaluate_texture(_albedo(1), a, mask)
+    assert other["delta_e2000_mean"] > 2 and other["psnr_db"] < 40
+    json.dumps(other, allow_nan=False)
+
+
+def test_texture_bad_input():
+    a = _albedo()
+    with pytest.raises(InputError, match="must match"):
+        ev.evaluate_texture(a[:10], a, np.ones(a.shape[:2], bool))
+    with pytest.raises(InputError, match="bool mask"):
+        ev.evaluate_texture(a, a, np.ones(a.shape[:2]))
+    with pytest.raises(InputError, match="no finite texel"):
+        ev.evaluate_texture(a, a, np.zeros(a.shape[:2], bool))
+
+
+# ----------------------------------------------------------------------------- heat map
+def test_heatmap_written(tmp_path, head):
+    err = np.abs(head.vertices[:, 0]) * 40.0          # 0..3 mm across the face
+    err[:100] = np.nan
+    out = ev.error_heatmap(head, err, tmp_path / "sub" / "heat.png")
+    img = cv2.imread(str(out))
+    assert out.stat().st_size > 1000 and img.shape == (512, 2 * 512 + 110, 3)
+    assert (img[:, :1024] != 255).any(axis=2).mean() > 0.1       # the head is drawn
+    assert sorted(p.name for p in out.parent.iterdir()) == ["heat.png"]   # no temp left
+    pts = ev.error_heatmap(head.vertices[::5], err[::5], tmp_path / "pts.png", views=("side",))
+    assert cv2.imread(str(pts)).shape == (512, 512 + 110, 3)
+    with pytest.raises(InputError, match="unknown view"):
+        ev.error_heatmap(head, err, tmp_path / "x.png", views=("top",))
+
+
+# ----------------------------------------------------------------------------- files / CLI
+def _write_exr(path, img):
+    import OpenEXR
+
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    with OpenEXR.File(header, {"RGB": np.ascontiguousarray(img, np.float32)}) as f:
+        f.write(str(path))
+
+
+def _truth_dir(tmp_path, head):
+    d = tmp_path / "truth"
+    d.mkdir()
+    trimesh.Trimesh(head.vertices, head.faces, process=False).export(d / "mesh.ply")
+    lm_idx = np.arange(0, head.n_vertices, head.n_vertices // 10)
+    (d / "landmarks_3d.json").write_text(json.dumps(head.vertices[lm_idx].tolist()))
+    lab, _ = _head_labels(head)
+    np.save(d / "vertex_regions.npy", lab.astype(np.int16))
+    _write_exr(d / "albedo.exr", _albedo())
+    return d, lm_idx
+
+
+def test_evaluate_cli_round_trip(tmp_path, head):
+    truth, lm_idx = _truth_dir(tmp_path, head)
+    rng = np.random.default_rng(6)
+    R, t = _random_rotation(rng), np.array([0.1, 0.0, -0.05])
+    moved = head.vertices.astype(np.float64) @ R.T + t
+    trimesh.Trimesh(moved, head.faces, process=False).export(tmp_path / "pred.obj")
+    (tmp_path / "pred_lm.json").write_text(json.dumps(moved[lm_idx].tolist()))
+    _write_exr(tmp_path / "pred_albedo.exr", 2 * _albedo())
+    res = ev.evaluate_cli(tmp_path / "pred.obj", truth, tmp_path / "pred_albedo.exr",
+                          pred_landmarks=tmp_path / "pred_lm.json",
+                          heatmap_png=tmp_path / "heat.png")
+    json.dumps(res, allow_nan=False)
+    g = res["geometry"]
+    assert g["median_mm"] < 0.01 and set(g["regions"]) == set(ev.EVAL_REGIONS)
+    assert res["texture"]["delta_e2000_mean"] < 1e-3
+    assert (tmp_path / "heat.png").stat().st_size > 1000
+
+
+def test_evaluate_cli_bad_input(tmp_path, head):
+    truth, _ = _truth_dir(tmp_path, head)
+    trimesh.Trimesh(head.vertices, head.faces, process=False).export(tmp_path / "pred.ply")
+    (tmp_path / "empty.ply").write_text("ply\nformat ascii 1.0\nelement vertex 0\n"
+                                        "element face 0\nproperty list uchar int vertex_indices\n"
+                                        "end_header\n")
+    with pytest.raises(InputError, match="empty.ply"):
+        ev.evaluate_cli(tmp_path / "empty.ply", truth)
+    with pytest.raises(InputError, match="missing.ply: mesh file not found"):
+        ev.evaluate_cli(tmp_path / "missing.ply", truth)
+    with pytest.raises(InputError, match="albedo.exr: required truth file is missing"):
+        (truth / "albedo.exr").unlink()
+        ev.evaluate_cli(tmp_path / "pred.ply", truth, pred_albedo=tmp_path / "x.exr")
+    (truth / "landmarks_3d.json").unlink()
+    with pytest.raises(InputError, match="landmarks_3d.json: required truth file is missing"):
+        ev.evaluate_cli(tmp_path / "pred.ply", truth)
+    with pytest.raises(InputError, match="truth folder not found"):
+        ev.evaluate_cli(tmp_path / "pred.ply", tmp_path / "nope")
