@@ -361,6 +361,22 @@ def evaluation_regions(vertex_region_labels, region_names, vertices, nose_tip) -
     }
 
 
+def template_regions(template, vertices=None) -> dict:
+    """Evaluation regions of a :class:`~mitsuface.types.Template` (per-face ``region`` labels).
+
+    vertices: (V, 3) metres, e.g. ``template.shape(identity)``; default the neutral mesh.
+    The nose tip is the frontmost (largest z) vertex labelled nose (any vertex if none).
+    """
+    v = template.mesh.vertices if vertices is None else vertices
+    v = _points(v, "template_regions(): vertices", template.mesh.n_vertices)
+    lab = vertex_labels(template.mesh.faces, template.region, len(v))
+    nose = lab == template.region_names.index("nose") if "nose" in template.region_names \
+        else np.ones(len(v), bool)
+    nose = nose if nose.any() else np.ones(len(v), bool)
+    tip = v[nose][np.argmax(v[nose, 2])]
+    return evaluation_regions(lab, template.region_names, v, tip)
+
+
 # ---------------------------------------------------------------------------------------------
 # Geometry evaluation
 # ---------------------------------------------------------------------------------------------
@@ -564,11 +580,10 @@ def error_heatmap(geometry, errors_mm, out_png, views=("front", "side"), vmax_mm
     """
     import cv2
 
-    if isinstance(geometry, np.ndarray) or isinstance(geometry, (list, tuple)) and \
-            not hasattr(geometry, "faces"):
-        v, f = _points(geometry, "error_heatmap(): points"), None
-    else:
+    if hasattr(geometry, "faces"):
         v, f = _mesh_arrays(geometry, "error_heatmap(): mesh")
+    else:
+        v, f = _points(geometry, "error_heatmap(): points"), None
     e = np.asarray(errors_mm, np.float64).reshape(-1)
     if e.shape[0] != v.shape[0]:
         raise InputError(f"error_heatmap(): {e.shape[0]} errors for {v.shape[0]} vertices")

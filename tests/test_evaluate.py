@@ -171,6 +171,16 @@ def test_regions(head):
     assert all(r["n"] > 0 and r["median_mm"] < 1e-4 for r in out["regions"].values())
 
 
+def test_template_regions(head):
+    from types import SimpleNamespace
+
+    lab, _ = _head_labels(head)
+    face_lab = lab[head.faces[:, 0]]                 # per-face labels, as a Template stores them
+    tpl = SimpleNamespace(mesh=head, region=face_lab, region_names=REGION_NAMES)
+    reg = ev.template_regions(tpl)
+    assert set(reg) == set(ev.EVAL_REGIONS) and all(m.any() for m in reg.values())
+
+
 def test_vertex_labels_majority():
     faces = np.array([[0, 1, 2], [0, 2, 3], [0, 3, 4]])
     assert ev.vertex_labels(faces, [5, 2, 2], 6).tolist() == [2, 5, 2, 2, 2, -1]
