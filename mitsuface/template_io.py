@@ -97,7 +97,7 @@ def load_template_npz(path) -> Template:
                       a["skeleton_positions"], a["skeleton_orientations"])
         V, J = mesh.n_vertices, len(sk.names)
         checks = [("region", a["region"].shape, (mesh.n_faces,)),
-                  ("identity_basis", a["identity_basis"].shape[:1] + a["identity_basis"].shape[1:],
+                  ("identity_basis", a["identity_basis"].shape,
                    (len(a["identity_names"]), V, 3)),
                   ("expression_basis", a["expression_basis"].shape,
                    (len(a["expression_names"]), V, 3)),
