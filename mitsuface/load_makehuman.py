@@ -23,8 +23,9 @@ Pipeline (:func:`build_makehuman`):
    helper groups (eyes, teeth/tongue = ``mouth_interior``), MakeHuman's UV-space skin masks
    (``mpfb_inside-mouth``, ``mpfb_lips``, ``mpfb_ears``), target support (``nose-*`` targets →
    nose, ``eyebrows-*`` → brows split by the sign of x, upper/lower lip by which of
-   ``mouth-upperlip-volume`` / ``mouth-lowerlip-volume`` moves the face more), the ``helper-hair``
-   cap (body faces under it → scalp) and geometry (below the jaw line → neck); the rest is skin.
+   ``mouth-upperlip-volume`` / ``mouth-lowerlip-volume`` moves the face more) and
+   geometry (below the jaw line → neck; outside the ``mpfb_face``/``mpfb_eyelids`` masks, away from
+   the eyes, untouched by ``jawOpen`` and above or behind the ears → scalp); the rest is skin.
 3. Identity basis N: the MakeHuman modifier targets of the head, forehead, eyebrows, neck, eyes,
    nose, mouth, ears, chin and cheek groups (``targets/target.json``). A decr/incr pair of one
    modifier becomes **one signed target** ``n = (incr − decr) / 2`` (so weight +1 ≈ incr and −1 ≈
@@ -196,13 +197,16 @@ def label_regions(v, f, ft, vt, groups, targets, masks):
     ear_c = c[ears]
     ear_top = ear_c[:, 1].max() if len(ear_c) else c[:, 1].mean()
     ear_z = ear_c[:, 2].mean() if len(ear_c) else c[:, 2].mean()
-    outside_face = sample_mask(masks["face"], cuv) < 0.5
-    scalp = body & ~neck & ~ears & outside_face & ((c[:, 1] > ear_top - 0.1)
-                                                 | (c[:, 2] < ear_z - 0.15))
-    lab[scalp] = rid["scalp"]
-    # brows: an arched band above each eyeball (dm), on faces the eyebrow targets move
     eye = v[np.unique(f[groups == "helper-l-eye"])]
     ex, ey, ez = np.abs(eye[:, 0]).mean(), eye[:, 1].mean(), eye[:, 2].mean()
+    outside_face = ((sample_mask(masks["face"], cuv) < 0.5)
+                    & (sample_mask(masks["eyelids"], cuv) < 0.5) & (c[:, 2] < ez - 0.1)
+                    & (np.linalg.norm(np.stack([np.abs(c[:, 0]) - ex, c[:, 1] - ey,
+                                                c[:, 2] - ez], 1), axis=1) > 0.45))
+    scalp = (body & ~neck & ~ears & outside_face & (mag(["jawOpen"]) == 0)   # static skull
+             & ((c[:, 1] > ear_top - 0.1) | (c[:, 2] < ear_z - 0.15)))
+    lab[scalp] = rid["scalp"]
+    # brows: an arched band above each eyeball (dm), on faces the eyebrow targets move
     dx = np.abs(c[:, 0]) - ex
     arch = ey + 0.2 - 0.5 * dx ** 2
     brow = (body & ~ears & (dx > -0.24) & (dx < 0.3) & (np.abs(c[:, 1] - arch) < 0.05)
@@ -542,9 +546,11 @@ def build_makehuman(data: Path | None = None) -> Template:
     fq, ftq, gq = f[keep], ft[keep], groups[keep]
 
     masks = {n: read_mask(mp / "textures" / f"mpfb_{n}.jpg")
-             for n in ("face", "lips", "ears", "inside-mouth")}
-    region = label_regions(v, fq, ftq, vt, gq, load_named_targets(data, N0, LABEL_TARGETS),
-                           masks)
+             for n in ("face", "lips", "ears", "eyelids", "inside-mouth")}
+    ex_names, B = load_expressions(data, N0)
+    targets = load_named_targets(data, N0, LABEL_TARGETS)
+    targets["jawOpen"] = B[ex_names.index("jawOpen")]
+    region = label_regions(v, fq, ftq, vt, gq, targets, masks)
 
     used = np.unique(fq)
     remap = np.full(N0, -1, np.int64)
@@ -556,7 +562,6 @@ def build_makehuman(data: Path | None = None) -> Template:
     ftc = remap_t[ftq]
 
     id_names, N = load_identity(data, N0)
-    ex_names, B = load_expressions(data, N0)
     N, B = N[:, used], B[:, used]
     order, parents, jpos, frames, rig, weights = load_rig(data, v, f, groups)
     Wt = skin_weights(order, rig, weights, N0)[used]

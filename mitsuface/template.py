@@ -2,7 +2,7 @@
 
 The MakeHuman template is built by :func:`mitsuface.load_makehuman.build_makehuman` (about 2 s)
 and cached as an ``.npz`` under ``assets_dir()/templates``, keyed by :data:`VERSION` and the
-sha256 of the pinned anny wheel it came from; loading from the cache takes well under 2 s.
+sha256 of the pinned anny wheel it came from (and a hash of the builder's source); loading from the cache takes well under 2 s.
 Conventions (metres, +Y up, face along +Z, head joint at the origin): :mod:`mitsuface.types`.
 """
 from __future__ import annotations
@@ -17,7 +17,7 @@ from mitsuface.errors import InputError
 from mitsuface.types import Mesh, Skeleton, Template
 
 #: Bump when the builder's output changes; old cache files are then ignored.
-VERSION = "mh1"
+VERSION = "mh2"
 
 _ARRAYS = ("vertices", "faces", "uv", "face_uv", "region", "identity_basis", "expression_basis",
            "parents", "positions", "orientations", "skin_weights", "albedo")
@@ -39,8 +39,13 @@ def load_template(name_or_path: str | os.PathLike = "makehuman") -> Template:
 
 
 def cache_path() -> Path:
+    """Cache file: keyed by VERSION, the anny wheel's sha256 and the builder's source hash."""
+    import hashlib
+
+    from mitsuface import load_makehuman
     from mitsuface.assets import ANNY, assets_dir
-    return assets_dir() / "templates" / f"makehuman-{VERSION}-{ANNY['sha256'][:16]}.npz"
+    src = hashlib.sha256(Path(load_makehuman.__file__).read_bytes()).hexdigest()[:8]
+    return assets_dir() / "templates" / f"makehuman-{VERSION}-{ANNY['sha256'][:12]}-{src}.npz"
 
 
 def _makehuman() -> Template:
