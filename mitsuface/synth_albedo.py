@@ -435,18 +435,20 @@ def _draw_subject(seed: int, params: dict) -> dict:
     melanin = float(np.exp(rng.uniform(lo, hi)))
     blood = float(rng.uniform(*SUBJECT_BLOOD))
     n_moles = int(rng.integers(2, 5))
-    freckly = rng.uniform() < 0.35
-    n_freckles = int(rng.integers(150, 700)) if freckly else int(rng.integers(0, 40))
+    freckle_draw, freckle_count = rng.uniform(), rng.uniform()
     male_like = bool(rng.uniform() < 0.5)
     stubble_draw = rng.uniform()
     bald_draw = rng.uniform()
     hair_draw = rng.uniform()
     eye_draw = rng.uniform()
-    s = {"melanin": melanin, "blood": blood, "n_moles": n_moles, "n_freckles": n_freckles,
-         "male_like": male_like}
-    s.update({k: params[k] for k in ("melanin", "blood", "n_moles", "n_freckles", "male_like")
-              if k in params})
+    s = {"melanin": melanin, "blood": blood, "n_moles": n_moles, "male_like": male_like}
+    s.update({k: params[k] for k in ("melanin", "blood", "n_moles", "male_like") if k in params})
     s["melanin"] = float(np.clip(s["melanin"], *MELANIN_RANGE))
+    # Ephelides are common in light skin and rare in dark skin.
+    p_freckly = 0.45 if s["melanin"] < 0.04 else 0.2 if s["melanin"] < 0.1 else 0.03
+    many = freckle_draw < p_freckly
+    s["n_freckles"] = int(params.get("n_freckles", (150 + 550 * freckle_count) if many
+                                     else 40 * freckle_count))
     s["blood"] = float(np.clip(s["blood"], *BLOOD_RANGE))
     s["n_moles"], s["n_freckles"] = int(s["n_moles"]), int(s["n_freckles"])
     s["male_like"] = bool(s["male_like"])
@@ -508,7 +510,7 @@ def _freckles(seed, m, n, px) -> np.ndarray:
     for sigma_uv, share in ((0.0012, 0.5), (0.0022, 0.35), (0.0035, 0.15)):
         k = int(round(n * share))
         r, c = _random_texels(rng, m, k)
-        amps = rng.uniform(0.6, 2.0, len(r))
+        amps = rng.uniform(0.4, 1.5, len(r))
         out += _splat(m.shape, r, c, amps, sigma_px=sigma_uv * px)
     return out
 
@@ -567,13 +569,22 @@ def _disc(shape, mole: dict, px: float) -> np.ndarray:
 
 
 def _hair_strokes(seed, m: np.ndarray, px: float) -> np.ndarray:
-    """Coverage (H, W) float32 of short anti-aliased dark strokes (brow hairs) in mask ``m``."""
+    """Coverage (H, W) float32 of short anti-aliased dark strokes (brow hairs) in mask ``m``.
+
+    Strokes run along the long axis of each connected brow island (from its second moments),
+    with a per-hair spread, so they follow the brow whatever the UV layout's orientation.
+    """
     rng = _stream(seed, 20)
     canvas = np.zeros(m.shape, np.uint8)
-    n = int(np.clip(m.sum() / max(1.0, (0.004 * px) ** 2) * 2.0, 50, 4000))
+    n_comp, labels = cv2.connectedComponents(m.astype(np.uint8), connectivity=8)
+    axis = np.zeros(n_comp)
+    for k in range(1, n_comp):
+        mo = cv2.moments((labels == k).astype(np.uint8), binaryImage=True)
+        axis[k] = -0.5 * np.arctan2(2.0 * mo["mu11"], mo["mu20"] - mo["mu02"])  # y up
+    n = int(np.clip(m.sum() / max(1.0, (0.004 * px) ** 2) * 2.5, 50, 4000))
     r, c = _random_texels(rng, m, n)
     length = rng.uniform(0.006, 0.014, len(r)) * px
-    angle = rng.normal(0.0, 0.35, len(r)) + np.where(c % 2 == 0, 0.3, -0.3)
+    angle = axis[labels[r, c]] + rng.normal(0.0, 0.3, len(r))
     thick = max(1, int(round(0.0012 * px)))
     for rr, cc, ln, an in zip(r, c, length, angle):
         p0 = (int(cc), int(rr))
