@@ -2,12 +2,17 @@
 
 ``render`` loads the matching ``scenes/head_*.xml`` through :mod:`mitsuface.scene` and path
 traces it (``path``, max_depth 3: direct light plus one diffuse bounce). ``raycast`` intersects
-rays through the OpenCV pixel centres (:mod:`mitsuface.camera`) with the mesh (``scene.ray_intersect_preliminary``) and returns per-pixel
-face id, barycentrics, position, depth and mask.
+rays through the OpenCV pixel centres (:mod:`mitsuface.camera`) with the mesh
+(``scene.ray_intersect_preliminary``) and returns per-pixel face id, barycentrics, position,
+depth and mask.
 
-Gradients w.r.t. vertex positions (``head.vertex_positions``) — measured on a 200-triangle
+Gradients w.r.t. vertex positions (``head.vertex_positions``), measured on a 198-triangle
 textured UV sphere against central finite differences (tests/test_render.py, docs/gradients.md):
-see :data:`GRADIENT_INTEGRATOR` and docs/gradients.md for the numbers per integrator.
+``prb_projective`` and ``direct_projective`` (``sppi=0``) agree with FD (image cosine 0.985–0.99,
+error of the summed derivative 9–23 %); ``prb``, ``direct`` and ``path`` miss the silhouette and
+UV-seam boundary terms (cosine 0.81 when a silhouette and the seam are in view, summed
+derivative off by 43–56 %). Mitsuba issue #1648 (UV seams breaking prb_projective) was not
+reproduced for primary visibility. Default: :data:`GRADIENT_INTEGRATOR` = ``prb_projective``.
 """
 from __future__ import annotations
 
