@@ -49,18 +49,30 @@ def _atomic_write(path: Path, data: bytes) -> None:
         raise
 
 
-def save_png(path, linear_rgb: np.ndarray) -> Path:
-    """Save (H, W, 3) linear RGB as an sRGB-encoded 8-bit PNG (atomic). Returns the path."""
+def linear_to_srgb8(linear_rgb: np.ndarray) -> np.ndarray:
+    """(H, W, 3) linear RGB → (H, W, 3) uint8 sRGB."""
+    a = _check_rgb(linear_rgb, "linear_to_srgb8()")
+    return np.round(srgb_encode(a) * 255.0).astype(np.uint8)
+
+
+def save_png_srgb8(path, srgb8: np.ndarray) -> Path:
+    """Save an (H, W, 3) uint8 sRGB image (already encoded) as PNG (atomic). Returns the path."""
     import cv2
 
     path = Path(path)
-    a = _check_rgb(linear_rgb, f"save_png('{path}')")
-    u8 = np.round(srgb_encode(a) * 255.0).astype(np.uint8)
-    ok, buf = cv2.imencode(".png", np.ascontiguousarray(u8[..., ::-1]))
+    a = np.asarray(srgb8)
+    if a.dtype != np.uint8 or a.ndim != 3 or a.shape[2] != 3:
+        raise ValueError(f"save_png_srgb8('{path}'): expected (H, W, 3) uint8, got {a.shape} {a.dtype}")
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(a[..., ::-1]))
     if not ok:
         raise OSError(f"save_png(): could not encode '{path}'")
     _atomic_write(path, buf.tobytes())
     return path
+
+
+def save_png(path, linear_rgb: np.ndarray) -> Path:
+    """Save (H, W, 3) linear RGB as an sRGB-encoded 8-bit PNG (atomic). Returns the path."""
+    return save_png_srgb8(path, linear_to_srgb8(linear_rgb))
 
 
 def save_exr(path, linear: np.ndarray) -> Path:

@@ -35,7 +35,7 @@ def default_lighting(kind: str, envmap: str | None = None):
     environment (or the EXR at ``envmap``); "ambient": constant unit radiance.
     """
     from mitsuface import sh
-    from mitsuface.render import default_envmap
+    from mitsuface.envmap import default_envmap
     from mitsuface.types import LightingSH
     if kind == "ambient":
         return "ambient"
