@@ -161,11 +161,12 @@ def _closest_on_triangles(p, a, b, c):
 class SurfaceIndex:
     """Exact closest-point queries on a fixed triangle mesh.
 
-    Candidate triangles come from a KD-tree over triangle centroids: if the k nearest
-    centroids give an upper bound ``u`` on the distance, every triangle that can hold the
-    closest point has its centroid within ``u + r_max`` (``r_max``: largest centroid-to-corner
-    radius), and is kept only if ``|p − c_f| − r_f ≤ u``. The result is exact (up to float64
-    round-off) for any tessellation; cost grows with ``r_max`` (few huge triangles slow it).
+    Candidate triangles come from KD-trees over triangle centroids: if the k nearest
+    centroids give an upper bound ``u`` on the distance, a triangle f (centroid ``c_f``,
+    centroid-to-corner radius ``r_f``) can hold the closest point only if
+    ``|p − c_f| − r_f ≤ u``. Triangles are binned by ``r_f`` (powers of two) with one tree per
+    bin, so a few large triangles do not widen the search around the small ones. The result
+    is exact (up to float64 round-off) for any tessellation.
     """
 
     def __init__(self, vertices, faces):
@@ -173,10 +174,14 @@ class SurfaceIndex:
         self.tri = v[f]                                                  # (F, 3, 3)
         self.centroid = self.tri.mean(1)
         self.radius = np.linalg.norm(self.tri - self.centroid[:, None], axis=2).max(1)
-        self.r_max = float(self.radius.max())
         n = np.cross(self.tri[:, 1] - self.tri[:, 0], self.tri[:, 2] - self.tri[:, 0])
         self.face_normals = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
         self.tree = cKDTree(self.centroid)
+        level = np.floor(np.log2(np.maximum(self.radius, 1e-12))).astype(np.int64)
+        self.bins = []                                   # (face ids, tree, max radius)
+        for lv in np.unique(level):
+            ids = np.nonzero(level == lv)[0]
+            self.bins.append((ids, cKDTree(self.centroid[ids]), float(self.radius[ids].max())))
 
     def _exact(self, p, fi):
         t = self.tri[fi]
@@ -186,36 +191,39 @@ class SurfaceIndex:
     def closest(self, points, max_pairs: int = 2_000_000):
         """points (N, 3) metres → (closest (N, 3), distance (N,), face index (N,))."""
         p = np.asarray(points, np.float64)
-        n_f = len(self.tri)
-        k = min(8, n_f)
+        k = min(8, len(self.tri))
         _, knn = self.tree.query(p, k)
         knn = knn.reshape(len(p), k)
-        _, d_knn = self._exact(np.repeat(p, k, 0), knn.reshape(-1))
-        ub = d_knn.reshape(len(p), k).min(1) * (1 + 1e-9) + 1e-12
-        r = ub + self.r_max
-        counts = self.tree.query_ball_point(p, r, return_length=True)
-        best_q = np.empty_like(p)
-        best_d = np.full(len(p), np.inf)
-        best_f = np.zeros(len(p), np.int64)
-        start = 0
-        csum = np.cumsum(counts)
-        while start < len(p):
-            base = csum[start - 1] if start else 0
-            stop = max(start + 1, int(np.searchsorted(csum, base + max_pairs, "right")))
-            sl = slice(start, stop)
-            lists = self.tree.query_ball_point(p[sl], r[sl])
-            lens = np.fromiter((len(x) for x in lists), np.int64, len(lists))
-            qi = np.repeat(np.arange(start, stop), lens)
-            fi = np.fromiter((j for x in lists for j in x), np.int64, int(lens.sum()))
-            lb = np.linalg.norm(p[qi] - self.centroid[fi], axis=1) - self.radius[fi]
-            keep = lb <= ub[qi]
-            qi, fi = qi[keep], fi[keep]
-            q, d = self._exact(p[qi], fi)
-            order = np.lexsort((d, qi))                  # per query, smallest distance first
-            qi, fi, q, d = qi[order], fi[order], q[order], d[order]
-            first = np.r_[True, qi[1:] != qi[:-1]]
-            best_q[qi[first]], best_d[qi[first]], best_f[qi[first]] = q[first], d[first], fi[first]
-            start = stop
+        q0, d0 = self._exact(np.repeat(p, k, 0), knn.reshape(-1))
+        j = d0.reshape(len(p), k).argmin(1)
+        sel = np.arange(len(p)) * k + j
+        best_q, best_d, best_f = q0[sel], d0[sel], knn[np.arange(len(p)), j].astype(np.int64)
+        ub = best_d * (1 + 1e-9) + 1e-12
+        for ids, tree, r_bin in self.bins:
+            r = ub + r_bin
+            csum = np.cumsum(tree.query_ball_point(p, r, return_length=True))
+            start = 0
+            while start < len(p):
+                base = csum[start - 1] if start else 0
+                stop = max(start + 1, int(np.searchsorted(csum, base + max_pairs, "right")))
+                lists = tree.query_ball_point(p[start:stop], r[start:stop])
+                lens = np.fromiter((len(x) for x in lists), np.int64, len(lists))
+                qi = np.repeat(np.arange(start, stop), lens)
+                fi = ids[np.fromiter((j for x in lists for j in x), np.int64, int(lens.sum()))]
+                start = stop
+                lb = np.linalg.norm(p[qi] - self.centroid[fi], axis=1) - self.radius[fi]
+                keep = lb <= ub[qi]
+                qi, fi = qi[keep], fi[keep]
+                if not len(qi):
+                    continue
+                q, d = self._exact(p[qi], fi)
+                order = np.lexsort((d, qi))              # per query, smallest distance first
+                qi, fi, q, d = qi[order], fi[order], q[order], d[order]
+                first = np.r_[True, qi[1:] != qi[:-1]]
+                qi, fi, q, d = qi[first], fi[first], q[first], d[first]
+                better = d < best_d[qi]
+                qi = qi[better]
+                best_q[qi], best_d[qi], best_f[qi] = q[better], d[better], fi[better]
         return best_q, best_d, best_f
 
 
@@ -246,7 +254,7 @@ def _rodrigues(w):
 
 
 def icp(pred_vertices, pred_faces, truth_points, R0=None, t0=None, iters: int = 30,
-        trim: float = 0.1):
+        trim: float = 0.1, max_points: int = 10000, tol: float = 1e-6):
     """Rigid point-to-plane ICP of the predicted surface onto truth points.
 
     Works in the prediction frame: truth points are mapped by the current inverse transform
@@ -257,10 +265,14 @@ def icp(pred_vertices, pred_faces, truth_points, R0=None, t0=None, iters: int = 
 
     pred_vertices (V, 3), pred_faces (F, 3), truth_points (N, 3): metres.
     R0 (3, 3), t0 (3,): initial transform pred → truth (identity if None).
+    max_points: truth points used (a fixed random subset beyond that); tol: stop when a step
+    moves the points less than ``tol`` metres (rotation × RMS spread + translation).
     Returns ``(R, t)`` with ``truth ≈ pred @ R.T + t``.
     """
     index = SurfaceIndex(pred_vertices, pred_faces)
     Q = _points(truth_points, "icp(): truth_points")
+    if len(Q) > max_points:
+        Q = Q[np.random.default_rng(0).choice(len(Q), max_points, replace=False)]
     R = np.eye(3) if R0 is None else np.asarray(R0, np.float64)
     t = np.zeros(3) if t0 is None else np.asarray(t0, np.float64)
     GR, Gt = R.T, -R.T @ t                                   # truth → pred frame
@@ -276,7 +288,8 @@ def icp(pred_vertices, pred_faces, truth_points, R0=None, t0=None, iters: int = 
         x = np.linalg.solve(H + 1e-9 * (np.trace(H) / 6 + 1e-30) * np.eye(6), A.T @ b)
         dR = _rodrigues(x[:3])
         GR, Gt = dR @ GR, dR @ (Gt - m) + m + x[3:]
-        if np.linalg.norm(x[:3]) < 1e-10 and np.linalg.norm(x[3:]) < 1e-12:
+        spread = float(np.sqrt(np.mean(np.sum((q - m) ** 2, 1))))
+        if np.linalg.norm(x[:3]) * spread + np.linalg.norm(x[3:]) < tol:
             break
     R = GR.T
     return R, -R @ Gt
