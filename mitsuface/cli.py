@@ -66,8 +66,15 @@ def cmd_fetch_assets(args) -> int:
     return 0
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with the house error format: one line ``mitsuface: error: ...``, exit code 2."""
+
+    def error(self, message):
+        self.exit(2, f"mitsuface: error: {self.prog}: {message} (see '{self.prog} --help')\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = _Parser(
         prog="mitsuface",
         description="Animatable, de-lit, personalized facial avatars from a few photos "
                     "(Mitsuba 3 / Dr.Jit, CPU).")

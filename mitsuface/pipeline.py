@@ -75,14 +75,24 @@ def render_template(template="makehuman", expressions=None, yaw_deg=0.0, pitch_d
     out = Path(out)
     if out.suffix.lower() not in (".png", ".exr"):
         raise InputError(f"--out '{out}': expected a .png or .exr file name")
+    if out.is_dir():
+        raise InputError(f"--out '{out}': is a directory, expected an image file name")
     if not 16 <= size <= 8192:
         raise InputError(f"--size {size}: expected 16..8192 pixels")
-    t = load_template(template) if isinstance(template, str) else template
+    if not 1 <= spp <= 65536:
+        raise InputError(f"--spp {spp}: expected 1..65536 samples per pixel")
+    if not np.isfinite(yaw_deg):
+        raise InputError(f"--yaw {yaw_deg}: expected a finite angle in degrees")
+    if not -90 < pitch_deg < 90:
+        raise InputError(f"--pitch {pitch_deg}: expected an angle in (-90, 90) degrees")
+    t = load_template(template) if isinstance(template, (str, os.PathLike)) else template
     mesh = posed_mesh(t, expressions)
     img = render(mesh, t.albedo, orbit_camera(yaw_deg, pitch_deg, size),
                  default_lighting(lighting, envmap), spp=spp, seed=seed)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    (save_png if out.suffix.lower() == ".png" else save_exr)(out, img)
+    try:
+        (save_png if out.suffix.lower() == ".png" else save_exr)(out, img)
+    except OSError as exc:
+        raise InputError(f"--out '{out}': cannot write ({exc.strerror or exc})") from None
     return out
 
 
