@@ -223,3 +223,41 @@ def test_missing_llvm_is_one_line(tmp_path):
                 env={"MITSUFACE_LIBLLVM": "/nonexistent/libLLVM.so"})
     assert_one_line_error(p, "LLVM")
     assert out.read_bytes() == b"previous"
+
+
+# ------------------------------------------------------------------------- README commands
+def _readme_commands():
+    """The ``.venv/bin/mitsuface ...`` and ``tools/*.py`` lines of README.md's sh blocks."""
+    text = (REPO / "README.md").read_text()
+    cmds, in_sh = [], False
+    for line in text.splitlines():
+        if line.startswith("```"):
+            in_sh = line.strip() == "```sh"
+            continue
+        line = line.split("#")[0].strip()
+        if in_sh and (line.startswith(".venv/bin/mitsuface ") or line.startswith(".venv/bin/python tools/")):
+            cmds.append(line)
+    return cmds
+
+
+def test_readme_has_commands():
+    cmds = _readme_commands()
+    assert any(" render " in c for c in cmds) and any(" template info" in c for c in cmds)
+
+
+@pytest.mark.parametrize("cmd", _readme_commands())
+def test_readme_command_runs(cmd, tmp_path):
+    """Each README command runs as written (renders made small by appending overrides)."""
+    import shlex
+    argv = shlex.split(cmd.replace("../shared/", f"{REPO.parent}/shared/"))
+    if "ict-facekit" in cmd and not ICT.is_dir():
+        pytest.skip("ICT-FaceKit not present")
+    if argv[0] == ".venv/bin/mitsuface":
+        argv = [sys.executable, "-m", "mitsuface", *argv[1:]]
+        if argv[3] == "render":
+            argv += ["--size", "32", "--spp", "1"]        # argparse: the last value wins
+    else:
+        argv = [sys.executable, str(REPO / argv[1]), *argv[2:], "--size", "32", "--spp", "1",
+                "--out", str(tmp_path / "docs")]
+    p = subprocess.run(argv, cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, (cmd, p.stderr[-2000:])
