@@ -66,6 +66,71 @@ def cmd_fetch_assets(args) -> int:
     return 0
 
 
+def cmd_synth(args) -> int:
+    from mitsuface.synth import parse_views, synthesize
+    out = synthesize(args.seed, args.out, template=args.template, views=parse_views(args.views),
+                     lighting=args.lighting, expression=_parse_expressions(args.expression),
+                     stereo=args.stereo, with_depth_scan=args.depth_scan, size=args.size,
+                     spp=args.spp, backdrop=args.background)
+    print(f"wrote {out}/capture and {out}/truth")
+    return 0
+
+
+def _parse_seeds(text: str) -> list:
+    seeds = []
+    for part in text.split(","):
+        a, sep, b = part.strip().partition("-")
+        try:
+            lo, hi = int(a), int(b) if sep else int(a)
+        except ValueError:
+            raise InputError(f"--seeds '{text}': expected e.g. 1-20 or 1,4,7") from None
+        if hi < lo:
+            raise InputError(f"--seeds '{text}': empty range {lo}-{hi}")
+        seeds.extend(range(lo, hi + 1))
+    return seeds
+
+
+def cmd_synth_set(args) -> int:
+    from pathlib import Path
+    from tqdm import tqdm
+    from mitsuface.synth import parse_views, synthesize
+    seeds, views = _parse_seeds(args.seeds), parse_views(args.views)
+    root = Path(args.out)
+    done = 0
+    for seed in tqdm(seeds, desc="subjects", unit="subject"):
+        dest = root / f"seed{seed:04d}"
+        if (dest / "truth" / "subject.json").is_file():
+            continue  # resumable: finished subjects are kept
+        synthesize(seed, dest, template=args.template, views=views, lighting=args.lighting,
+                   size=args.size, spp=args.spp, backdrop=args.background, progress=False)
+        done += 1
+    print(f"{len(seeds)} subjects in {root} ({done} new)")
+    return 0
+
+
+def cmd_evaluate(args) -> int:
+    from pathlib import Path
+    from mitsuface.evaluate import evaluate_cli
+    truth = Path(args.truth)
+    if (truth / "truth").is_dir():
+        truth = truth / "truth"
+    res = evaluate_cli(args.pred, truth, pred_albedo=args.pred_albedo,
+                       pred_landmarks=args.pred_landmarks, heatmap_png=args.heatmap)
+    if args.json:
+        print(json.dumps(res, indent=2))
+        return 0
+    g = res["geometry"]
+    print(f"scan-to-mesh (face crop): median {g['median_mm']:.3f} mm, mean {g['mean_mm']:.3f} mm, "
+          f"p95 {g['p95_mm']:.3f} mm")
+    for name, r in (g.get("regions") or {}).items():
+        if r.get("n"):
+            print(f"  {name:13s} median {r['median_mm']:.3f} mm  mean {r['mean_mm']:.3f} mm")
+    if "texture" in res:
+        tx = res["texture"]
+        print(f"albedo: CIEDE2000 mean {tx['delta_e2000_mean']:.2f}, PSNR {tx['psnr_db']:.2f} dB")
+    return 0
+
+
 class _Parser(argparse.ArgumentParser):
     """argparse with the house error format: one line ``mitsuface: error: ...``, exit code 2."""
 
@@ -111,6 +176,42 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--size", type=int, default=384)
     d.add_argument("--spp", type=int, default=32)
     d.set_defaults(func=cmd_demo)
+
+    sy = sub.add_parser("synth", help="synthetic capture with exact ground truth")
+    sy.add_argument("--seed", type=int, required=True)
+    sy.add_argument("--out", required=True, help="new folder (never overwritten)")
+    sy.add_argument("--template", default="makehuman",
+                    help="truth source: 'makehuman' or an ICT-FaceKit folder")
+    sy.add_argument("--views", default="front,left45,right45,left90,right90")
+    sy.add_argument("--lighting", choices=("sh", "env", "studio"), default="env")
+    sy.add_argument("--background", choices=("plain", "cluttered"), default="plain")
+    sy.add_argument("--expression", action="append", metavar="NAME=W")
+    sy.add_argument("--stereo", action="store_true", help="also a dual-camera second image per view")
+    sy.add_argument("--depth-scan", action="store_true", help="also a rough front depth scan")
+    sy.add_argument("--size", type=int, default=1024)
+    sy.add_argument("--spp", type=int, default=96)
+    sy.set_defaults(func=cmd_synth)
+
+    ss = sub.add_parser("synth-set", help="many synthetic subjects (resumable)")
+    ss.add_argument("--seeds", required=True, help="e.g. 1-20 or 1,5,9")
+    ss.add_argument("--out", required=True)
+    ss.add_argument("--template", default="makehuman")
+    ss.add_argument("--views", default="front,left45,right45,left90,right90")
+    ss.add_argument("--lighting", choices=("sh", "env", "studio"), default="env")
+    ss.add_argument("--background", choices=("plain", "cluttered"), default="plain")
+    ss.add_argument("--size", type=int, default=1024)
+    ss.add_argument("--spp", type=int, default=96)
+    ss.set_defaults(func=cmd_synth_set)
+
+    ev = sub.add_parser("evaluate", help="scan-to-mesh error (NoW-style) and albedo error")
+    ev.add_argument("--pred", required=True, help="predicted mesh (PLY/OBJ, metres)")
+    ev.add_argument("--truth", required=True, help="synthetic subject folder (or its truth/)")
+    ev.add_argument("--pred-albedo", default=None, help="predicted albedo (EXR/PNG, same UVs)")
+    ev.add_argument("--pred-landmarks", default=None,
+                    help="JSON list of the prediction's 3-D landmarks (truth order)")
+    ev.add_argument("--heatmap", default=None, help="write an error heat map PNG here")
+    ev.add_argument("--json", action="store_true")
+    ev.set_defaults(func=cmd_evaluate)
 
     f = sub.add_parser("fetch-assets", help="download the MakeHuman data and landmarker model")
     f.set_defaults(func=cmd_fetch_assets)

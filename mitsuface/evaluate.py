@@ -734,6 +734,21 @@ def read_image_linear(path) -> np.ndarray:
     return lin.astype(np.float32)
 
 
+def _same_topology_landmarks(pred: Mesh, truth: Mesh, landmarks_json: Path):
+    """The prediction's landmarks when it shares the truth's topology (same vertex count and
+    faces, e.g. a fitted template): the truth landmark vertex ids of ``landmarks.json``."""
+    if not landmarks_json.is_file() or pred.n_vertices != truth.n_vertices \
+            or pred.faces.shape != truth.faces.shape or not np.array_equal(pred.faces, truth.faces):
+        return None
+    try:
+        ids = np.asarray(json.loads(landmarks_json.read_text())["vertex_ids"], np.int64)
+    except (ValueError, KeyError, TypeError):
+        raise InputError(f"{landmarks_json}: expected JSON with a 'vertex_ids' list") from None
+    if ids.size < 3 or ids.min() < 0 or ids.max() >= pred.n_vertices:
+        raise InputError(f"{landmarks_json}: vertex_ids out of range for {pred.n_vertices} vertices")
+    return pred.vertices[ids].astype(np.float64)
+
+
 def evaluate_cli(pred_path, truth_dir, pred_albedo=None, pred_landmarks=None,
                  heatmap_png=None) -> dict:
     """Evaluate a prediction file against a truth folder; returns a JSON-ready dict.
@@ -746,7 +761,8 @@ def evaluate_cli(pred_path, truth_dir, pred_albedo=None, pred_landmarks=None,
         layout; resized to the truth resolution. Mask: ``albedo_mask.png`` (non-zero) if
         present, else texels where the truth albedo is finite and not black.
     pred_landmarks: optional JSON path of the predicted mesh's 3D landmarks (same order as the
-        truth's); without it the alignment is ICP from the identity.
+        truth's). Without it, a prediction with the truth's topology uses the truth landmark
+        vertex ids (``landmarks.json``); otherwise the alignment is ICP from the identity.
     heatmap_png: optional path for :func:`error_heatmap` of the truth mesh.
     """
     truth_dir = Path(truth_dir)
@@ -761,7 +777,10 @@ def evaluate_cli(pred_path, truth_dir, pred_albedo=None, pred_landmarks=None,
     pred = load_mesh_file(pred_path)
     truth = load_mesh_file(need["mesh"])
     truth_lm = _load_landmarks(need["landmarks"])
-    pred_lm = _load_landmarks(Path(pred_landmarks)) if pred_landmarks is not None else None
+    if pred_landmarks is not None:
+        pred_lm = _load_landmarks(Path(pred_landmarks))
+    else:
+        pred_lm = _same_topology_landmarks(pred, truth, truth_dir / "landmarks.json")
 
     regions = None
     reg_path = truth_dir / "vertex_regions.npy"
