@@ -60,7 +60,7 @@ def raycast(mesh: Mesh, camera: Camera) -> dict:
     pi = scene.ray_intersect_preliminary(ray, coherent=True)
     h, w = camera.height, camera.width
     mask = np.array(pi.is_valid()).reshape(h, w)
-    b1, b2 = (np.array(c, dtype=np.float64) for c in pi.prim_uv)
+    b1, b2 = (np.nan_to_num(np.array(c, dtype=np.float64), posinf=0.0, neginf=0.0) for c in pi.prim_uv)
     prim = np.array(pi.prim_index).astype(np.int64)
     t = np.array(pi.t, dtype=np.float64)
     p = o + np.where(np.isfinite(t), t, 0)[:, None] * d

@@ -177,8 +177,8 @@ def rotate_environment_yaw(env: np.ndarray, head_yaw_deg: float) -> np.ndarray:
     d = envmap_directions(h).reshape(-1, 3)
     a = np.radians(-head_yaw_deg)
     G = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
-    px = direction_to_pixel(d @ G.T, h)          # (N, 2) continuous (col, row)
-    col = px[:, 0] - 0.5
+    px = direction_to_pixel(d @ G.T, h)          # (N, 2) continuous (row, col)
+    col = px[:, 1]
     c0 = np.floor(col).astype(np.int64)
     f = (col - c0)[:, None]
     rows = np.repeat(np.arange(h), w)
@@ -258,23 +258,36 @@ def label_map(template, mesh: Mesh, cam: Camera) -> np.ndarray:
     return out
 
 
-def landmark_views(mesh: Mesh, cam: Camera, vertex_ids: np.ndarray, tol_m: float = 1e-3):
-    """2-D landmarks (L, 2) px and visibility (L,) bool: the ray through the projection must
-    first hit the surface within ``tol_m`` of the landmark (otherwise it is occluded)."""
+def landmark_views(mesh: Mesh, cam: Camera, vertex_ids: np.ndarray, tol_m: float = 1e-3,
+                   min_cos: float = 0.25):
+    """2-D landmarks (L, 2) px and visibility (L,) bool.
+
+    Visible: inside the image, the ray through the projection first hits the surface within
+    ``tol_m`` of the landmark (not occluded), and the surface faces the camera (cosine between
+    the vertex normal and the view ray > ``min_cos``): a landmark on a silhouette, where a
+    sub-pixel shift decides between the head and the background, is not reported as visible.
+    """
     from mitsuface.backend import mitsuba
-    from mitsuface.scene import build_geometry_scene
+    from mitsuface.scene import build_geometry_scene, vertex_normals
     mi = mitsuba()
     p3 = mesh.vertices[vertex_ids].astype(np.float64)
     uv = cam.project(p3)
     o, d = cam.pixel_rays(uv)
+    facing = -(vertex_normals(mesh.vertices, mesh.faces)[vertex_ids] * d).sum(1) > min_cos
     scene = build_geometry_scene(mesh)
-    ray = mi.Ray3f(mi.Point3f(o.T.astype(np.float32)), mi.Vector3f(d.T.astype(np.float32)))
-    si = scene.ray_intersect_preliminary(ray)
-    t = np.array(si.t, dtype=np.float64)
-    hit = o + np.where(np.isfinite(t), t, 0)[:, None] * d
+    # A landmark is a mesh vertex, and a ray exactly through a vertex may slip between the
+    # triangles around it: also cast rays 0.05 px around it and keep the hit nearest the vertex.
+    best = np.full(len(p3), np.inf)
+    for off in ((0, 0), (0.05, 0), (-0.05, 0), (0, 0.05), (0, -0.05)):
+        oo, dd = cam.pixel_rays(uv + np.asarray(off))
+        ray = mi.Ray3f(mi.Point3f(oo.T.astype(np.float32)), mi.Vector3f(dd.T.astype(np.float32)))
+        t = np.array(scene.ray_intersect_preliminary(ray).t, dtype=np.float64)
+        hit = oo + np.where(np.isfinite(t), t, 0)[:, None] * dd
+        best = np.minimum(best, np.where(np.isfinite(t), np.linalg.norm(hit - p3, axis=1), np.inf))
+    t = best
     inside = (uv[:, 0] >= -0.5) & (uv[:, 0] <= cam.width - 0.5) & (uv[:, 1] >= -0.5) & \
         (uv[:, 1] <= cam.height - 0.5)
-    vis = np.isfinite(t) & (np.linalg.norm(hit - p3, axis=1) < tol_m) & inside
+    vis = (best < tol_m) & inside & facing
     return uv, vis
 
 
