@@ -81,6 +81,9 @@ def mitsuba():
     if _MI is not None:
         return _MI
     path = select_llvm()
+    user = os.environ.get("MITSUFACE_LIBLLVM")
+    if path is None and user:
+        raise SetupError(f"MITSUFACE_LIBLLVM='{user}' does not exist; " + FIX_HINT)
     if path is None:
         raise SetupError("no working libLLVM found for Dr.Jit (LLVM 15/16 crash on render); " + FIX_HINT)
     import drjit as dr  # noqa: F401

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 
 from mitsuface.errors import InputError, SetupError
@@ -226,6 +227,12 @@ def main(argv=None) -> int:
     except (InputError, SetupError) as exc:
         print(f"mitsuface: error: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # e.g. `mitsuface template info --json | head`
+        try:
+            sys.stdout = open(os.devnull, "w")
+        except OSError:
+            pass
+        return 0
     except KeyboardInterrupt:
         print("mitsuface: interrupted", file=sys.stderr)
         return 130

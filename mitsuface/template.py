@@ -34,7 +34,10 @@ def load_template(name_or_path: str | os.PathLike = "makehuman") -> Template:
     if isinstance(name_or_path, (str, os.PathLike)) and Path(name_or_path).is_dir():
         from mitsuface.load_ict import load_ict
         return load_ict(name_or_path)
-    raise InputError(f"unknown template {str(name_or_path)!r}: expected 'makehuman' or a folder "
+    text = str(name_or_path)
+    if os.sep in text or text.startswith("."):
+        raise InputError(f"template folder '{text}' does not exist")
+    raise InputError(f"unknown template {text!r}: expected 'makehuman' or a folder "
                      "with an ICT-FaceKit model")
 
 
