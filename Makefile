@@ -22,11 +22,15 @@ llvm:
 	  fi; \
 	fi
 
-$(STAMP): pyproject.toml tools/fetch_assets.py | llvm
+$(STAMP): pyproject.toml requirements-mediapipe.txt tools/check_opencv.py tools/fetch_assets.py | llvm
 	@$(MAKE) --no-print-directory llvm
 	test -x $(VPY) || $(PY) -m venv $(VENV)
 	$(VPY) -m pip install -q --upgrade pip
 	$(VPY) -m pip install -q -e '.[test]'
+	# mediapipe without its declared opencv-contrib-python (GUI build): one OpenCV only, the
+	# headless contrib build from pyproject.toml; its real runtime deps are in pyproject.toml.
+	$(VPY) -m pip install -q --no-deps -r requirements-mediapipe.txt
+	$(VPY) tools/check_opencv.py --fix
 	$(VPY) tools/fetch_assets.py
 	touch $(STAMP)
 
