@@ -71,3 +71,25 @@ def raycast(mesh: Mesh, camera: Camera) -> dict:
     bary[~mask] = 0
     return {"mask": mask, "face_id": face_id, "bary": bary,
             "position": pos.astype(np.float32), "depth": depth.astype(np.float32)}
+
+
+def raycast_pixels(mesh: Mesh, camera: Camera, pixels: np.ndarray) -> dict:
+    """Ray-cast the rays through sub-pixel positions ``pixels`` (N, 2) (OpenCV pixels, u, v).
+
+    Returns a dict of (N, ...) arrays: ``mask`` bool, ``face_id`` int32 (-1 = miss),
+    ``bary`` float64 (N, 3) corner weights (sum 1), ``position`` float64 (N, 3) world metres
+    (NaN on miss). Same intersection as :func:`raycast`, at arbitrary pixel positions.
+    """
+    mi = mitsuba()
+    scene = build_geometry_scene(mesh)
+    o, d = camera.pixel_rays(np.asarray(pixels, np.float64))
+    ray = mi.Ray3f(mi.Point3f(o.T.astype(np.float32)), mi.Vector3f(d.T.astype(np.float32)))
+    pi = scene.ray_intersect_preliminary(ray, coherent=False)
+    mask = np.array(pi.is_valid()).astype(bool).reshape(-1)
+    b1, b2 = (np.nan_to_num(np.array(c, dtype=np.float64), posinf=0.0, neginf=0.0) for c in pi.prim_uv)
+    face_id = np.where(mask, np.array(pi.prim_index).astype(np.int64), -1).astype(np.int32)
+    bary = np.where(mask[:, None], np.stack([1 - b1 - b2, b1, b2], axis=1), 0.0)
+    f = mesh.faces[np.maximum(face_id, 0)]
+    pos = np.einsum("nk,nkj->nj", bary, mesh.vertices.astype(np.float64)[f])
+    pos[~mask] = np.nan
+    return {"mask": mask, "face_id": face_id, "bary": bary, "position": pos}

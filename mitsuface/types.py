@@ -164,6 +164,37 @@ class LightingSH:
     coeffs: np.ndarray
 
 
+@dataclass(frozen=True)
+class Landmarks:
+    """2-D face landmarks of one image from a tracker (MediaPipe FaceLandmarker: 478 points).
+
+    xy:     (L, 2) float64 pixels (u, v), OpenCV convention of :mod:`mitsuface.camera`
+            (the centre of the top-left pixel is (0, 0)).
+    z:      (L,) float64 the tracker's relative depth, in pixels (MediaPipe's normalised z × W;
+            smaller = closer to the camera, origin near the head centre). Not metric.
+    width, height: size of the image the landmarks refer to (after EXIF orientation), pixels.
+    tracker: name of the landmark set, e.g. "mediapipe_face_landmarker_478"; index i of ``xy``
+            is the tracker's landmark number i.
+    """
+
+    xy: np.ndarray
+    z: np.ndarray
+    width: int
+    height: int
+    tracker: str = "mediapipe_face_landmarker_478"
+
+    def __post_init__(self):
+        if self.xy.ndim != 2 or self.xy.shape[1] != 2:
+            raise ValueError(f"Landmarks: expected (L, 2) xy, got {self.xy.shape}")
+        if self.z.shape != (self.xy.shape[0],):
+            raise ValueError(f"Landmarks: expected ({self.xy.shape[0]},) z, got {self.z.shape}")
+
+    def to_dict(self) -> dict:
+        return {"tracker": self.tracker, "width": self.width, "height": self.height,
+                "convention": "OpenCV pixels (top-left pixel centre at 0,0); z in pixels",
+                "xy": np.round(self.xy, 3).tolist(), "z": np.round(self.z, 3).tolist()}
+
+
 #: Semantic face regions every template labels (index = label id in ``Template.region``).
 #: "left"/"right" are the subject's own left/right (left = +X).
 REGION_NAMES = (
