@@ -381,8 +381,8 @@ def synthesize(seed: int, out, template="makehuman", views=DEFAULT_VIEWS, lighti
         raise InputError(f"--lighting '{lighting}': expected one of {', '.join(LIGHTINGS)}")
     if backdrop not in ("plain", "cluttered"):
         raise InputError(f"--background '{backdrop}': expected plain or cluttered")
-    if not 64 <= size <= 4096:
-        raise InputError(f"--size {size}: expected 64..4096 pixels")
+    if not 32 <= size <= 4096:
+        raise InputError(f"--size {size}: expected 32..4096 pixels")
     views = tuple(views)
     for v in views:
         if v not in VIEW_YAW:

@@ -164,3 +164,20 @@ def test_evaluate_bad_input(capture, tmp_path):
                      "property list uchar int vertex_indices\nend_header\n")
     r = _cli("evaluate", "--pred", str(empty), "--truth", str(capture))
     assert r.returncode == 2 and "empty" in r.stderr.lower() and len(r.stderr.strip().splitlines()) == 1
+
+
+ICT = __import__("pathlib").Path(__file__).resolve().parents[2] / "shared" / "ict-facekit"
+
+
+@pytest.mark.skipif(not ICT.is_dir(), reason="../shared/ict-facekit absent")
+def test_ict_template_as_truth_source(tmp_path):
+    """Truth can come from another model than the one being fitted (ICT light-stage identities)."""
+    out = synthesize(5, tmp_path / "ict", template=str(ICT), progress=False, size=64, spp=2,
+                     views=("front",))
+    subj = json.loads((out / "truth" / "subject.json").read_text())
+    assert subj["template"] == "ict-facekit"
+    from mitsuface.evaluate import load_mesh_file
+    m = load_mesh_file(out / "truth" / "mesh.ply")
+    assert m.n_vertices == load_template(str(ICT)).mesh.n_vertices
+    lm = json.loads((out / "truth" / "landmarks.json").read_text())
+    assert sum(lm["views"]["front"]["visible"]) >= 10
