@@ -132,6 +132,26 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
+def cmd_landmarks(args) -> int:
+    from mitsuface.detect_landmarks import detect_landmarks, draw_landmarks, load_rgb8
+    lm = detect_landmarks(args.image, model=args.model)
+    if lm is None:
+        print(f"mitsuface: landmarks: no face found in '{args.image}'", file=sys.stderr)
+        return 2
+    if args.overlay:
+        from mitsuface.imageio import save_png_srgb8
+        try:
+            save_png_srgb8(args.overlay, draw_landmarks(load_rgb8(args.image), lm))
+        except OSError as exc:
+            raise InputError(f"--overlay '{args.overlay}': cannot write ({exc.strerror or exc})") from None
+    if args.json:
+        print(json.dumps({"image": str(args.image), **lm.to_dict()}))
+        return 0
+    print(f"{args.image}: {len(lm.xy)} landmarks ({lm.width}x{lm.height}); nose tip at "
+          f"({lm.xy[1, 0]:.1f}, {lm.xy[1, 1]:.1f}) px" + (f"; overlay {args.overlay}" if args.overlay else ""))
+    return 0
+
+
 class _Parser(argparse.ArgumentParser):
     """argparse with the house error format: one line ``mitsuface: error: ...``, exit code 2."""
 
@@ -213,6 +233,15 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--heatmap", default=None, help="write an error heat map PNG here")
     ev.add_argument("--json", action="store_true")
     ev.set_defaults(func=cmd_evaluate)
+
+    lmp = sub.add_parser("landmarks", help="MediaPipe face landmarks (478 points) of a photo")
+    lmp.add_argument("image", help="photo (JPEG/PNG; EXIF orientation is applied)")
+    lmp.add_argument("--json", action="store_true", help="print the landmarks as JSON")
+    lmp.add_argument("--model", default=None, help="a FaceLandmarker .task file "
+                     "(default: the pinned face_landmarker.task)")
+    lmp.add_argument("--overlay", default=None, metavar="OUT.png",
+                     help="write the photo with the landmarks drawn on it")
+    lmp.set_defaults(func=cmd_landmarks)
 
     f = sub.add_parser("fetch-assets", help="download the MakeHuman data and landmarker model")
     f.set_defaults(func=cmd_fetch_assets)

@@ -23,6 +23,8 @@ from __future__ import annotations
 import atexit
 import json
 import os
+import sys
+from contextlib import contextmanager
 from functools import lru_cache
 from pathlib import Path
 
@@ -38,6 +40,21 @@ NOSE_TIP, MOUTH_CORNER_RIGHT, MOUTH_CORNER_LEFT = 1, 61, 291
 IRIS_CENTER_RIGHT, IRIS_CENTER_LEFT = 468, 473
 
 _DETECTORS: dict = {}
+
+
+@contextmanager
+def _quiet_native_stderr():
+    """Silence MediaPipe's C++ log lines (glog/TFLite INFO and WARNING, written to fd 2 while a
+    detector is created and first used); Python exceptions still carry their messages."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with open(os.devnull, "wb") as null:
+            os.dup2(null.fileno(), 2)
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
 
 
 def load_rgb8(path) -> np.ndarray:
@@ -87,7 +104,6 @@ def _detector(model_path: Path):
     """The FaceLandmarker for ``model_path``, created once per process (closed at exit)."""
     key = str(model_path)
     if key not in _DETECTORS:
-        os.environ.setdefault("GLOG_minloglevel", "2")  # MediaPipe's C++ INFO/WARNING lines
         try:
             from mediapipe.tasks.python import BaseOptions, vision
         except ImportError as exc:
@@ -97,7 +113,8 @@ def _detector(model_path: Path):
             running_mode=vision.RunningMode.IMAGE, num_faces=1,
             output_face_blendshapes=False, output_facial_transformation_matrixes=False)
         try:
-            _DETECTORS[key] = vision.FaceLandmarker.create_from_options(opts)
+            with _quiet_native_stderr():
+                _DETECTORS[key] = vision.FaceLandmarker.create_from_options(opts)
         except Exception as exc:  # mediapipe raises RuntimeError/ValueError for a bad .task
             msg = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else type(exc).__name__
             raise InputError(f"--model '{model_path}': not a usable FaceLandmarker .task ({msg})") from None
@@ -141,7 +158,8 @@ def detect_landmarks(image, model=None) -> Landmarks | None:
         rgb = load_rgb8(image)
     else:
         rgb = as_rgb8(image)
-    res = det.detect(mp.Image(image_format=mp.ImageFormat.SRGB, data=rgb))
+    with _quiet_native_stderr():
+        res = det.detect(mp.Image(image_format=mp.ImageFormat.SRGB, data=rgb))
     if not res.face_landmarks:
         return None
     pts = res.face_landmarks[0]
