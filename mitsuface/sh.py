@@ -101,3 +101,27 @@ def sh_to_envmap_dr(coeffs, height: int = 64):
         bk = mi.Float(np.repeat(B[:, k], 3))
         out += bk * dr.gather(mi.Float, coeffs.array, k * 3 + channel)
     return mi.TensorXf(out, (height, 2 * height, 3))
+
+
+def sh_rotation(G: np.ndarray) -> np.ndarray:
+    """(9, 9) float64 matrix ``R`` rotating SH coefficients: if ``f(ω) = Y(ω)·c`` then
+    ``g(ω) = f(G ω) = Y(ω)·(R c)`` exactly, for a 3×3 rotation ``G``.
+
+    Derived numerically: order-2 SH are closed under rotation, so ``Y(G ω) = Y(ω) R`` holds for
+    every ω and ``R`` is the least-squares solution over many (Fibonacci-sphere) directions
+    (exact to float rounding). Block-diagonal: l = 0 (1×1), l = 1 (3×3), l = 2 (5×5).
+    """
+    G = np.asarray(G, np.float64)
+    if G.shape != (3, 3) or not np.allclose(G @ G.T, np.eye(3), atol=1e-6):
+        raise ValueError(f"sh_rotation(): expected a 3x3 rotation matrix, got shape {G.shape}")
+    n = 256
+    i = np.arange(n) + 0.5
+    z = 1 - 2 * i / n
+    r = np.sqrt(1 - z * z)
+    phi = np.pi * (1 + 5 ** 0.5) * i
+    d = np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+    R = np.linalg.lstsq(sh_basis(d), sh_basis(d @ G.T), rcond=None)[0]
+    for lo, hi in ((0, 1), (1, 4), (4, 9)):           # exact zeros between bands
+        R[lo:hi, :lo] = 0.0
+        R[lo:hi, hi:] = 0.0
+    return R
