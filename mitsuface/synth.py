@@ -239,13 +239,20 @@ def background(kind: str, seed: int, size: int) -> np.ndarray:
 
 
 def coverage(mesh: Mesh, cam: Camera, factor: int = 2) -> np.ndarray:
-    """(H, W) float32 fraction of each pixel covered by the mesh (``factor``² ray samples)."""
-    from mitsuface.render import raycast
-    hi = Camera(np.diag([factor, factor, 1.0]) @ cam.K + np.array([[0, 0, (factor - 1) / 2],
-                [0, 0, (factor - 1) / 2], [0, 0, 0]]), cam.width * factor, cam.height * factor,
-                cam.R, cam.t)
-    m = raycast(mesh, hi)["mask"].astype(np.float32)
-    return m.reshape(cam.height, factor, cam.width, factor).mean(axis=(1, 3))
+    """(H, W) float32 fraction of each pixel covered by the mesh (``factor``² ray samples on a
+    regular sub-pixel grid; only the hit mask is computed)."""
+    from mitsuface.backend import mitsuba
+    from mitsuface.scene import build_geometry_scene
+    mi = mitsuba()
+    sub = (np.arange(factor) + 0.5) / factor - 0.5            # sub-pixel offsets, px
+    rows = (np.arange(cam.height)[:, None] + sub[None, :]).ravel()
+    cols = (np.arange(cam.width)[:, None] + sub[None, :]).ravel()
+    vv, uu = np.meshgrid(rows, cols, indexing="ij")           # (H·f, W·f)
+    px = np.stack([uu.ravel(), vv.ravel()], axis=1)
+    o, d = cam.pixel_rays(px)
+    ray = mi.Ray3f(mi.Point3f(o.T.astype(np.float32)), mi.Vector3f(d.T.astype(np.float32)))
+    hit = np.array(build_geometry_scene(mesh).ray_test(ray, coherent=True), dtype=np.float32)
+    return hit.reshape(cam.height, factor, cam.width, factor).mean(axis=(1, 3))
 
 
 def label_map(template, mesh: Mesh, cam: Camera) -> np.ndarray:

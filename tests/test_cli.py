@@ -258,10 +258,11 @@ def test_readme_command_runs(cmd, tmp_path):
             argv += ["--size", "32", "--spp", "1"]        # argparse: the last value wins
         if argv[3] in ("synth", "synth-set"):
             argv += ["--size", "64", "--spp", "1", "--views", "front"]
-        if argv[3] == "evaluate":                         # needs a capture: make a small one
-            truth = argv[argv.index("--truth") + 1]
+        if argv[3] in ("evaluate", "landmarks"):          # needs a capture: make a small one
+            capture = argv[argv.index("--truth") + 1] if argv[3] == "evaluate" else \
+                argv[4].split("/capture/")[0]
             subprocess.run([sys.executable, "-m", "mitsuface", "synth", "--seed", "1", "--out",
-                            truth, "--size", "64", "--spp", "1", "--views", "front"],
+                            capture, "--size", "256", "--spp", "4", "--views", "front"],
                            cwd=tmp_path, check=True, capture_output=True)
     else:
         argv = [sys.executable, str(REPO / argv[1]), *argv[2:], "--size", "32", "--spp", "1",
