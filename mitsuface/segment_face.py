@@ -1,0 +1,320 @@
+"""Face segmentation of photos and renders into the classes of §4.2 (L_seg), one function for both.
+
+Classes (:data:`SEG_CLASSES`, index = label): 0 background (hair and body merged into it, as
+§4.2 does), 1 skin, 2 nose, 3 upper_lip, 4 lower_lip, 5 inner_mouth, 6 brow_left, 7 brow_right,
+8 eye_left, 9 eye_right ("left" = the subject's left, image right in a frontal photo).
+
+**Face silhouette** = every label ≥ 1 = the template regions skin, nose, lips, mouth interior,
+brows, eyes and **ears** (ears are skin-coloured and lie on the face outline in side views, so a
+photo segmentation can see them; they are labelled skin). The scalp (hair) and the neck (body) are
+background: :func:`truth_to_seg` maps template region ids to these classes.
+
+Method (:func:`segment_face`), the same for photos and renders so that the two are commensurate:
+
+1. **Inner regions from the landmark mesh, labelled by the template.** MediaPipe's 852-triangle
+   face tessellation (``FaceLandmarksConnections.FACE_LANDMARKS_TESSELATION``) is drawn with the
+   detected 2-D landmarks. Each triangle is split into ``ATLAS_SUBDIV²`` sub-triangles whose label
+   is the template region under their centre (the 3-D landmark points of the template
+   correspondence, :func:`mitsuface.detect_landmarks.template_landmark_points`, interpolated and
+   snapped to the nearest template vertex). The region boundaries in a photo are therefore the
+   template's boundaries carried by the landmarks, exactly what the aligned template's render
+   gives. The eye openings and the mouth opening (holes of the tessellation) are filled from the
+   eyelid contours (eye) and the inner lip contour (inner mouth). Occlusion (45° views): painter's
+   order by MediaPipe's relative depth ``z``, far triangles first.
+2. **Silhouette by GrabCut** (OpenCV, colour GMMs): sure foreground = the eroded landmark-mesh
+   face, probable foreground = a band around it, sure background = far outside. GrabCut extends
+   the face to its real outline (forehead to the hairline, cheeks, ears) and stops at hair and
+   background by colour. The neck has the colour of the face, so foreground below the jaw line
+   (the lowest landmark-mesh pixel of each column, held constant beyond the mesh's ends) is cut.
+3. **Prior path** (``landmarks is None``, e.g. full profiles where the landmarker fails): the
+   ``prior`` label map (the aligned template render's segmentation from the align stage) seeds
+   GrabCut (eroded prior = sure fg, dilated-prior band = probable, rest = sure bg); the result is
+   clipped to the dilated prior (no neck growth) and the prior's inner regions are kept as they
+   are inside the new silhouette. When both landmarks and a prior are given, the landmark path is
+   used and the silhouette is also clipped to the dilated prior.
+
+Measured by ``benchmarks/segmentation.py`` (IoU per class vs truth, 0/±45/±90°).
+"""
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+
+from mitsuface.errors import InputError
+
+SEG_CLASSES = ("background", "skin", "nose", "upper_lip", "lower_lip", "inner_mouth",
+               "brow_left", "brow_right", "eye_left", "eye_right")
+#: Template region name → SEG label (anything else, e.g. scalp, neck: background).
+REGION_TO_SEG = {"skin": 1, "ears": 1, "nose": 2, "upper_lip": 3, "lower_lip": 4,
+                 "mouth_interior": 5, "brow_left": 6, "brow_right": 7, "eye_left": 8,
+                 "eye_right": 9}
+#: (R, G, B) per class for visualisations.
+SEG_COLOURS = np.array([(0, 0, 0), (225, 180, 150), (255, 140, 0), (220, 40, 80), (150, 20, 60),
+                        (60, 0, 30), (40, 200, 40), (20, 120, 255), (0, 255, 255),
+                        (255, 0, 255)], np.uint8)
+ATLAS_SUBDIV = 4
+#: Ordered MediaPipe contours (subject's left = MediaPipe "left").
+EYE_LEFT = (263, 249, 390, 373, 374, 380, 381, 382, 362, 398, 384, 385, 386, 387, 388, 466)
+EYE_RIGHT = (33, 7, 163, 144, 145, 153, 154, 155, 133, 173, 157, 158, 159, 160, 161, 246)
+LIPS_INNER = (78, 95, 88, 178, 87, 14, 317, 402, 318, 324, 308, 415, 310, 311, 312, 13, 82, 81,
+              80, 191)
+FACE_OVAL = (10, 338, 297, 332, 284, 251, 389, 356, 454, 323, 361, 288, 397, 365, 379, 378, 400,
+             377, 152, 148, 176, 149, 150, 136, 172, 58, 132, 93, 234, 127, 162, 21, 54, 103, 67,
+             109)
+
+
+def truth_to_seg(label_map: np.ndarray, region_names) -> np.ndarray:
+    """Template region ids (H, W) uint8 (255 = background) → (H, W) uint8 SEG labels."""
+    lut = np.zeros(256, np.uint8)
+    for i, name in enumerate(region_names):
+        lut[i] = REGION_TO_SEG.get(name, 0)
+    return lut[np.asarray(label_map, np.uint8)]
+
+
+def colourise(seg: np.ndarray, image_rgb8: np.ndarray | None = None, alpha: float = 0.55):
+    """(H, W, 3) uint8 colour picture of ``seg``, blended over ``image_rgb8`` if given."""
+    col = SEG_COLOURS[np.clip(seg, 0, len(SEG_CLASSES) - 1)]
+    if image_rgb8 is None:
+        return col
+    img = image_rgb8.astype(np.float32)
+    out = np.where(seg[..., None] > 0, (1 - alpha) * img + alpha * col, img)
+    return np.clip(out + 0.5, 0, 255).astype(np.uint8)
+
+
+# ------------------------------------------------------------------ template-labelled atlas
+ATLAS_YAWS = (0.0, 35.0, -35.0)
+
+
+def _tessellation() -> np.ndarray:
+    """(852, 3) int64 MediaPipe face-mesh triangles (landmark ids)."""
+    from mediapipe.tasks.python.vision import FaceLandmarksConnections as C
+    e = [(c.start, c.end) for c in C.FACE_LANDMARKS_TESSELATION]
+    return np.array([(e[i][0], e[i + 1][0], e[i + 2][0]) for i in range(0, len(e), 3)], np.int64)
+
+
+def _sub_barycentrics(n: int) -> np.ndarray:
+    """(n², 3, 3) corner barycentrics of the sub-triangles of a regular grid on a triangle."""
+    subs = []
+    for i in range(n):
+        for j in range(n - i):
+            subs.append(((i, j), (i + 1, j), (i, j + 1)))
+            if i + j < n - 1:
+                subs.append(((i + 1, j), (i + 1, j + 1), (i, j + 1)))
+    return np.array([[(u / n, v / n, 1 - (u + v) / n) for u, v in sub] for sub in subs])
+
+
+def build_atlas(template, size: int = 768) -> np.ndarray:
+    """(852, ATLAS_SUBDIV²) uint8 SEG label of each tessellation sub-triangle, from the template.
+
+    The neutral template is rendered (ambient light) at yaw 0 and ±35°; MediaPipe landmarks are
+    detected on each render; a sub-triangle's label is the template region ray-cast at its
+    centre in the view where its triangle is largest (most frontal). Run once per template
+    (``tools/make_segment_atlas.py``); the result ships in ``mitsuface/data``.
+    """
+    from mitsuface.camera import Camera
+    from mitsuface.detect_landmarks import detect_landmarks
+    from mitsuface.imageio import linear_to_srgb8
+    from mitsuface.render import raycast, render
+    tri, bary = _tessellation(), _sub_barycentrics(ATLAS_SUBDIV)
+    best_area = np.full(len(tri), -1.0)
+    labels = np.zeros((len(tri), len(bary)), np.uint8)
+    for yaw in ATLAS_YAWS:
+        cam = Camera.orbit(yaw, 0.0, 0.55, target=(0.0, 0.0, 0.03), width=size, height=size)
+        img = linear_to_srgb8(render(template.mesh, template.albedo, cam, "ambient", spp=16))
+        lm = detect_landmarks(img)
+        if lm is None:
+            raise RuntimeError(f"build_atlas(): no landmarks on the template render at yaw {yaw}")
+        fid = raycast(template.mesh, cam)["face_id"]
+        reg = np.full(fid.shape, 255, np.uint8)
+        reg[fid >= 0] = template.region[fid[fid >= 0]]
+        seg = truth_to_seg(reg, template.region_names)
+        c = lm.xy[tri]                                            # (T, 3, 2)
+        d1, d2 = c[:, 1] - c[:, 0], c[:, 2] - c[:, 0]
+        area = np.abs(d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]) / 2
+        centre = np.einsum("sk,tkd->tsd", bary.mean(axis=1), c)   # (T, S, 2)
+        uv = np.clip(np.round(centre).astype(int), 0, size - 1)
+        better = area > best_area
+        labels[better] = seg[uv[better, :, 1], uv[better, :, 0]]
+        best_area[better] = area[better]
+    return labels
+
+
+def atlas_path(template_name: str):
+    from pathlib import Path
+    return Path(__file__).parent / "data" / f"segment_atlas_{template_name}_mediapipe.npy"
+
+
+@lru_cache(maxsize=2)
+def _atlas(template_name: str = "makehuman"):
+    """``(tri (T, 3) landmark ids, bary (S, 3, 3), labels (T, S) uint8)`` (built if missing)."""
+    path = atlas_path(template_name)
+    if path.is_file():
+        labels = np.load(path)
+    else:
+        from mitsuface.template import load_template
+        labels = build_atlas(load_template(template_name))
+        np.save(path, labels)
+    return _tessellation(), _sub_barycentrics(ATLAS_SUBDIV), labels
+
+
+def _landmark_labels(shape, lm) -> np.ndarray:
+    """(H, W) uint8: the template-labelled tessellation and eye/mouth holes drawn with ``lm``."""
+    import cv2
+    tri, bary, labels = _atlas()
+    xy, z = lm.xy, lm.z
+    h, w = shape
+    out = np.zeros((h, w), np.uint8)
+    sh = 4  # sub-pixel bits
+    # pixel centres are integers (OpenCV convention), which is what fillPoly's vertices mean
+    polys = [(float(np.mean(z[list(c)])), np.array(c), lab)
+             for c, lab in ((EYE_LEFT, 8), (EYE_RIGHT, 9), (LIPS_INNER, 5))]
+    for k in range(len(tri)):
+        polys.append((float(z[tri[k]].mean()), k, None))
+    polys.sort(key=lambda p: -p[0])   # far (large z) first
+    for _, item, lab in polys:
+        if lab is not None:
+            pts = np.round(xy[item] * (1 << sh)).astype(np.int32)
+            cv2.fillPoly(out, [pts], int(lab), cv2.LINE_8, sh)
+            continue
+        corners = xy[tri[item]]                                  # (3, 2)
+        sub = np.einsum("skc,cd->skd", bary, corners)            # (S, 3, 2)
+        sub = np.round(sub * (1 << sh)).astype(np.int32)
+        labs = labels[item]
+        if np.all(labs == labs[0]):
+            cv2.fillPoly(out, [np.round(corners * (1 << sh)).astype(np.int32)], int(labs[0]),
+                         cv2.LINE_8, sh)
+            continue
+        for s in range(len(sub)):
+            cv2.fillPoly(out, [sub[s]], int(labs[s]), cv2.LINE_8, sh)
+    # landmark-mesh pixels labelled background by the atlas (e.g. hairline) stay background
+    return out
+
+
+def _grabcut(image_rgb8, sure_fg, probable_fg, sure_bg, iters: int = 4) -> np.ndarray:
+    """Binary (H, W) bool GrabCut result from the seed masks (the rest: probable background)."""
+    import cv2
+    mask = np.full(sure_fg.shape, cv2.GC_PR_BGD, np.uint8)
+    mask[probable_fg] = cv2.GC_PR_FGD
+    mask[sure_bg] = cv2.GC_BGD
+    mask[sure_fg] = cv2.GC_FGD
+    if not (mask == cv2.GC_FGD).any() or not ((mask == cv2.GC_BGD) | (mask == cv2.GC_PR_BGD)).any():
+        return sure_fg | probable_fg
+    bgd, fgd = np.zeros((1, 65)), np.zeros((1, 65))
+    cv2.grabCut(np.ascontiguousarray(image_rgb8[..., ::-1]), mask, None, bgd, fgd, iters,
+                cv2.GC_INIT_WITH_MASK)
+    fg = (mask == cv2.GC_FGD) | (mask == cv2.GC_PR_FGD)
+    return _largest_component(fg)
+
+
+def _largest_component(m: np.ndarray) -> np.ndarray:
+    import cv2
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(m.astype(np.uint8), connectivity=4)
+    if n <= 1:
+        return m
+    big = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    filled = (lab == big).astype(np.uint8)
+    # fill holes (eyes, mouth shading) so the silhouette is one solid region
+    cnts, _ = cv2.findContours(filled, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    cv2.drawContours(filled, cnts, -1, 1, -1)
+    return filled.astype(bool)
+
+
+def _skin_like(image_rgb8, skin: np.ndarray, chi2: float = 11.3) -> np.ndarray:
+    """(H, W) bool: pixels within the 99 % ellipsoid of the skin seed's colour (CIE Lab)."""
+    import cv2
+    if skin.sum() < 10:
+        return np.zeros_like(skin)
+    lab = cv2.cvtColor(image_rgb8, cv2.COLOR_RGB2LAB).reshape(-1, 3).astype(np.float64)
+    x = lab[skin.ravel()]
+    mu, cov = x.mean(axis=0), np.cov(x.T) + np.eye(3)
+    d = lab - mu
+    m2 = np.einsum("ni,ij,nj->n", d, np.linalg.inv(cov), d)
+    return (m2 < chi2).reshape(skin.shape)
+
+
+def _disk(r: int):
+    import cv2
+    r = max(1, int(r))
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+
+
+def _below_jaw(mesh_mask: np.ndarray) -> np.ndarray:
+    """(H, W) bool: pixels below the lowest landmark-mesh pixel of their column (the jaw/chin
+    line), held constant to the left and right of the mesh."""
+    h, w = mesh_mask.shape
+    cols = np.nonzero(mesh_mask.any(axis=0))[0]
+    if len(cols) == 0:
+        return np.zeros_like(mesh_mask)
+    low = np.full(w, -1)
+    low[cols] = h - 1 - np.argmax(mesh_mask[::-1, cols], axis=0)
+    low[: cols[0]] = low[cols[0]]
+    low[cols[-1] + 1:] = low[cols[-1]]
+    return np.arange(h)[:, None] > low[None, :]
+
+
+def _check(image_rgb8, landmarks, prior):
+    from mitsuface.detect_landmarks import as_rgb8
+    img = as_rgb8(image_rgb8, "segment_face()")
+    h, w = img.shape[:2]
+    if landmarks is not None and (landmarks.width, landmarks.height) != (w, h):
+        raise InputError(f"segment_face(): landmarks are for {landmarks.width}x{landmarks.height}, "
+                         f"the image is {w}x{h}")
+    if landmarks is not None and len(landmarks.xy) < 468:
+        raise InputError(f"segment_face(): expected 478 MediaPipe landmarks, got {len(landmarks.xy)}")
+    if prior is not None:
+        prior = np.asarray(prior)
+        if prior.shape != (h, w):
+            raise InputError(f"segment_face(): prior is {prior.shape}, expected ({h}, {w})")
+        if prior.dtype != np.uint8 or prior.max(initial=0) >= len(SEG_CLASSES):
+            raise InputError("segment_face(): prior must be uint8 SEG labels 0.."
+                             f"{len(SEG_CLASSES) - 1}")
+        if not (prior > 0).any():
+            prior = None
+    if landmarks is None and prior is None:
+        raise InputError("segment_face(): no landmarks (no face found) and no prior segmentation")
+    return img, prior
+
+
+def segment_face(image_rgb8: np.ndarray, landmarks=None, prior: np.ndarray | None = None) -> np.ndarray:
+    """§4.2 segmentation of a photo or render (see the module docstring for the method).
+
+    image_rgb8: (H, W, 3) uint8 sRGB (or (H, W) grey).
+    landmarks:  :class:`~mitsuface.types.Landmarks` (478 MediaPipe points, OpenCV pixels) or None.
+    prior:      (H, W) uint8 SEG labels (e.g. the aligned template render's segmentation) or None;
+                required when ``landmarks`` is None.
+    Returns (H, W) uint8 labels, index into :data:`SEG_CLASSES`.
+    """
+    img, prior = _check(image_rgb8, landmarks, prior)
+    h, w = img.shape[:2]
+    if landmarks is not None:
+        inner = _landmark_labels((h, w), landmarks)
+        mesh = inner > 0
+        scale = np.sqrt(max(mesh.sum(), 1))            # ~ face size, px
+        import cv2
+        skin = cv2.erode((inner == 1).astype(np.uint8), _disk(0.04 * scale)).astype(bool)
+        below = _below_jaw(mesh) & ~mesh
+        far = ~cv2.dilate(mesh.astype(np.uint8), _disk(0.6 * scale)).astype(bool)
+        if prior is not None:
+            far |= ~cv2.dilate((prior > 0).astype(np.uint8), _disk(0.05 * scale)).astype(bool)
+        # colour models: skin only for the face (features painted with the skin median), the
+        # neck (same colour as the face) painted with the background so it cannot teach either
+        work = img.copy()
+        work[mesh & ~skin] = np.median(img[skin], axis=0) if skin.any() else work[mesh & ~skin]
+        bg_ring = far & ~below
+        if bg_ring.any():
+            work[below] = np.median(img[bg_ring], axis=0)
+        fg = _grabcut(work, skin, _skin_like(img, skin) & ~far & ~below, far | below) | mesh
+        fg = _largest_component(fg & ~below)
+    else:
+        import cv2
+        pm = (prior > 0).astype(np.uint8)
+        scale = np.sqrt(max(pm.sum(), 1))
+        sure_fg = cv2.erode(pm, _disk(0.08 * scale)).astype(bool)
+        outer = cv2.dilate(pm, _disk(0.06 * scale)).astype(bool)
+        probable = outer & ~sure_fg
+        fg = _grabcut(img, sure_fg, probable, ~outer)
+        inner = np.where(fg, prior, 0).astype(np.uint8)
+    out = np.where(fg, np.maximum(inner, 1), 0).astype(np.uint8)
+    out[fg & (inner > 1)] = inner[fg & (inner > 1)]
+    return out
