@@ -152,6 +152,13 @@ def cmd_landmarks(args) -> int:
     return 0
 
 
+def cmd_segment(args) -> int:
+    from mitsuface.segment_face import segment_image
+    out = segment_image(args.image, args.out, prior_png=args.prior, colour=args.colour)
+    print(f"wrote {', '.join(str(o) for o in out)}")
+    return 0
+
+
 class _Parser(argparse.ArgumentParser):
     """argparse with the house error format: one line ``mitsuface: error: ...``, exit code 2."""
 
@@ -242,6 +249,15 @@ def build_parser() -> argparse.ArgumentParser:
     lmp.add_argument("--overlay", default=None, metavar="OUT.png",
                      help="write the photo with the landmarks drawn on it")
     lmp.set_defaults(func=cmd_landmarks)
+
+    sg = sub.add_parser("segment", help="face segmentation (§4.2 classes) of a photo or render")
+    sg.add_argument("image", help="photo or render (JPEG/PNG)")
+    sg.add_argument("--out", required=True, metavar="OUT.png", help="label PNG (0..9, SEG_CLASSES)")
+    sg.add_argument("--prior", default=None, metavar="PRIOR.png",
+                    help="prior label PNG (e.g. the aligned template's segmentation); used "
+                         "when no face is found")
+    sg.add_argument("--colour", action="store_true", help="also write OUT_colour.png")
+    sg.set_defaults(func=cmd_segment)
 
     f = sub.add_parser("fetch-assets", help="download the MakeHuman data and landmarker model")
     f.set_defaults(func=cmd_fetch_assets)

@@ -318,3 +318,33 @@ def segment_face(image_rgb8: np.ndarray, landmarks=None, prior: np.ndarray | Non
     out = np.where(fg, np.maximum(inner, 1), 0).astype(np.uint8)
     out[fg & (inner > 1)] = inner[fg & (inner > 1)]
     return out
+
+
+def segment_image(image_path, out_png, prior_png=None, colour: bool = False) -> list:
+    """CLI helper: segment a photo file, write the label PNG (and ``<out>_colour.png``).
+
+    Landmarks from :func:`mitsuface.detect_landmarks.detect_landmarks`; ``prior_png`` an (H, W)
+    uint8 label PNG. Returns the written paths. Raises InputError for bad input.
+    """
+    import cv2
+    from pathlib import Path
+    from mitsuface.detect_landmarks import detect_landmarks, load_rgb8
+    from mitsuface.imageio import save_png_srgb8
+    img = load_rgb8(image_path)
+    prior = None
+    if prior_png is not None:
+        pp = Path(prior_png)
+        prior = cv2.imread(str(pp), cv2.IMREAD_UNCHANGED) if pp.is_file() else None
+        if prior is None or prior.ndim != 2 or prior.dtype != np.uint8:
+            raise InputError(f"--prior '{pp}': missing, unreadable or not an 8-bit label PNG")
+    out = Path(out_png)
+    if out.suffix.lower() != ".png":
+        raise InputError(f"--out '{out}': expected a .png file")
+    seg = segment_face(img, detect_landmarks(img), prior)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(out), seg):
+        raise InputError(f"--out '{out}': cannot write")
+    written = [out]
+    if colour:
+        written.append(save_png_srgb8(out.with_name(out.stem + "_colour.png"), colourise(seg, img)))
+    return written

@@ -1,0 +1,116 @@
+"""Face segmentation (mitsuface.segment_face): synthetic truth, prior-only profile, astronaut, CLI, bad input."""
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from mitsuface.errors import InputError
+from mitsuface.segment_face import SEG_CLASSES, colourise, segment_face, truth_to_seg
+from mitsuface.types import REGION_NAMES
+
+ARTIFACTS = Path(__file__).resolve().parents[1] / "runs" / "test-artifacts"
+SEED = 3
+
+
+def _iou(a, b):
+    return (a & b).sum() / max((a | b).sum(), 1)
+
+
+@pytest.fixture(scope="module")
+def capture(tmp_path_factory):
+    from mitsuface.synth import synthesize
+    out = tmp_path_factory.mktemp("seg") / "subject"
+    synthesize(SEED, out, views=("front", "left90"), size=320, spp=8, progress=False)
+    return out
+
+
+def _load(capture, view):
+    from mitsuface.detect_landmarks import load_rgb8
+    img = load_rgb8(capture / "capture" / f"{view}.jpg")
+    truth = truth_to_seg(cv2.imread(str(capture / "truth" / f"labels_{view}.png"), 0), REGION_NAMES)
+    return img, truth
+
+
+def test_truth_to_seg_mapping():
+    lab = np.array([[0, 1, 2, 10, 11, 255, 5, 9]], np.uint8)
+    assert truth_to_seg(lab, REGION_NAMES).tolist() == [[1, 0, 2, 1, 0, 0, 5, 9]]
+
+
+def test_front_view_against_truth(capture):
+    from mitsuface.detect_landmarks import detect_landmarks
+    img, truth = _load(capture, "front")
+    seg = segment_face(img, detect_landmarks(img))
+    assert seg.shape == truth.shape and seg.dtype == np.uint8 and seg.max() < len(SEG_CLASSES)
+    assert _iou(seg > 0, truth > 0) > 0.9
+    for c in (2, 3, 4):  # nose, upper lip, lower lip found where the truth has them
+        assert _iou(seg == c, truth == c) > 0.5, SEG_CLASSES[c]
+
+
+def test_prior_only_profile(capture):
+    from mitsuface.camera import Camera
+    from mitsuface.render import raycast
+    from mitsuface.template import load_template
+    img, truth = _load(capture, "left90")
+    t = load_template("makehuman")
+    cam = Camera.from_json(json.loads((capture / "truth" / "views.json").read_text())["left90"]["camera"])
+    fid = raycast(t.mesh, cam)["face_id"]
+    reg = np.full(fid.shape, 255, np.uint8)
+    reg[fid >= 0] = t.region[fid[fid >= 0]]
+    prior = truth_to_seg(reg, t.region_names)
+    seg = segment_face(img, None, prior)
+    assert seg.max() < len(SEG_CLASSES)
+    assert _iou(seg > 0, truth > 0) > 0.85
+    assert _iou(seg > 0, truth > 0) >= _iou(prior > 0, truth > 0) - 0.02  # not worse than the prior
+
+
+def test_astronaut_plausible():
+    skimage_data = pytest.importorskip("skimage.data")
+    from mitsuface.detect_landmarks import detect_landmarks
+    from mitsuface.imageio import save_png_srgb8
+    img = np.ascontiguousarray(skimage_data.astronaut())
+    seg = segment_face(img, detect_landmarks(img))
+    counts = np.bincount(seg.ravel(), minlength=len(SEG_CLASSES))
+    assert counts[1] == counts[1:].max() and counts[1] > 5000
+    assert all(counts[c] > 0 for c in (2, 3, 4, 6, 7, 8, 9))
+    rows = {c: np.nonzero(seg == c)[0].mean() for c in (2, 3, 8, 9)}
+    cols = {c: np.nonzero(seg == c)[1].mean() for c in (8, 9)}
+    assert rows[8] < rows[2] < rows[3] and rows[9] < rows[2]   # eyes above nose above lips
+    assert cols[9] < cols[8]                                   # subject's right eye on image left
+    out = save_png_srgb8(ARTIFACTS / "segment_astronaut.png", colourise(seg, img))
+    assert cv2.imread(str(out)).shape == (512, 512, 3)
+
+
+def test_bad_input():
+    img = np.zeros((64, 64, 3), np.uint8)
+    with pytest.raises(InputError, match="no landmarks"):
+        segment_face(img, None, None)
+    with pytest.raises(InputError, match="prior"):
+        segment_face(img, None, np.zeros((32, 32), np.uint8))
+    with pytest.raises(InputError, match="uint8"):
+        segment_face(img.astype(np.float32), None, None)
+    with pytest.raises(InputError, match="RGB"):
+        segment_face(np.zeros((4, 4, 5), np.uint8), None, None)
+
+
+def test_cli(tmp_path, capture):
+    def cli(*a):
+        return subprocess.run([sys.executable, "-m", "mitsuface", "segment", *a],
+                              capture_output=True, text=True)
+    out = tmp_path / "seg.png"
+    r = cli(str(capture / "capture" / "front.jpg"), "--out", str(out), "--colour")
+    assert r.returncode == 0, r.stderr
+    lab = cv2.imread(str(out), cv2.IMREAD_UNCHANGED)
+    assert lab.shape == (320, 320) and lab.max() < len(SEG_CLASSES)
+    assert (tmp_path / "seg_colour.png").is_file()
+    (tmp_path / "empty.jpg").write_bytes(b"")
+    for bad in ([str(tmp_path / "missing.jpg"), "--out", str(out)],
+                [str(tmp_path / "empty.jpg"), "--out", str(out)],
+                [str(capture / "capture" / "front.jpg"), "--out", str(out), "--prior",
+                 str(tmp_path / "nope.png")]):
+        r = cli(*bad)
+        assert r.returncode == 2 and r.stderr.startswith("mitsuface: error:") and \
+            len(r.stderr.strip().splitlines()) == 1, r.stderr
