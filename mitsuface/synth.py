@@ -52,17 +52,21 @@ DISPLACEMENT_MM = 4.0
 IDENTITY_RMS_M = 0.007
 ENV_HEIGHT = 64
 BACKGROUND_LABEL = 255
+#: Regions whose texels are "skin" for albedo evaluation (truth/albedo_mask.png).
+SKIN_TEXEL_REGIONS = ("skin", "nose", "upper_lip", "lower_lip", "ears", "neck")
 
 
 @dataclass(frozen=True)
 class Subject:
-    """vertices (V, 3) m; identity (K,) weights; displacement (V, 3) m; expression {name: w}."""
+    """vertices (V, 3) m; identity (K,) weights; displacement (V, 3) m; expression {name: w};
+    albedo (H, W, 3) linear; uv_regions (H, W) int16 region id per texel (-1 = unused)."""
     mesh: Mesh
     identity: np.ndarray
     displacement: np.ndarray
     expression: dict
     albedo: np.ndarray
     albedo_truth: dict
+    uv_regions: np.ndarray
 
 
 def _rng(seed: int, stream: int) -> np.random.Generator:
@@ -131,7 +135,7 @@ def make_subject(template, seed: int, expression: dict | None = None, albedo_siz
         albedo[eyes] = template.albedo[eyes]
         atruth = dict(atruth, eyes="template default albedo")
     return Subject(template.mesh.with_vertices(v.astype(np.float32)), w, d, expr,
-                   albedo.astype(np.float32), atruth)
+                   albedo.astype(np.float32), atruth, regions)
 
 
 # ------------------------------------------------------------------------------ lighting
@@ -443,6 +447,10 @@ def synthesize(seed: int, out, template="makehuman", views=DEFAULT_VIEWS, lighti
         write_mesh_files(subject.mesh, tru)
         save_exr(tru / "albedo.exr", subject.albedo)
         save_png(tru / "albedo.png", subject.albedo)
+        skin_ids = [t.region_id(n) for n in SKIN_TEXEL_REGIONS]
+        mask = np.isin(subject.uv_regions, skin_ids).astype(np.uint8) * 255
+        import cv2
+        cv2.imwrite(str(tru / "albedo_mask.png"), mask)
         light_json = {"kind": lighting, "frame": "world (head frame of the front view at yaw 0)",
                       "head_turns": "head-frame lighting = world lighting rotated by R_y(-yaw)"}
         if lighting == "sh":

@@ -37,7 +37,7 @@ def test_layout_and_intrinsics_only_in_capture(capture):
     cams = json.loads((capture / "capture" / "cameras.json").read_text())["views"]
     assert set(cams) == {"front", "front_stereo", "left90", "left90_stereo"}
     assert "R" not in json.dumps(cams) and "t" not in cams["front"]
-    for f in ("mesh.ply", "mesh.obj", "albedo.exr", "albedo.png", "lighting.json", "views.json",
+    for f in ("mesh.ply", "mesh.obj", "albedo.exr", "albedo.png", "albedo_mask.png", "lighting.json", "views.json",
               "labels_front.png", "labels_left90.png", "landmarks.json", "landmarks_3d.json",
               "weights.json", "displacement.npy", "vertex_regions.npy"):
         assert (capture / "truth" / f).is_file(), f
@@ -154,6 +154,23 @@ def test_synth_never_overwrites(tmp_path):
     r = _cli("synth", "--seed", "1", "--out", str(out), "--size", "64", "--spp", "1")
     assert r.returncode == 2 and "not empty" in r.stderr
     assert (out / "keep.txt").read_text() == "user data" and len(list(out.iterdir())) == 1
+
+
+def test_evaluate_albedo_against_truth(capture, tmp_path):
+    """The truth albedo scores perfectly (even scaled: one gain per channel); the template's
+    default albedo does not."""
+    from mitsuface.imageio import load_image, save_exr
+    truth = load_image(capture / "truth" / "albedo.exr")
+    save_exr(tmp_path / "scaled.exr", 0.6 * truth)
+    save_exr(tmp_path / "template.exr", load_template().albedo)
+    res = {}
+    for name in ("scaled", "template"):
+        r = _cli("evaluate", "--pred", str(capture / "truth" / "mesh.ply"), "--truth", str(capture),
+                 "--pred-albedo", str(tmp_path / f"{name}.exr"), "--json")
+        assert r.returncode == 0, r.stderr
+        res[name] = json.loads(r.stdout)["texture"]
+    assert res["scaled"]["delta_e2000_mean"] < 0.05 and res["scaled"]["psnr_db"] > 60
+    assert res["template"]["delta_e2000_mean"] > 2.0 and res["template"]["psnr_db"] < 35
 
 
 def test_evaluate_bad_input(capture, tmp_path):
