@@ -115,8 +115,23 @@ def cmd_evaluate(args) -> int:
     truth = Path(args.truth)
     if (truth / "truth").is_dir():
         truth = truth / "truth"
+    if args.pred is None and args.run is None:
+        raise InputError("evaluate: give --pred MESH and/or --run RUN")
+    run = None
+    if args.run is not None:
+        from mitsuface.evaluate import evaluate_run
+        run = evaluate_run(args.run, truth)
+        if args.pred is None:
+            if args.json:
+                print(json.dumps({"alignment": run}, indent=2))
+                return 0
+            for v, r in run["views"].items():
+                print(f"{v}: rotation {r['rotation_error_deg']:.2f} deg, position {r['position_error_mm']:.1f} mm")
+            return 0
     res = evaluate_cli(args.pred, truth, pred_albedo=args.pred_albedo,
                        pred_landmarks=args.pred_landmarks, heatmap_png=args.heatmap)
+    if run is not None:
+        res["alignment"] = run
     if args.json:
         print(json.dumps(res, indent=2))
         return 0
@@ -129,6 +144,13 @@ def cmd_evaluate(args) -> int:
     if "texture" in res:
         tx = res["texture"]
         print(f"albedo: CIEDE2000 mean {tx['delta_e2000_mean']:.2f}, PSNR {tx['psnr_db']:.2f} dB")
+    return 0
+
+
+def cmd_align(args) -> int:
+    from mitsuface.pipeline import align_capture
+    s = align_capture(args.capture, args.out, template=args.template, iters=args.iters)
+    print(f"aligned {len(s['views'])} view(s) ({', '.join(s['views'])}) into {args.out}")
     return 0
 
 
@@ -232,7 +254,9 @@ def build_parser() -> argparse.ArgumentParser:
     ss.set_defaults(func=cmd_synth_set)
 
     ev = sub.add_parser("evaluate", help="scan-to-mesh error (NoW-style) and albedo error")
-    ev.add_argument("--pred", required=True, help="predicted mesh (PLY/OBJ, metres)")
+    ev.add_argument("--pred", default=None, help="predicted mesh (PLY/OBJ, metres)")
+    ev.add_argument("--run", default=None, help="an 'align' run folder: per-view pose and "
+                    "segmentation errors")
     ev.add_argument("--truth", required=True, help="synthetic subject folder (or its truth/)")
     ev.add_argument("--pred-albedo", default=None, help="predicted albedo (EXR/PNG, same UVs)")
     ev.add_argument("--pred-landmarks", default=None,
@@ -258,6 +282,13 @@ def build_parser() -> argparse.ArgumentParser:
                          "when no face is found")
     sg.add_argument("--colour", action="store_true", help="also write OUT_colour.png")
     sg.set_defaults(func=cmd_segment)
+
+    al = sub.add_parser("align", help="rigid camera alignment and SH lighting of a capture (§4.1)")
+    al.add_argument("capture", help="synthetic subject folder, its capture/, or images + cameras.json")
+    al.add_argument("--out", required=True, help="run folder (resumed if unfinished, never overwritten)")
+    al.add_argument("--template", default="makehuman")
+    al.add_argument("--iters", type=int, default=5, help="sliding refinement iterations")
+    al.set_defaults(func=cmd_align)
 
     f = sub.add_parser("fetch-assets", help="download the MakeHuman data and landmarker model")
     f.set_defaults(func=cmd_fetch_assets)

@@ -818,3 +818,53 @@ def evaluate_cli(pred_path, truth_dir, pred_albedo=None, pred_landmarks=None,
             mask = np.isfinite(t_alb).all(2) & (t_alb.max(2) > 0)
         result["texture"] = evaluate_texture(p_alb, t_alb, mask)
     return result
+
+
+# ------------------------------------------------------------------------------ §4.1 alignment runs
+def evaluate_run(run_dir, truth_dir) -> dict:
+    """Per view rotation error (geodesic, degrees) and camera-centre error (mm, head frame) of
+    ``run_dir/poses/<view>.json`` against ``truth_dir/views.json``, and per-class segmentation
+    IoU of ``run_dir/segmentation/<view>_photo.png`` against ``truth_to_seg(labels_<view>.png)``
+    when both and :mod:`mitsuface.segment_face` exist. Medians over views under ``"median"``.
+    """
+    import cv2
+    from mitsuface.align_rigid import pose_change
+    from mitsuface.camera import Camera
+    run_dir, truth_dir = Path(run_dir), Path(truth_dir)
+    vj = truth_dir / "views.json"
+    if not vj.is_file():
+        raise InputError(f"{vj}: required truth file is missing")
+    if not (run_dir / "poses").is_dir():
+        raise InputError(f"{run_dir}: not an alignment run (no poses/)")
+    truth = json.loads(vj.read_text())
+    try:
+        from mitsuface import segment_face as seg
+    except ImportError:  # TODO: drop once mitsuface.segment_face has landed
+        seg = None
+    regions = json.loads((truth_dir / "labels.json").read_text()) if (truth_dir / "labels.json").is_file() else None
+    out = {}
+    for pf in sorted((run_dir / "poses").glob("*.json")):
+        view = pf.stem
+        if view.endswith(".info") or view not in truth:
+            continue
+        est, tc = Camera.from_json(pf.read_text()), Camera.from_json(truth[view]["camera"])
+        d_deg, d_mm = pose_change(est, tc)
+        rec = {"rotation_error_deg": round(d_deg, 4), "position_error_mm": round(d_mm, 3),
+               "head_yaw_truth_deg": round(float(truth[view]["head_yaw_deg"]), 3)}
+        sp, tl = run_dir / "segmentation" / f"{view}_photo.png", truth_dir / f"labels_{view}.png"
+        if seg is not None and regions is not None and sp.is_file() and tl.is_file():
+            names = [regions[str(i)] for i in range(len(regions) - 1)]
+            pred = cv2.imread(str(sp), cv2.IMREAD_UNCHANGED)
+            ref = seg.truth_to_seg(cv2.imread(str(tl), cv2.IMREAD_UNCHANGED), names)
+            iou = {}
+            for k, name in enumerate(seg.SEG_CLASSES):
+                a, b = pred == k, ref == k
+                if (a | b).any():
+                    iou[name] = round(float((a & b).sum() / (a | b).sum()), 4)
+            rec["segmentation_iou"] = iou
+        out[view] = rec
+    if not out:
+        raise InputError(f"{run_dir}: no pose of a truth view")
+    med = {k: float(np.median([r[k] for r in out.values()]))
+           for k in ("rotation_error_deg", "position_error_mm")}
+    return {"views": out, "median": med}

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 import time
 from pathlib import Path
 
@@ -161,4 +162,200 @@ def _new_run_dir(base: Path) -> Path:
 def _write_json_atomic(path: Path, obj) -> None:
     tmp = path.with_suffix(path.suffix + ".tmp")
     tmp.write_text(json.dumps(obj, indent=2))
+    os.replace(tmp, path)
+
+
+# ------------------------------------------------------------------------------ §4.1 alignment
+#: Lighting is estimated on renders downsampled by this factor (17 basis renders per view).
+ALIGN_LIGHT_DOWNSAMPLE = 4
+ALIGN_LIGHT_SPP = 16
+_PROFILE_YAW = {"left90": 90.0, "right90": -90.0}
+
+
+def _capture_images(capture: Path):
+    """(image paths, intrinsics dict) of a capture: CAPTURE/capture/ or a folder of images."""
+    folder = capture / "capture" if (capture / "capture").is_dir() else capture
+    cams = folder / "cameras.json"
+    if not folder.is_dir():
+        raise InputError(f"'{capture}': capture folder not found")
+    if not cams.is_file():
+        raise InputError(f"'{cams}': cameras.json (intrinsics) is missing")
+    try:
+        intr = json.loads(cams.read_text())["views"]
+    except (ValueError, KeyError) as exc:
+        raise InputError(f"'{cams}': corrupt cameras.json ({exc})") from None
+    imgs = sorted(p for p in folder.iterdir() if p.suffix.lower() in (".jpg", ".jpeg", ".png")
+                  and not p.stem.endswith("_stereo"))
+    if not imgs:
+        raise InputError(f"'{folder}': no images (*.jpg, *.png)")
+    return imgs, intr
+
+
+def _intrinsics_of(intr: dict, view: str, path: Path):
+    if view not in intr:
+        raise InputError(f"'{path}': no intrinsics for view '{view}' in cameras.json")
+    c = intr[view]
+    return np.array([[c["fx"], 0, c["cx"]], [0, c["fy"], c["cy"]], [0, 0, 1]], np.float64)
+
+
+def _downsampled(camera, factor: int):
+    from mitsuface.camera import Camera
+    w, h = camera.width // factor, camera.height // factor
+    s = w / camera.width
+    K = camera.K.copy()
+    K[0, 0] *= s
+    K[1, 1] *= s
+    K[0, 2] = (camera.cx + 0.5) * s - 0.5
+    K[1, 2] = (camera.cy + 0.5) * s - 0.5
+    return Camera(K, w, h, camera.R, camera.t)
+
+
+def _segment_module():
+    """mitsuface.segment_face if it exists yet (TODO: drop this guard once it has landed)."""
+    try:
+        from mitsuface import segment_face
+        return segment_face
+    except ImportError:
+        return None
+
+
+def _overlay(photo, lm, mask):
+    """Photo with landmarks and the aligned render's silhouette outline (yellow)."""
+    import cv2
+    from mitsuface.detect_landmarks import draw_landmarks
+    out = draw_landmarks(photo, lm) if lm is not None else photo.copy()
+    contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    cv2.drawContours(out, contours, -1, (255, 230, 0), max(1, photo.shape[0] // 400), cv2.LINE_AA)
+    return out
+
+
+def align_capture(capture, out, template="makehuman", iters=5, progress=True) -> dict:
+    """§4.1 rigid alignment of every photo of a capture, then SH lighting over all views.
+
+    Per view: MediaPipe landmarks, :func:`~mitsuface.align_rigid.initial_pose` (PnP on the
+    template's stored landmark points), :func:`~mitsuface.align_rigid.refine_pose_sliding`
+    (neutral template mesh + default albedo, ambient light), segmentation of the photo
+    (``segment_face``) and of the aligned render (exact, from the template regions via
+    ``truth_to_seg``) when :mod:`mitsuface.segment_face` exists. A view without a detectable
+    face gets a pose prior when its name is ``left90``/``right90`` (the front view's pose with
+    the head turned by the nominal ±90°, :func:`~mitsuface.align_rigid.yawed_camera`), and is
+    skipped with a message otherwise. Lighting: world-frame SH (:func:`estimate_sh`, linear
+    least squares) over the aligned views, each view's head yaw derived from its estimated camera
+    (:func:`~mitsuface.align_rigid.head_yaw_from_camera`: the phone stays in front while the head
+    turns), on renders downsampled ×4, over the render's silhouette (eroded 2 px; and the photo's
+    skin class when segmentation exists).
+
+    Writes ``out/poses/<view>.json`` (Camera.to_json), ``landmarks/<view>.json``,
+    ``segmentation/<view>_{photo,render}.png``, ``overlay/<view>.png``, ``lighting.json``,
+    ``summary.json``. An unfinished run (``out/poses/`` but no ``summary.json``) is resumed:
+    views whose pose file exists are not recomputed; a finished run, or any other non-empty
+    folder, is never overwritten. Every file is written atomically. Returns the summary dict.
+    """
+    import cv2
+    from tqdm import tqdm
+    from mitsuface.align_rigid import (align_view, head_yaw_from_camera, yawed_camera)
+    from mitsuface.camera import Camera
+    from mitsuface.detect_landmarks import detect_landmarks, load_rgb8
+    from mitsuface.imageio import save_png_srgb8, srgb_decode
+    from mitsuface.render import raycast
+    from mitsuface.template import load_template
+    from mitsuface.types import Landmarks
+    capture, out = Path(capture), Path(out)
+    imgs, intr = _capture_images(capture)
+    if (out / "summary.json").exists():
+        raise InputError(f"--out '{out}': a finished run is already there (never overwritten)")
+    if out.exists() and (not out.is_dir() or (any(out.iterdir()) and not (out / "poses").is_dir())):
+        raise InputError(f"--out '{out}': exists and is not an alignment run (never overwritten)")
+    for sub in ("poses", "landmarks", "segmentation", "overlay"):
+        (out / sub).mkdir(parents=True, exist_ok=True)
+    t0 = time.time()
+    t = load_template(template)
+    seg = _segment_module()
+    views, messages, order = {}, [], sorted(imgs, key=lambda p: p.stem != "front")
+    front_cam = None
+    for path in tqdm(order, desc="align", unit="view", disable=not progress):
+        view = path.stem
+        pose_file = out / "poses" / f"{view}.json"
+        if pose_file.is_file():  # resumable
+            rec = json.loads((out / "poses" / f"{view}.info.json").read_text())
+            views[view] = rec
+            if view == "front":
+                front_cam = Camera.from_json(pose_file.read_text())
+            continue
+        try:
+            photo = load_rgb8(path)
+        except InputError as exc:
+            messages.append(f"{view}: {exc}")
+            print(f"mitsuface: align: {exc}; skipped", file=sys.stderr)
+            continue
+        K = _intrinsics_of(intr, view, path)
+        lm = detect_landmarks(photo)
+        prior = None
+        if lm is None:
+            if view in _PROFILE_YAW and front_cam is not None:
+                prior = yawed_camera(front_cam, _PROFILE_YAW[view])
+                msg = f"'{path}': no face found; using the front pose turned by {_PROFILE_YAW[view]:+.0f}° as a prior"
+            else:
+                msg = f"'{path}': no face found; view skipped"
+            messages.append(msg)
+            print(f"mitsuface: align: {msg}", file=sys.stderr)
+            if prior is None:
+                continue
+        cam, info = align_view(photo, t, t.albedo, K, iters=iters, prior=prior, landmarks=lm)
+        if view == "front":
+            front_cam = cam
+        mask = raycast(t.mesh, cam)["mask"]
+        if lm is not None:
+            _write_json_atomic(out / "landmarks" / f"{view}.json", {"image": str(path), **lm.to_dict()})
+        if seg is not None:
+            from mitsuface.synth import label_map
+            render_seg = seg.truth_to_seg(label_map(t, t.mesh, cam), t.region_names)
+            photo_seg = seg.segment_face(photo, lm, prior=render_seg)
+            _write_png_atomic(out / "segmentation" / f"{view}_photo.png", photo_seg)
+            _write_png_atomic(out / "segmentation" / f"{view}_render.png", render_seg)
+        save_png_srgb8(out / "overlay" / f"{view}.png", _overlay(photo, lm, mask))
+        rec = {"image": str(path), "source": "prior" if prior is not None else "landmarks",
+               "head_yaw_deg": head_yaw_from_camera(cam),
+               "initial": json.loads(info["initial"].to_json()), "sliding": info["sliding"]}
+        _write_json_atomic(out / "poses" / f"{view}.info.json", rec)
+        _write_json_atomic(out / "poses" / f"{view}.json", json.loads(cam.to_json()))
+        views[view] = rec
+    if not views:
+        raise InputError(f"'{capture}': no view could be aligned ({'; '.join(messages)})")
+
+    if not (out / "lighting.json").is_file():
+        light_views = []
+        for view, rec in views.items():
+            cam = Camera.from_json((out / "poses" / f"{view}.json").read_text())
+            small = _downsampled(cam, ALIGN_LIGHT_DOWNSAMPLE)
+            photo = srgb_decode(load_rgb8(rec["image"]).astype(np.float32) / 255.0)
+            photo = cv2.resize(photo, (small.width, small.height), interpolation=cv2.INTER_AREA)
+            mask = cv2.erode(raycast(t.mesh, small)["mask"].astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+            segf = out / "segmentation" / f"{view}_photo.png"
+            if seg is not None and segf.is_file() and "skin" in seg.SEG_CLASSES:
+                s = cv2.imread(str(segf), cv2.IMREAD_UNCHANGED)
+                s = cv2.resize(s, (small.width, small.height), interpolation=cv2.INTER_NEAREST)
+                if (mask & (s == seg.SEG_CLASSES.index("skin"))).sum() > 50:
+                    mask &= s == seg.SEG_CLASSES.index("skin")
+            if mask.any():
+                light_views.append((photo.astype(np.float32), mask, small, rec["head_yaw_deg"]))
+        from mitsuface.estimate_lighting import estimate_sh
+        light = estimate_sh(light_views, t.mesh, t.albedo, iters=0, basis_spp=ALIGN_LIGHT_SPP)
+        _write_json_atomic(out / "lighting.json", {
+            "frame": "world = head frame of a view at head yaw 0; per view head-frame lighting = "
+                     "sh_rotation(R_y(-head_yaw)) @ sh_world", "sh_world": light.coeffs.tolist(),
+            "head_yaw_deg": {v: r["head_yaw_deg"] for v, r in views.items()},
+            "method": f"estimate_sh linear, renders /{ALIGN_LIGHT_DOWNSAMPLE}, {ALIGN_LIGHT_SPP} spp"})
+    summary = {"capture": str(capture), "template": t.name, "views": sorted(views),
+               "messages": messages, "segmentation": seg is not None,
+               "seconds": round(time.time() - t0, 2)}
+    _write_json_atomic(out / "summary.json", summary)
+    return summary
+
+
+def _write_png_atomic(path: Path, labels: np.ndarray) -> None:
+    import cv2
+    tmp = path.with_name(path.stem + ".tmp.png")
+    if not cv2.imwrite(str(tmp), np.asarray(labels, np.uint8)):
+        raise InputError(f"'{path}': cannot write")
     os.replace(tmp, path)

@@ -1,0 +1,237 @@
+"""Rigid camera alignment of the template to one photo (§4.1, L_rigid).
+
+Two steps, both in the **head frame** of :mod:`mitsuface.types` (the template's frame; the
+subject's head is assumed to sit where the template sits, so a camera pose is a
+:class:`~mitsuface.camera.Camera` with the capture's intrinsics and a head-frame extrinsic):
+
+* :func:`initial_pose` — least-squares PnP between the photo's MediaPipe landmarks ζ(I) and the
+  template's stored landmark points (:func:`mitsuface.detect_landmarks.template_landmark_points`):
+  EPnP for the start, then OpenCV's iterative solver and a Levenberg–Marquardt refinement of
+
+      L_PnP(R, t) = Σ_l |π(K (R X_l + t)) − ζ(I)_l|²                                  (px²)
+
+* :func:`refine_pose_sliding` — the paper's *sliding* landmark loss
+
+      L_rigid = Σ_l |ζ(Ψ(v, T, L^a, T_cam))_l − ζ(I^R)_l|²
+
+  the tracker is run on the render Ψ of the current geometry ``v`` and texture ``T`` under
+  ambient light ``L^a`` (the paper: ambient suffices) from the current camera ``T_cam``, so that
+  the tracker's own bias on a face (where it puts a jaw-line point on a profile, say) is the same
+  on both sides. The render landmarks are ray-cast onto the surface
+  (:func:`mitsuface.render.raycast_pixels`), which gives the 3-D points X_l on the mesh that the
+  tracker *sees* as landmark l from this pose; those are matched with the photo's landmarks by
+  MediaPipe index and PnP is solved again from the current pose. Each iteration is one
+  Gauss–Newton-like step of L_rigid; the loop stops when the pose moves by less than
+  :data:`STOP_DEG` and :data:`STOP_MM` (camera centre) or after ``iters`` iterations.
+
+Units: rotations in degrees at the API, positions in metres (diagnostics in mm), pixels in the
+OpenCV convention of :mod:`mitsuface.camera`.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from mitsuface.camera import Camera
+from mitsuface.types import Landmarks, Mesh
+
+#: Convergence of the sliding refinement: pose change below both (degrees, millimetres).
+STOP_DEG, STOP_MM = 0.1, 0.5
+#: Samples per pixel of the ambient render the tracker runs on.
+RENDER_SPP = 16
+#: MediaPipe indices used by the sliding step (default: all 478; see refine_pose_sliding).
+SLIDING_LANDMARKS = slice(None)
+#: Background of that render (linear grey), composited with the ray-cast mask.
+RENDER_BACKGROUND = 0.35
+
+
+def rotation_angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
+    """Geodesic angle (degrees) between two (3, 3) rotations: acos((tr(Ra Rbᵀ) − 1) / 2)."""
+    c = (np.trace(np.asarray(Ra) @ np.asarray(Rb).T) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
+def pose_change(a: Camera, b: Camera) -> tuple[float, float]:
+    """(rotation change in degrees, camera-centre change in mm) between two cameras."""
+    return rotation_angle_deg(a.R, b.R), float(np.linalg.norm(a.center - b.center) * 1e3)
+
+
+def head_yaw_from_camera(camera: Camera) -> float:
+    """Head yaw ψ (degrees) of a view whose head-frame camera is ``camera``.
+
+    The phone is held in front of the subject (world +Z) for every view while the head turns, so
+    the camera's viewing direction in the head frame is ``−(sin ψ, ·, cos ψ)`` (the same as
+    :func:`mitsuface.synth.view_camera`): ψ = atan2(−f_x, −f_z) with f = the camera's +z axis.
+    """
+    f = camera.R[2]
+    return float(np.degrees(np.arctan2(-f[0], -f[2])))
+
+
+def yawed_camera(camera: Camera, yaw_deg: float) -> Camera:
+    """Head-frame camera of the same (world-fixed) phone after the head turned by ``yaw_deg``
+    more: head → world is ``G = R_y(−ψ)`` so ``R_h = R G``, ``t_h = t`` (a pose prior)."""
+    a = np.radians(-float(yaw_deg))
+    G = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    return Camera(camera.K, camera.width, camera.height, camera.R @ G, camera.t)
+
+
+def _solve_pnp(points_3d: np.ndarray, pixels: np.ndarray, K: np.ndarray, guess=None):
+    """(R (3, 3), t (3,)) minimising the reprojection error, optionally from ``guess`` (R, t)."""
+    import cv2
+    X = np.ascontiguousarray(points_3d, np.float64).reshape(-1, 1, 3)
+    x = np.ascontiguousarray(pixels, np.float64).reshape(-1, 1, 2)
+    K = np.asarray(K, np.float64)
+    dist = np.zeros(4)
+    if guess is None:
+        ok, rvec, tvec = cv2.solvePnP(X, x, K, dist, flags=cv2.SOLVEPNP_EPNP)
+        if not ok:
+            raise RuntimeError("solvePnP (EPnP) failed")
+        # Accept EPnP's sign only if the head is in front of the camera.
+        ok, rvec, tvec = cv2.solvePnP(X, x, K, dist, rvec, tvec, useExtrinsicGuess=True,
+                                      flags=cv2.SOLVEPNP_ITERATIVE)
+    else:
+        rvec = cv2.Rodrigues(np.asarray(guess[0], np.float64))[0]
+        tvec = np.asarray(guess[1], np.float64).reshape(3, 1).copy()
+        ok, rvec, tvec = cv2.solvePnP(X, x, K, dist, rvec, tvec, useExtrinsicGuess=True,
+                                      flags=cv2.SOLVEPNP_ITERATIVE)
+    if not ok:
+        raise RuntimeError("solvePnP (iterative) failed")
+    rvec, tvec = cv2.solvePnPRefineLM(X, x, K, dist, rvec, tvec,
+                                      (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 100, 1e-12))
+    R = cv2.Rodrigues(rvec)[0]
+    U, _, Vt = np.linalg.svd(R)
+    return U @ Vt, tvec.reshape(3)
+
+
+def _rms_px(R, t, K, X, x) -> float:
+    pc = X @ R.T + t
+    uv = (pc[:, :2] / pc[:, 2:3]) * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+    return float(np.sqrt(((uv - x) ** 2).sum(1).mean()))
+
+
+def initial_pose(landmarks: Landmarks, template, K: np.ndarray, vertices=None):
+    """Least-squares PnP of the photo's landmarks against the template's landmark points.
+
+    landmarks: :class:`Landmarks` of the photo (MediaPipe 478, OpenCV pixels).
+    template:  :class:`~mitsuface.types.Template` whose stored correspondence gives the 3-D points.
+    K:         (3, 3) intrinsics (pixels). vertices: optional (V, 3) deformed vertices, metres.
+    Returns ``(R (3, 3), t (3,))`` world(head) → camera, metres (EPnP start, iterative, LM).
+    """
+    from mitsuface.detect_landmarks import template_landmark_points
+    idx, X = template_landmark_points(template, vertices)
+    if landmarks.xy.shape[0] <= idx.max():
+        raise ValueError(f"initial_pose(): expected {idx.max() + 1}+ landmarks "
+                         f"({landmarks.tracker}), got {landmarks.xy.shape[0]}")
+    x = landmarks.xy[idx]
+    ok = np.all(np.isfinite(x), axis=1)
+    if ok.sum() < 6:
+        raise ValueError(f"initial_pose(): only {int(ok.sum())} finite landmarks, need 6")
+    R, t = _solve_pnp(X[ok], x[ok], K)
+    if (X[ok] @ R.T + t)[:, 2].min() <= 0:
+        raise RuntimeError("initial_pose(): PnP put the head behind the camera")
+    return R, t
+
+
+def render_for_tracker(mesh: Mesh, albedo: np.ndarray, camera: Camera, spp: int = RENDER_SPP,
+                       seed: int = 0):
+    """(H, W, 3) uint8 sRGB: Ψ(v, T, L^a, T_cam) over a grey background, and the (H, W) bool mask."""
+    from mitsuface.imageio import linear_to_srgb8
+    from mitsuface.render import raycast, render
+    img = render(mesh, albedo, camera, "ambient", spp=spp, seed=seed)
+    mask = raycast(mesh, camera)["mask"]
+    img = np.where(mask[..., None], img, RENDER_BACKGROUND)
+    return linear_to_srgb8(img), mask
+
+
+def refine_pose_sliding(photo_rgb8: np.ndarray, mesh: Mesh, albedo: np.ndarray, camera: Camera,
+                        iters: int = 5, photo_landmarks: Landmarks | None = None,
+                        landmark_set=None):
+    """Sliding landmark refinement of ``camera`` (§4.1, L_rigid; see the module docstring).
+
+    photo_rgb8: (H, W, 3) uint8 sRGB photo, H, W = camera.height, camera.width.
+    mesh:       current geometry (head frame, metres); albedo (h, w, 3) float32 linear RGB.
+    camera:     start pose (e.g. from :func:`initial_pose`) with the capture's intrinsics.
+    photo_landmarks: the photo's landmarks (detected here when None).
+    Returns ``(camera, diagnostics)``: the pose with the lowest L_rigid among the iterates
+    (the tracker's sub-pixel jitter between renders makes the fixed-point iteration wander by a
+    few tenths of a degree, so the last iterate is not necessarily the best), and one dict per
+    iteration (``n_points``, ``L_rigid_rms_px`` at that iteration's pose, ``rms_px_after_pnp``,
+    ``delta_deg``, ``delta_mm``, ``status``). ``iters`` PnP steps cost ``iters + 1`` renders (the
+    last one evaluates the final step). A render without a detectable face stops the loop
+    (status ``no_face_in_render``); the start pose is kept if nothing beat it.
+    """
+    from mitsuface.detect_landmarks import as_rgb8, detect_landmarks
+    from mitsuface.render import raycast_pixels
+    photo = as_rgb8(photo_rgb8, "refine_pose_sliding()")
+    if photo.shape[:2] != (camera.height, camera.width):
+        raise ValueError(f"refine_pose_sliding(): photo is {photo.shape[1]}x{photo.shape[0]}, "
+                         f"camera is {camera.width}x{camera.height}")
+    lm_photo = photo_landmarks if photo_landmarks is not None else detect_landmarks(photo)
+    if lm_photo is None:
+        raise ValueError("refine_pose_sliding(): no face found in the photo")
+    use = np.zeros(len(lm_photo.xy), bool)
+    use[SLIDING_LANDMARKS if landmark_set is None else landmark_set] = True
+    diag, cam = [], camera
+    best = (np.inf, camera)
+    for it in range(iters + 1):
+        rgb, _ = render_for_tracker(mesh, albedo, cam, seed=0)
+        lm_r = detect_landmarks(rgb)
+        if lm_r is None:
+            diag.append({"iter": it, "status": "no_face_in_render"})
+            break
+        hit = raycast_pixels(mesh, cam, lm_r.xy)
+        ok = hit["mask"] & np.all(np.isfinite(lm_photo.xy), axis=1) & use
+        if ok.sum() < 6:
+            diag.append({"iter": it, "status": "too_few_points", "n_points": int(ok.sum())})
+            break
+        X, x = hit["position"][ok], lm_photo.xy[ok]
+        # The ray-cast points project exactly onto the render's landmarks, so this is
+        # sqrt(L_rigid / n) at the current pose.
+        rms_now = _rms_px(cam.R, cam.t, cam.K, X, x)
+        rec = {"iter": it, "n_points": int(ok.sum()), "L_rigid_rms_px": round(rms_now, 4)}
+        current_is_best = rms_now < best[0]
+        if current_is_best:
+            best = (rms_now, cam)
+        if it == iters:
+            rec["status"] = "evaluated"
+            diag.append(rec)
+            break
+        R, t = _solve_pnp(X, x, cam.K, guess=(cam.R, cam.t))
+        new = Camera(cam.K, cam.width, cam.height, R, t)
+        d_deg, d_mm = pose_change(cam, new)
+        rec.update(rms_px_after_pnp=round(_rms_px(R, t, cam.K, X, x), 4),
+                   delta_deg=round(d_deg, 5), delta_mm=round(d_mm, 4))
+        cam = new
+        converged = d_deg < STOP_DEG and d_mm < STOP_MM
+        rec["status"] = "converged" if converged else "step"
+        diag.append(rec)
+        if converged:
+            if current_is_best:  # the step moved it by less than the tolerance: take it
+                best = (rms_now, cam)
+            break
+    return best[1], diag
+
+
+def align_view(photo_rgb8: np.ndarray, template, albedo: np.ndarray, K: np.ndarray,
+               mesh: Mesh | None = None, iters: int = 5, prior: Camera | None = None,
+               landmarks: Landmarks | None = None):
+    """Initial PnP (or ``prior`` when given) then sliding refinement for one photo.
+
+    Returns ``(camera, info)`` with ``info = {"initial": Camera, "sliding": [diagnostics]}``.
+    Raises ValueError when no face is found in the photo and there is no prior.
+    """
+    from mitsuface.detect_landmarks import as_rgb8, detect_landmarks
+    photo = as_rgb8(photo_rgb8, "align_view()")
+    h, w = photo.shape[:2]
+    mesh = template.mesh if mesh is None else mesh
+    lm = landmarks if landmarks is not None else detect_landmarks(photo)
+    if prior is not None:
+        cam0 = prior
+    else:
+        if lm is None:
+            raise ValueError("no face found")
+        R, t = initial_pose(lm, template, K, mesh.vertices)
+        cam0 = Camera(K, w, h, R, t)
+    if lm is None:
+        return cam0, {"initial": cam0, "sliding": [{"iter": 0, "status": "no_face_in_photo"}]}
+    cam, diag = refine_pose_sliding(photo, mesh, albedo, cam0, iters=iters, photo_landmarks=lm)
+    return cam, {"initial": cam0, "sliding": diag}
