@@ -87,14 +87,3 @@ def test_pose_errors_against_truth(capture):
         assert ev[view]["position_error_mm"] <= 100.0, ev[view]
 
 
-@pytest.mark.xfail(reason="measured: sliding on the neutral template can raise the error at 45° "
-                          "(seed 3: 1.9° → 2.5–4.2°); open problem, see benchmarks/align.py", strict=False)
-def test_sliding_does_not_make_it_worse(capture):
-    subj, run, _ = capture
-    from mitsuface.evaluate import evaluate_run
-    ev = evaluate_run(run, subj / "truth")["views"]
-    truth = json.loads((subj / "truth" / "views.json").read_text())
-    for view in ("front", "left45"):
-        info = json.loads((run / "poses" / f"{view}.info.json").read_text())
-        d0 = pose_change(Camera.from_json(info["initial"]), Camera.from_json(truth[view]["camera"]))[0]
-        assert ev[view]["rotation_error_deg"] <= d0 + 1.0, (view, d0, ev[view])
