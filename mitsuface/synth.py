@@ -92,7 +92,8 @@ def smooth_displacement(template, vertices: np.ndarray, seed: int,
 
     Sum of 12 Gaussian bumps (σ 15–35 mm) centred on random skin/nose/lip/ear vertices, signed
     random amplitudes, rescaled so that max |d| = ``amplitude_mm``. Zero on the eyes and mouth
-    interior (rigid parts), tapered off towards the neck cut.
+    interior (rigid parts) and faded out within 16 mm of the eyeballs and 10 mm of the mouth
+    interior, so lids stay on the eyes and lips on the teeth; tapered off towards the neck cut.
     """
     from mitsuface.scene import vertex_normals
     from mitsuface.template_landmarks import vertex_region_labels
@@ -109,6 +110,14 @@ def smooth_displacement(template, vertices: np.ndarray, seed: int,
     s = (amp[None] * np.exp(-0.5 * d2 / sig[None] ** 2)).sum(1)
     ymin = float(vertices[:, 1].min())
     taper = np.clip((vertices[:, 1] - ymin) / 0.04, 0.0, 1.0)
+    # Keep the lids on the eyeballs and the lips on the teeth: fade the field out near the
+    # rigid parts (otherwise an inward bump on an eyelid exposes the unpainted eyeball).
+    from scipy.spatial import cKDTree
+    for names, r0, r1 in ((("eye_left", "eye_right"), 0.004, 0.016), (("mouth_interior",), 0.002, 0.010)):
+        rigid = np.isin(lab, [rid[n] for n in names])
+        if rigid.any():
+            dist = cKDTree(vertices[rigid]).query(vertices)[0]
+            taper = taper * np.clip((dist - r0) / (r1 - r0), 0.0, 1.0)
     s = s * soft * taper
     m = np.abs(s).max()
     s = s * (amplitude_mm * 1e-3 / m if m > 0 else 0.0)
