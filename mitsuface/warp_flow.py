@@ -1,0 +1,423 @@
+"""§4.2 Warping: the segmentation flow f, its loss L_seg, and the Laplace post-process.
+
+The flow warps the one-hot segmentation of the photo 1(Seg(I^R)) onto the one-hot segmentation of
+the synthetic render 1(Seg(I^S)) by minimising (§4.2)
+
+    L_seg(f) = 1/N [ Σ_i (1(Seg(I^S))_i − η(1(Seg(I^R)), f)_i)²  +  λ_n Σ_x |f(x)|²
+                     + λ_Δ Σ_x |Δ₅ₓ₅ f(x)|² ]
+
+(the sum over i runs over pixels and classes; dividing by the pixel count N only makes λ and the
+Adam step independent of resolution), then post-processes f by a Laplace solve (§4.2, 5-point
+stencil, Dirichlet on label boundaries of Seg(I^R), Neumann on the image border).
+
+Conventions
+-----------
+* ``f``: (H, W, 2) float32, **pixels**, ``f[..., 0] = dx`` (columns, +right), ``f[..., 1] = dy``
+  (rows, +down), OpenCV pixel convention (the centre of pixel (col, row) is at (col, row)). f is
+  defined on the pixel grid of the render I^S (the target).
+* η is a **backward** bilinear warp: ``η(A, f)(x) = A(x + f(x))``; sample positions are clamped
+  to the image (replicated border). η is linear in A; :func:`warp_adjoint` is its transpose.
+  So ``I^W = warp_image(photo, f)`` is the photo resampled onto the render's pixel grid.
+* Δ₅ₓ₅ (:data:`LAPLACE_5X5`): the fourth-order-accurate 5×5 cross stencil
+  ``(−1, 16, −30, 16, −1) / 12`` along x plus the same along y (zero elsewhere in the 5×5 window),
+  applied on the interior (2-pixel margin). Unlike Δ on a 2-px spacing it has no odd/even null
+  space: its symbol −(2cos2ω − 32cosω + 30)/12 vanishes only at ω = 0.
+* One-hot maps: (H, W, C) float32 with C = len(SEG_CLASSES) (or more if a label map needs it).
+
+Method (:func:`compute_flow`): coarse-to-fine over an image pyramid (halving until the short side
+would drop below ``min_size``); at each level the one-hot maps are area-downsampled and
+Gaussian-blurred (σ = ``blur_coarse`` px at coarse levels, ``blur_fine`` at the finest) so that
+gradients reach across offsets of several pixels; f is optimised with Adam (Dr.Jit AD through
+explicit bilinear gathers, :func:`loss_seg_dr`), then upsampled ×2 (values ×2) to the next level.
+The optimisation state lives in the :class:`MfSegFlow` adapter (``plugins/mf_seg_flow.py``).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mitsuface.backend import mitsuba
+from mitsuface.segment_face import SEG_CLASSES
+
+mi = mitsuba()
+import drjit as dr  # noqa: E402
+
+#: 1-D taps of Δ₅ₓ₅ along each axis (offsets −2..2), fourth-order accurate second derivative.
+LAPLACE_TAPS = np.array([-1.0, 16.0, -30.0, 16.0, -1.0]) / 12.0
+#: The full 5×5 kernel (cross shaped): LAPLACE_5X5[2 + dy, 2 + dx].
+LAPLACE_5X5 = np.zeros((5, 5))
+LAPLACE_5X5[2, :] += LAPLACE_TAPS
+LAPLACE_5X5[:, 2] += LAPLACE_TAPS
+
+
+@dataclass(frozen=True)
+class FlowParams:
+    """Settings of :func:`compute_flow` (defaults used by the benchmarks and the pipeline).
+
+    lambda_n:    weight of Σ|f|² (level pixels²), per pixel.
+    lambda_lap:  weight of Σ|Δ₅ₓ₅ f|² (level px / px²)², per pixel.
+    min_size:    coarsest pyramid level has its short side ≥ this (pixels).
+    iters:       Adam iterations per level, coarsest first (the last entry repeats).
+    lr:          Adam learning rate per level, coarsest first (level pixels per step).
+    blur_coarse: Gaussian σ (level pixels) applied to both one-hot maps at coarse levels.
+    blur_fine:   Gaussian σ at the finest level (0 = none).
+    no_laplace:  ablation: skip the Laplace post-process.
+    """
+
+    lambda_n: float = 1e-6
+    lambda_lap: float = 0.1
+    min_size: int = 16
+    iters: tuple = (1500, 800, 300, 100, 40)
+    lr: tuple = (0.02, 0.02, 0.03, 0.03, 0.03)
+    blur_coarse: float = 1.5
+    blur_fine: float = 0.7
+    no_laplace: bool = False
+
+
+# ---------------------------------------------------------------------------- checks / helpers
+def check_flow(f: np.ndarray, shape=None, who: str = "flow") -> np.ndarray:
+    f = np.asarray(f)
+    if f.ndim != 3 or f.shape[2] != 2:
+        raise ValueError(f"{who}: expected (H, W, 2) flow, got {f.shape}")
+    if shape is not None and f.shape[:2] != tuple(shape[:2]):
+        raise ValueError(f"{who}: flow is {f.shape[:2]}, expected {tuple(shape[:2])}")
+    if not np.all(np.isfinite(f)):
+        raise ValueError(f"{who}: flow contains NaN or Inf")
+    return f.astype(np.float32)
+
+
+def check_labels(seg, who: str) -> np.ndarray:
+    seg = np.asarray(seg)
+    if seg.ndim != 2 or seg.size == 0:
+        raise ValueError(f"{who}: expected (H, W) label map, got {seg.shape}")
+    if not np.issubdtype(seg.dtype, np.integer):
+        raise ValueError(f"{who}: expected integer labels, got {seg.dtype}")
+    if seg.min() < 0:
+        raise ValueError(f"{who}: labels must be ≥ 0, got {seg.min()}")
+    if min(seg.shape) < 8:
+        raise ValueError(f"{who}: label map {seg.shape} is too small (need ≥ 8×8)")
+    return seg
+
+
+def one_hot(seg: np.ndarray, n_classes: int | None = None) -> np.ndarray:
+    """(H, W) integer labels → (H, W, C) float32 one-hot, C = max(len(SEG_CLASSES), max + 1)."""
+    c = max(len(SEG_CLASSES), int(seg.max()) + 1) if n_classes is None else n_classes
+    return (seg[..., None] == np.arange(c)).astype(np.float32)
+
+
+# ---------------------------------------------------------------------------- η in numpy
+def _bilinear_taps(f: np.ndarray):
+    """Corner indices (4, N) into the flattened image and their weights (4, N) for η(·, f)."""
+    h, w = f.shape[:2]
+    rows, cols = np.mgrid[0:h, 0:w]
+    x = np.clip(cols + f[..., 0].astype(np.float64), 0, w - 1).ravel()
+    y = np.clip(rows + f[..., 1].astype(np.float64), 0, h - 1).ravel()
+    x0 = np.minimum(np.floor(x), w - 2).astype(np.int64)
+    y0 = np.minimum(np.floor(y), h - 2).astype(np.int64)
+    tx, ty = x - x0, y - y0
+    i00 = y0 * w + x0
+    idx = np.stack([i00, i00 + 1, i00 + w, i00 + w + 1])
+    wts = np.stack([(1 - tx) * (1 - ty), tx * (1 - ty), (1 - tx) * ty, tx * ty])
+    return idx, wts
+
+
+def warp_image(img: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """η(img, f): backward bilinear warp, ``out(x) = img(x + f(x))`` (clamped sample positions).
+
+    img: (H, W) or (H, W, C) float, any units; f: (H, W, 2) px. Returns float32 of img's shape.
+    (Exactly the interpolation of :func:`loss_seg_dr`; cv2.remap differs by its 1/32-px weights.)
+    """
+    f = check_flow(f, img.shape, "warp_image()")
+    idx, wts = _bilinear_taps(f)
+    a = np.asarray(img, np.float64).reshape(idx.shape[1], -1)
+    out = sum(wts[k][:, None] * a[idx[k]] for k in range(4))
+    return out.reshape(img.shape).astype(np.float32)
+
+
+def warp_adjoint(b: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """η*(b, f), the transpose of A ↦ η(A, f): ⟨η(A, f), B⟩ = ⟨A, η*(B, f)⟩. Shapes as warp_image."""
+    f = check_flow(f, b.shape, "warp_adjoint()")
+    idx, wts = _bilinear_taps(f)
+    n = idx.shape[1]
+    bb = np.asarray(b, np.float64).reshape(n, -1)
+    out = np.zeros_like(bb)
+    for c in range(bb.shape[1]):
+        for k in range(4):
+            out[:, c] += np.bincount(idx[k], wts[k] * bb[:, c], minlength=n)
+    return out.reshape(b.shape)
+
+
+def warp_labels(seg: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """Nearest-neighbour η for label maps: ``out(x) = seg(round(x + f(x)))``. (H, W) like seg."""
+    h, w = seg.shape
+    rows, cols = np.mgrid[0:h, 0:w]
+    x = np.clip(np.rint(cols + f[..., 0]), 0, w - 1).astype(np.int64)
+    y = np.clip(np.rint(rows + f[..., 1]), 0, h - 1).astype(np.int64)
+    return seg[y, x]
+
+
+def laplacian5x5(f: np.ndarray) -> np.ndarray:
+    """Δ₅ₓ₅ f on the interior: (H − 4, W − 4, ...) float64 (see :data:`LAPLACE_5X5`)."""
+    f = np.asarray(f, np.float64)
+    h, w = f.shape[:2]
+    out = np.zeros((h - 4, w - 4) + f.shape[2:])
+    for k, c in zip(range(-2, 3), LAPLACE_TAPS):
+        out += c * f[2 + k:h - 2 + k, 2:w - 2] + c * f[2:h - 2, 2 + k:w - 2 + k]
+    return out
+
+
+def loss_seg_np(f, a_src, b_tgt, lambda_n: float, lambda_lap: float) -> float:
+    """float64 reference of :func:`loss_seg_dr` (same formula; for tests)."""
+    n = f.shape[0] * f.shape[1]
+    idx, wts = _bilinear_taps(f)
+    a = a_src.reshape(n, -1).astype(np.float64)
+    r = b_tgt.reshape(n, -1) - sum(wts[k][:, None] * a[idx[k]] for k in range(4))
+    return float((np.sum(r ** 2) + lambda_n * np.sum(np.asarray(f, np.float64) ** 2)
+                  + lambda_lap * np.sum(laplacian5x5(f) ** 2)) / n)
+
+
+# ---------------------------------------------------------------------------- L_seg in Dr.Jit
+def warp_dr(a_flat, n_ch: int, h: int, w: int, fx, fy):
+    """η(A, f) in Dr.Jit: list of C ``mi.Float`` (H·W) channels, differentiable in (fx, fy).
+
+    a_flat: ``mi.Float`` (H·W·C), A flattened row-major (H, W, C); fx, fy: ``mi.Float`` (H·W) px.
+    """
+    idx = dr.arange(mi.UInt32, h * w)
+    col = mi.Float(idx % w)
+    row = mi.Float(idx // w)
+    x = dr.clip(col + fx, 0.0, w - 1.0)
+    y = dr.clip(row + fy, 0.0, h - 1.0)
+    x0 = dr.detach(dr.minimum(dr.floor(x), w - 2.0))
+    y0 = dr.detach(dr.minimum(dr.floor(y), h - 2.0))
+    tx, ty = x - x0, y - y0
+    i00 = mi.UInt32(y0) * w + mi.UInt32(x0)
+    corners = ((i00, (1 - tx) * (1 - ty)), (i00 + 1, tx * (1 - ty)),
+               (i00 + w, (1 - tx) * ty), (i00 + w + 1, tx * ty))
+    return [sum(wt * dr.gather(mi.Float, a_flat, i * n_ch + c) for i, wt in corners)
+            for c in range(n_ch)]
+
+
+def laplace_taps(h: int, w: int) -> list:
+    """[(coefficient, (M,) uint32 pixel indices)] of Δ₅ₓ₅ at the M interior pixels (2-px margin)."""
+    rows, cols = np.mgrid[2:h - 2, 2:w - 2]
+    centre = (rows * w + cols).ravel()
+    return [(float(c), (centre + k * step).astype(np.uint32))
+            for step in (1, w) for k, c in zip(range(-2, 3), LAPLACE_TAPS)]
+
+
+def laplacian5x5_dr(comp, taps):
+    """Δ₅ₓ₅ of one flow component ``comp`` (``mi.Float`` H·W) at the interior pixels of ``taps``."""
+    return sum(c * dr.gather(mi.Float, comp, i) for c, i in taps)
+
+
+def laplace_taps_dr(h: int, w: int) -> list:
+    """:func:`laplace_taps` with ``mi.UInt32`` indices (build once per level, reuse per step)."""
+    return [(c, mi.UInt32(i)) for c, i in laplace_taps(h, w)]
+
+
+def loss_seg_dr(f, a_flat, b_flat, n_ch: int, lambda_n: float, lambda_lap: float, taps=None):
+    """§4.2 L_seg(f) (module docstring formula) as a differentiable ``mi.Float`` scalar.
+
+    f: ``mi.TensorXf`` (H, W, 2) px (gradients enabled by the caller); a_flat / b_flat:
+    ``mi.Float`` (H·W·C) one-hot maps 1(Seg(I^R)) (warped) and 1(Seg(I^S)) (target);
+    taps: :func:`laplace_taps_dr` of (H, W) (built here if None).
+    """
+    h, w = int(f.shape[0]), int(f.shape[1])
+    n = h * w
+    pix = dr.arange(mi.UInt32, n)
+    fx = dr.gather(mi.Float, f.array, 2 * pix)
+    fy = dr.gather(mi.Float, f.array, 2 * pix + 1)
+    warped = warp_dr(a_flat, n_ch, h, w, fx, fy)
+    data = mi.Float(0.0)
+    for c in range(n_ch):
+        data += dr.sum(dr.square(dr.gather(mi.Float, b_flat, pix * n_ch + c) - warped[c]))
+    reg = lambda_n * dr.sum(dr.square(fx) + dr.square(fy))
+    if lambda_lap > 0 and h > 4 and w > 4:
+        taps = laplace_taps_dr(h, w) if taps is None else taps
+        reg += lambda_lap * dr.sum(dr.square(laplacian5x5_dr(fx, taps))
+                                   + dr.square(laplacian5x5_dr(fy, taps)))
+    return (data + reg) / n
+
+
+# ---------------------------------------------------------------------------- Laplace post-process
+def dirichlet_mask(labels: np.ndarray) -> np.ndarray:
+    """(H, W) bool: pixels with a 4-neighbour of a different label (§4.2 Dirichlet set)."""
+    m = np.zeros(labels.shape, bool)
+    dx = labels[:, 1:] != labels[:, :-1]
+    dy = labels[1:, :] != labels[:-1, :]
+    m[:, 1:] |= dx
+    m[:, :-1] |= dx
+    m[1:, :] |= dy
+    m[:-1, :] |= dy
+    return m
+
+
+def grid_laplacian(h: int, w: int):
+    """(N, N) scipy CSR 5-point graph Laplacian (degree − adjacency) with Neumann border.
+
+    Out-of-image neighbours are dropped (zero normal derivative); rows sum to 0.
+    """
+    import scipy.sparse as sp
+    n = h * w
+    ids = np.arange(n).reshape(h, w)
+    i = np.concatenate([ids[:, :-1].ravel(), ids[:-1, :].ravel()])
+    j = np.concatenate([ids[:, 1:].ravel(), ids[1:, :].ravel()])
+    adj = sp.coo_matrix((np.ones(2 * len(i)), (np.concatenate([i, j]), np.concatenate([j, i]))),
+                        shape=(n, n)).tocsr()
+    return (sp.diags(np.asarray(adj.sum(axis=1)).ravel()) - adj).tocsr()
+
+
+def laplace_postprocess(f: np.ndarray, seg_photo: np.ndarray) -> np.ndarray:
+    """§4.2 post-process: f kept on label boundaries of Seg(I^R), harmonic elsewhere.
+
+    Solves Δ u = 0 (5-point stencil, :func:`grid_laplacian`) with u = f on the Dirichlet set
+    D = :func:`dirichlet_mask` of Seg(I^R) carried onto f's grid (``warp_labels(seg_photo, f)``,
+    i.e. the pixels where the warped photo segmentation changes label) and Neumann conditions on
+    the image border. Pixel sets not connected to D (e.g. a label map with one label) keep f via
+    a 1e-9 tie to the input. Sparse direct solve (SuperLU, COLAMD ordering), both components at once.
+
+    f: (H, W, 2) px; seg_photo: (H, W) integer labels of the photo. Returns (H, W, 2) float32.
+    """
+    from scipy.sparse.linalg import splu
+    seg_photo = check_labels(seg_photo, "laplace_postprocess(): seg_photo")
+    f = check_flow(f, seg_photo.shape, "laplace_postprocess()")
+    h, w = seg_photo.shape
+    d = dirichlet_mask(warp_labels(seg_photo, f)).ravel()
+    if d.all():
+        return f.copy()
+    lap = grid_laplacian(h, w)
+    u = ~d
+    fv = f.reshape(-1, 2).astype(np.float64)
+    a = lap[u][:, u].tocsc()
+    import scipy.sparse as sp
+    eps = 1e-9
+    a = (a + eps * sp.identity(a.shape[0], format="csc")).tocsc()
+    rhs = -(lap[u][:, d] @ fv[d]) + eps * fv[u]
+    sol = splu(a, permc_spec="COLAMD").solve(np.ascontiguousarray(rhs))
+    out = fv.copy()
+    out[u] = sol
+    return out.reshape(h, w, 2).astype(np.float32)
+
+
+# ---------------------------------------------------------------------------- end to end
+def _seg_flow_adapter():
+    """``plugins/mf_seg_flow.py``'s :class:`MfSegFlow` (``plugins/`` is not a package)."""
+    import importlib.util
+    import sys
+    from pathlib import Path
+    if "mf_seg_flow" not in sys.modules:
+        path = Path(__file__).resolve().parent.parent / "plugins" / "mf_seg_flow.py"
+        spec = importlib.util.spec_from_file_location("mf_seg_flow", path)
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules["mf_seg_flow"] = mod
+        spec.loader.exec_module(mod)
+    return sys.modules["mf_seg_flow"].MfSegFlow
+
+
+def pyramid_shapes(h: int, w: int, min_size: int) -> list:
+    """[(h_l, w_l)] coarsest first; each level halves the next finer one."""
+    shapes = [(h, w)]
+    while min(shapes[-1]) // 2 >= min_size:
+        shapes.append((shapes[-1][0] // 2, shapes[-1][1] // 2))
+    return shapes[::-1]
+
+
+def _level_maps(onehot: np.ndarray, shape, sigma: float) -> np.ndarray:
+    import cv2
+    h, w = shape
+    m = onehot if onehot.shape[:2] == (h, w) else cv2.resize(onehot, (w, h),
+                                                             interpolation=cv2.INTER_AREA)
+    m = m.reshape(h, w, -1)
+    if sigma > 0:
+        m = cv2.GaussianBlur(m, (0, 0), sigma, borderType=cv2.BORDER_REPLICATE).reshape(h, w, -1)
+    return np.ascontiguousarray(m, np.float32)
+
+
+def optimise_flow(seg_photo: np.ndarray, seg_render: np.ndarray,
+                  params: FlowParams = FlowParams()) -> np.ndarray:
+    """Coarse-to-fine Adam minimisation of L_seg (no post-process). (H, W, 2) float32 px."""
+    import cv2
+    MfSegFlow = _seg_flow_adapter()
+    n_ch = max(len(SEG_CLASSES), int(seg_photo.max()) + 1, int(seg_render.max()) + 1)
+    a_full, b_full = one_hot(seg_photo, n_ch), one_hot(seg_render, n_ch)
+    shapes = pyramid_shapes(*seg_photo.shape, params.min_size)
+    f = np.zeros(shapes[0] + (2,), np.float32)
+    for lvl, shape in enumerate(shapes):
+        if f.shape[:2] != shape:
+            f = 2.0 * cv2.resize(f, (shape[1], shape[0]), interpolation=cv2.INTER_LINEAR)
+        sigma = params.blur_fine if lvl == len(shapes) - 1 else params.blur_coarse
+        k = min(lvl, len(params.iters) - 1)
+        flow = MfSegFlow(_level_maps(a_full, shape, sigma), _level_maps(b_full, shape, sigma), f,
+                         lambda_n=params.lambda_n, lambda_lap=params.lambda_lap)
+        opt = mi.ad.Adam(lr=params.lr[min(lvl, len(params.lr) - 1)])
+        opt["f"] = flow.f
+        for _ in range(params.iters[k]):
+            flow.f = opt["f"]
+            dr.backward(flow.loss())
+            opt.step()
+        f = flow.numpy()
+    return f
+
+
+def compute_flow(seg_photo: np.ndarray, seg_render: np.ndarray,
+                 params: FlowParams = FlowParams()) -> np.ndarray:
+    """§4.2 flow f warping 1(Seg(I^R)) onto 1(Seg(I^S)): pyramid optimisation + Laplace post-process.
+
+    seg_photo:  (H, W) integer labels of the photo I^R (:data:`SEG_CLASSES`).
+    seg_render: (H, W) integer labels of the render I^S, same size.
+    Returns f (H, W, 2) float32 px on the render grid: ``warp_labels(seg_photo, f) ≈ seg_render``
+    and ``warp_image(photo, f)`` is the aligned photo I^W. ``params.no_laplace`` skips the
+    post-process (ablation).
+    """
+    seg_photo = check_labels(seg_photo, "compute_flow(): seg_photo")
+    seg_render = check_labels(seg_render, "compute_flow(): seg_render")
+    if seg_photo.shape != seg_render.shape:
+        raise ValueError(f"compute_flow(): seg_photo {seg_photo.shape} and seg_render "
+                         f"{seg_render.shape} must have the same size")
+    f = optimise_flow(seg_photo, seg_render, params)
+    return f if params.no_laplace else laplace_postprocess(f, seg_photo)
+
+
+# ---------------------------------------------------------------------------- synthetic truth
+#: Procedural face: (label, centre (x, y), semi-axes (a, b)) in units of the image size, drawn in
+#: order (later ellipses on top). Labels index :data:`SEG_CLASSES`.
+_FACE_ELLIPSES = ((1, (0.50, 0.50), (0.30, 0.40)), (6, (0.64, 0.35), (0.09, 0.025)),
+                  (7, (0.36, 0.35), (0.09, 0.025)), (8, (0.63, 0.42), (0.06, 0.03)),
+                  (9, (0.37, 0.42), (0.06, 0.03)), (2, (0.50, 0.55), (0.05, 0.10)),
+                  (3, (0.50, 0.70), (0.12, 0.03)), (4, (0.50, 0.75), (0.11, 0.03)),
+                  (5, (0.50, 0.725), (0.08, 0.012)))
+
+
+def synthetic_labels(size: int, g: np.ndarray | None = None, jitter: np.ndarray | None = None):
+    """(size, size) uint8 procedural face label map ``label(x + g(x))`` (ellipses above).
+
+    g: (size, size, 2) px flow or None; jitter: (9, 4) offsets of (cx, cy, a, b) (size units).
+    The exact backward warp of ``synthetic_labels(size)`` by g is ``synthetic_labels(size, g)``.
+    """
+    rows, cols = np.mgrid[0:size, 0:size].astype(np.float64)
+    if g is not None:
+        cols, rows = cols + g[..., 0], rows + g[..., 1]
+    x, y = (cols + 0.5) / size, (rows + 0.5) / size
+    out = np.zeros((size, size), np.uint8)
+    for k, (lab, (cx, cy), (a, b)) in enumerate(_FACE_ELLIPSES):
+        if jitter is not None:
+            cx, cy, a, b = np.array([cx, cy, a, b]) + jitter[k]
+        out[((x - cx) / a) ** 2 + ((y - cy) / b) ** 2 <= 1.0] = lab
+    return out
+
+
+def smooth_flow(size: int, max_px: float, seed: int) -> np.ndarray:
+    """(size, size, 2) float32 random smooth field: affine part + 3 broad Gaussian bumps per
+    component (σ = size/4 .. size/2.5), scaled so that max |g| = ``max_px`` pixels."""
+    rng = np.random.default_rng(seed)
+    rows, cols = np.mgrid[0:size, 0:size].astype(np.float64) / size - 0.5
+    g = np.zeros((size, size, 2))
+    for c in range(2):
+        g[..., c] = rng.normal() + rng.normal() * cols + rng.normal() * rows
+        for _ in range(3):
+            cx, cy = rng.uniform(-0.4, 0.4, 2)
+            s = rng.uniform(1 / 4, 1 / 2.5)
+            g[..., c] += rng.normal() * np.exp(-((cols - cx) ** 2 + (rows - cy) ** 2) / (2 * s * s))
+    g *= max_px / np.max(np.linalg.norm(g, axis=2))
+    return g.astype(np.float32)
