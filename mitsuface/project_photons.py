@@ -1,0 +1,349 @@
+"""§4.2 "Warping and Projection", last step: photon mapping of an image into a surrogate texture.
+
+The warped photo I^W is projected into the texture T of the current geometry with the photon
+mapping of Lin et al. 2022 as the paper uses it:
+
+1. **Photons.** Every pixel centre of I^W is ray-cast onto the mesh (:func:`mitsuface.render.raycast`).
+   A hit stores a photon: its 3-D surface point x_j (world, metres), colour c_j = I^W(pixel) and
+   specular-falloff weight s_j = max(0, -n_j·r_j)^p, with n_j the unit (interpolated vertex)
+   normal at the hit and r_j the unit ray direction from the camera to the surface. ``p = 0`` is
+   the "no falloff" ablation (s_j = 1).
+2. **Texels.** The mesh is rasterized in UV space (:func:`uv_rasterize`): every texel centre
+   covered by a UV triangle (or within :data:`GUTTER_TEXELS` of one, so bilinear lookups at UV
+   island borders read photo colour) gets its face, barycentrics and hence its 3-D point X_t.
+3. **Visibility.** A texel may gather only if X_t is seen by the camera: the ray from the camera
+   through X_t's projection hits the same face or a point within :data:`VISIBILITY_TOL_M` of X_t.
+4. **Gather.** Neighbours are searched in **3-D surface space** (cKDTree over x_j), not in UV
+   space: UV neighbours across seams are wrong, 3-D neighbours are not. A visible texel gathers
+   its k nearest photons within ``max_dist_px`` pixel footprints, with weights
+
+       w_tj = exp(-|X_t - x_j|² / (2 σ_t²)) · s_j,     σ_t = z_t / f   (pixel footprint, metres)
+
+   and blends them with the previous texture T_prev through a prior weight ε₀ per unit of
+   kernel weight K_t = Σ_j exp(-|X_t - x_j|² / (2 σ_t²)):
+
+       T(t) = (Σ_j w_tj c_j + ε₀ K_t T_prev(t)) / (Σ_j w_tj + ε₀ K_t),
+       coverage(t) = Σ_j w_tj / (Σ_j w_tj + ε₀ K_t)  =  s̄_t / (s̄_t + ε₀),
+
+   s̄_t the kernel-weighted mean falloff of the texel's photons. A plain normalised average
+   would cancel any falloff shared by all of a texel's photons; with the prior the falloff acts
+   where the paper wants it: near occlusion boundaries all photons are grazing (s̄ ≈ 0), so the
+   possibly misaligned photo colour there yields to T_prev (coverage → 0). The photo wins where
+   max(0, -n·r)^p > ε₀ (p = 4, ε₀ = 0.001: angles below about 80°). ``prior_weight=0`` is
+   the plain normalised average; ``p = 0`` gives coverage 1/(1+ε₀) everywhere it gathers. Texels that see no photon (not visible, none within the radius)
+   keep T_prev exactly and have coverage 0.
+
+One surrogate texture per view; textures of different views are never blended (§4.3).
+
+Conventions: :mod:`mitsuface.types` (UV origin bottom-left, texture rows top first, texel
+(r, c) ↔ (u, v) = ((c + .5)/W, 1 - (r + .5)/H)) and :mod:`mitsuface.camera` (OpenCV).
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from mitsuface.camera import Camera
+from mitsuface.types import Mesh
+
+#: Texels whose centre lies within this distance (texels) of a UV triangle are rasterized too
+#: (clamped onto the triangle), so bilinear lookups at UV island borders see photo colours.
+GUTTER_TEXELS = 1.0
+#: A texel point counts as visible if the camera ray through it hits within this distance.
+VISIBILITY_TOL_M = 1e-3
+#: Default prior weight ε₀ of the previous texture per unit kernel weight (module docstring).
+PRIOR_WEIGHT = 0.001
+#: Default gather radius in pixel footprints σ_t.
+MAX_DIST_PX = 3.0
+
+
+@dataclass(frozen=True)
+class SurrogateTexture:
+    """The photo of one view projected into the texture of the geometry (§4.2).
+
+    texture:  (T, T, 3) float32 linear RGB, top row first (OBJ UV convention).
+    coverage: (T, T) float32 in [0, 1], share of each texel's colour that came from the photo
+              (0 = kept the previous texture).
+    view:     name of the capture view (e.g. "front").
+    """
+
+    texture: np.ndarray
+    coverage: np.ndarray
+    view: str
+
+
+# ------------------------------------------------------------------------------ UV raster
+def uv_rasterize(mesh: Mesh, size: int, gutter: float = GUTTER_TEXELS):
+    """Face and barycentrics at each texel centre of a ``size × size`` texture.
+
+    mesh:   :class:`Mesh` with per-corner UVs (OBJ convention).
+    gutter: texel centres outside every UV triangle but within ``gutter`` texels of one are
+            assigned to the nearest such triangle (barycentrics clamped onto it).
+    Returns ``(face (size, size) int32, -1 = no face; bary (size, size, 3) float32)``. Where
+    triangles overlap, the one containing the centre most deeply wins.
+    """
+    size = int(size)
+    if size < 1:
+        raise ValueError(f"uv_rasterize(): size must be positive, got {size}")
+    tri = mesh.uv[mesh.face_uv].astype(np.float64)
+    x = tri[..., 0] * size          # texel-centre coordinates: col + 0.5
+    y = (1.0 - tri[..., 1]) * size  # row + 0.5
+    cross = (x[:, 1] - x[:, 0]) * (y[:, 2] - y[:, 0]) - (x[:, 2] - x[:, 0]) * (y[:, 1] - y[:, 0])
+    # Heights of the triangle over each edge (edge i is opposite corner i), texels.
+    elen = np.stack([np.hypot(x[:, 2] - x[:, 1], y[:, 2] - y[:, 1]),
+                     np.hypot(x[:, 0] - x[:, 2], y[:, 0] - y[:, 2]),
+                     np.hypot(x[:, 1] - x[:, 0], y[:, 1] - y[:, 0])], axis=1)
+    height = np.abs(cross)[:, None] / np.maximum(elen, 1e-12)
+    g = float(gutter)
+    c0 = np.clip(np.floor(x.min(1) - 0.5 - g), 0, size - 1).astype(np.int64)
+    c1 = np.clip(np.ceil(x.max(1) - 0.5 + g), 0, size - 1).astype(np.int64)
+    r0 = np.clip(np.floor(y.min(1) - 0.5 - g), 0, size - 1).astype(np.int64)
+    r1 = np.clip(np.ceil(y.max(1) - 0.5 + g), 0, size - 1).astype(np.int64)
+    keep = np.nonzero(np.abs(cross) > 1e-12)[0]
+    bw, bh = c1 - c0 + 1, r1 - r0 + 1
+    n_pix = bw * bh
+    best = np.full(size * size, -np.inf)
+    face = np.full(size * size, -1, np.int32)
+    bary = np.zeros((size * size, 3), np.float32)
+    budget, start = 1 << 21, 0
+    while start < len(keep):
+        csum = np.cumsum(n_pix[keep[start:]])
+        stop = start + max(1, int(np.searchsorted(csum, budget, side="right")))
+        f = keep[start:stop]
+        start = stop
+        counts = n_pix[f]
+        fi = np.repeat(np.arange(len(f)), counts)
+        local = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
+        fw = bw[f][fi]
+        cols = c0[f][fi] + local % fw
+        rows = r0[f][fi] + local // fw
+        px, py = cols + 0.5, rows + 0.5
+        xf, yf, af = x[f][fi], y[f][fi], cross[f][fi]
+        w0 = ((xf[:, 1] - px) * (yf[:, 2] - py) - (xf[:, 2] - px) * (yf[:, 1] - py)) / af
+        w1 = ((xf[:, 2] - px) * (yf[:, 0] - py) - (xf[:, 0] - px) * (yf[:, 2] - py)) / af
+        w = np.stack([w0, w1, 1.0 - w0 - w1], axis=1)
+        score = (w * height[f][fi]).min(1)          # signed distance to the triangle, texels
+        ok = score >= -g
+        lin = (rows * size + cols)[ok]
+        score, w, fid = score[ok], w[ok], f[fi[ok]]
+        order = np.lexsort((-score, lin))           # per texel, deepest first
+        lin, score, w, fid = lin[order], score[order], w[order], fid[order]
+        first = np.ones(len(lin), bool)
+        first[1:] = lin[1:] != lin[:-1]
+        lin, score, w, fid = lin[first], score[first], w[first], fid[first]
+        better = score > best[lin]
+        lin, w = lin[better], np.clip(w[better], 0.0, None)
+        best[lin] = score[better]
+        face[lin] = fid[better]
+        bary[lin] = (w / w.sum(1, keepdims=True)).astype(np.float32)
+    return face.reshape(size, size), bary.reshape(size, size, 3)
+
+
+def _vertex_normals(mesh: Mesh) -> np.ndarray:
+    from mitsuface.scene import vertex_normals
+    return vertex_normals(mesh.vertices, mesh.faces).astype(np.float64)
+
+
+def _interp(values: np.ndarray, mesh: Mesh, face: np.ndarray, bary: np.ndarray) -> np.ndarray:
+    """Barycentric interpolation of per-vertex ``values`` (V, k) at (N,) faces, (N, 3) bary."""
+    return np.einsum("nk,nkj->nj", bary.astype(np.float64), values[mesh.faces[face]])
+
+
+def _unit(a: np.ndarray) -> np.ndarray:
+    n = np.linalg.norm(a, axis=1, keepdims=True)
+    return a / np.where(n > 0, n, 1.0)
+
+
+# ------------------------------------------------------------------------------ photons
+def emit_photons(image: np.ndarray, mesh: Mesh, camera: Camera, p: float = 4.0) -> dict:
+    """One photon per pixel of ``image`` whose ray hits ``mesh``.
+
+    image: (H, W, 3) float32 linear RGB (camera.height × camera.width).
+    Returns {``position`` (N, 3) float64 world metres, ``colour`` (N, 3) float64 linear,
+    ``weight`` (N,) float64 = max(0, -n·r)^p, ``cos`` (N,) -n·r, ``pixel`` (N,) flat index}.
+    """
+    from mitsuface.render import raycast
+    hit = raycast(mesh, camera)
+    m = hit["mask"].reshape(-1)
+    idx = np.nonzero(m)[0]
+    fid = hit["face_id"].reshape(-1)[idx]
+    bary = hit["bary"].reshape(-1, 3)[idx]
+    pos = _interp(mesh.vertices.astype(np.float64), mesh, fid, bary)
+    n = _unit(_interp(_vertex_normals(mesh), mesh, fid, bary))
+    _, d = camera.pixel_rays()
+    cos = -np.einsum("ij,ij->i", n, d[idx])
+    weight = np.ones_like(cos) if p == 0 else np.maximum(cos, 0.0) ** p
+    return {"position": pos, "colour": image.reshape(-1, 3)[idx].astype(np.float64),
+            "weight": weight, "cos": cos, "pixel": idx}
+
+
+def visible_texels(mesh: Mesh, camera: Camera, face: np.ndarray, bary: np.ndarray,
+                   tol: float = VISIBILITY_TOL_M) -> dict:
+    """Which rasterized texels the camera sees (ray-cast check through their projection).
+
+    face, bary: flat (N,) int32 / (N, 3) texel faces and barycentrics (from :func:`uv_rasterize`).
+    Returns {``index`` (M,) into the N texels that are visible, ``position`` (M, 3) metres,
+    ``depth`` (M,) camera z, metres}.
+    """
+    from mitsuface.render import raycast_pixels
+    V = mesh.vertices.astype(np.float64)
+    X = _interp(V, mesh, face, bary)
+    tri = V[mesh.faces[face]]
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    front = np.einsum("ij,ij->i", fn, camera.center - X) > 0
+    uv = camera.project(X)
+    inside = front & np.isfinite(uv).all(1)
+    inside &= (uv[:, 0] >= -0.5) & (uv[:, 0] <= camera.width - 0.5)
+    inside &= (uv[:, 1] >= -0.5) & (uv[:, 1] <= camera.height - 0.5)
+    cand = np.nonzero(inside)[0]
+    vis = np.zeros(len(cand), bool)
+    if len(cand):
+        r = raycast_pixels(mesh, camera, uv[cand])
+        close = np.linalg.norm(np.nan_to_num(r["position"], nan=1e9) - X[cand], axis=1) < tol
+        vis = r["mask"] & ((r["face_id"] == face[cand]) | close)
+    sel = cand[vis]
+    return {"index": sel, "position": X[sel], "depth": camera.to_camera(X[sel])[:, 2]}
+
+
+def gather(photons: dict, texel_pos: np.ndarray, sigma: np.ndarray, k: int = 8,
+           max_dist: np.ndarray | float = np.inf):
+    """Σ_j w_tj c_j, Σ_j w_tj and K_t = Σ_j kernel over the k nearest photons of each texel (3-D).
+
+    texel_pos: (M, 3) metres; sigma: (M,) Gaussian σ_t in metres; max_dist: (M,) or scalar,
+    metres (photons farther away are ignored). Returns (num (M, 3), den (M,), kern (M,)) float64.
+    """
+    from scipy.spatial import cKDTree
+    M = len(texel_pos)
+    num, den = np.zeros((M, 3)), np.zeros(M)
+    if M == 0 or len(photons["position"]) == 0:
+        return num, den, den.copy()
+    k = int(min(k, len(photons["position"])))
+    tree = cKDTree(photons["position"])
+    bound = float(np.max(max_dist)) if np.ndim(max_dist) else float(max_dist)
+    dist, j = tree.query(texel_pos, k=k, distance_upper_bound=bound, workers=-1)
+    dist, j = dist.reshape(M, k), j.reshape(M, k)
+    ok = np.isfinite(dist) & (dist <= np.broadcast_to(np.asarray(max_dist, np.float64), (M,))[:, None])
+    jj = np.where(ok, j, 0)
+    kern = np.where(ok, np.exp(-0.5 * (np.where(ok, dist, 0.0) / sigma[:, None]) ** 2), 0.0)
+    w = kern * photons["weight"][jj]
+    num = np.einsum("mk,mkc->mc", w, photons["colour"][jj])
+    return num, w.sum(1), kern.sum(1)
+
+
+def project_photons(image: np.ndarray, mesh: Mesh, camera: Camera, texture_size: int,
+                    prev_texture: np.ndarray | None = None, p: float = 4.0, k: int = 8,
+                    prior_weight: float = PRIOR_WEIGHT, max_dist_px: float = MAX_DIST_PX):
+    """Project ``image`` seen by ``camera`` into the texture of ``mesh`` (§4.2, photon mapping).
+
+    image:        (H, W, 3) float32 linear RGB, H × W = camera.height × camera.width (I^W).
+    mesh:         :class:`Mesh` with UVs, world space, metres (the camera's frame of reference).
+    camera:       :class:`Camera` (OpenCV convention).
+    texture_size: T, the texture is T × T.
+    prev_texture: (T, T, 3) float32 linear RGB kept where the photo says nothing (default zeros).
+    p:            exponent of the specular falloff max(0, -n·r)^p; 0 = no falloff.
+    k:            number of nearest photons gathered per texel.
+    prior_weight: ε₀, weight of ``prev_texture`` per unit kernel weight (module docstring).
+    max_dist_px:  gather radius in pixel footprints (σ_t = z_t / f).
+    Returns ``(texture (T, T, 3) float32, coverage (T, T) float32 in [0, 1])``.
+    """
+    img = np.asarray(image)
+    if img.ndim != 3 or img.shape[2] != 3:
+        raise ValueError(f"project_photons(): expected an (H, W, 3) linear RGB image, got {img.shape}")
+    if img.shape[:2] != (camera.height, camera.width):
+        raise ValueError(f"project_photons(): image is {img.shape[1]}x{img.shape[0]} but the camera "
+                         f"is {camera.width}x{camera.height}")
+    T = int(texture_size)
+    if T < 1:
+        raise ValueError(f"project_photons(): texture_size must be positive, got {texture_size}")
+    if prev_texture is None:
+        prev = np.zeros((T, T, 3), np.float32)
+    else:
+        prev = np.asarray(prev_texture, np.float32)
+        if prev.shape != (T, T, 3):
+            raise ValueError(f"project_photons(): expected ({T}, {T}, 3) prev_texture, got {prev.shape}")
+    if p < 0 or k < 1 or prior_weight < 0 or max_dist_px <= 0:
+        raise ValueError(f"project_photons(): need p >= 0, k >= 1, prior_weight >= 0, max_dist_px > 0; "
+                         f"got p={p}, k={k}, prior_weight={prior_weight}, max_dist_px={max_dist_px}")
+    photons = emit_photons(img, mesh, camera, p)
+    face, bary = uv_rasterize(mesh, T)
+    face, bary = face.reshape(-1), bary.reshape(-1, 3)
+    texel = np.nonzero(face >= 0)[0]
+    vis = visible_texels(mesh, camera, face[texel], bary[texel])
+    sigma = vis["depth"] / camera.fx
+    num, den, kern = gather(photons, vis["position"], sigma, k, max_dist_px * sigma)
+    tex = prev.reshape(-1, 3).astype(np.float64).copy()
+    cov = np.zeros(T * T)
+    t = texel[vis["index"]]
+    got = den > 1e-12 * np.maximum(kern, 1e-300)
+    t, num, den, eps = t[got], num[got], den[got], prior_weight * kern[got]
+    tex[t] = (num + eps[:, None] * tex[t]) / (den + eps)[:, None]
+    cov[t] = den / (den + eps)
+    return tex.reshape(T, T, 3).astype(np.float32), cov.reshape(T, T).astype(np.float32)
+
+
+# ------------------------------------------------------------------------------ run files
+def save_surrogate(run_dir, view: str, tex: SurrogateTexture) -> dict:
+    """Write ``RUN/surrogate/<view>.exr`` (linear), ``<view>.png`` (sRGB) and
+    ``<view>_coverage.png`` (8-bit grey, 255 = all photo), each atomically. Returns the paths."""
+    import cv2
+    from mitsuface.imageio import _atomic_write, save_exr, save_png
+    if not isinstance(tex, SurrogateTexture):
+        raise TypeError(f"save_surrogate(): expected a SurrogateTexture, got {type(tex).__name__}")
+    if not view or "/" in view or view.startswith("."):
+        raise ValueError(f"save_surrogate(): bad view name {view!r}")
+    cov = np.asarray(tex.coverage, np.float32)
+    if cov.shape != tex.texture.shape[:2]:
+        raise ValueError(f"save_surrogate(): coverage {cov.shape} must match texture {tex.texture.shape[:2]}")
+    out = Path(run_dir) / "surrogate"
+    paths = {"exr": out / f"{view}.exr", "png": out / f"{view}.png",
+             "coverage": out / f"{view}_coverage.png"}
+    save_exr(paths["exr"], tex.texture)
+    save_png(paths["png"], tex.texture)
+    ok, buf = cv2.imencode(".png", np.round(np.clip(cov, 0, 1) * 255).astype(np.uint8))
+    if not ok:
+        raise OSError(f"save_surrogate(): could not encode {paths['coverage']}")
+    _atomic_write(paths["coverage"], buf.tobytes())
+    return paths
+
+
+def surrogate_capture(capture, run, views=None, texture_size: int = 1024, p: float = 4.0,
+                      k: int = 8, template="makehuman") -> dict:
+    """Project every aligned view of ``capture`` into its own surrogate texture (§4.2–4.3).
+
+    capture: folder with ``<view>.jpg`` photos; run: a run folder written by ``mitsuface align``
+    (``RUN/poses/<view>.json``: camera in the template's head frame). The geometry is the
+    template's neutral mesh; the previous texture is the template's default albedo. If
+    :mod:`mitsuface.warp_flow` is importable its flow f is not yet wired here: the photo is
+    projected unwarped (f = 0, the "no warp" ablation). Returns {view: paths}.
+    """
+    import cv2
+    from mitsuface.camera import Camera
+    from mitsuface.errors import InputError
+    from mitsuface.imageio import load_image
+    from mitsuface.template import load_template
+    capture, run = Path(capture), Path(run)
+    poses = run / "poses"
+    if not poses.is_dir():
+        raise InputError(f"surrogate: '{poses}' missing; run 'mitsuface align' first")
+    names = views or sorted(q.stem for q in poses.glob("*.json") if not q.name.endswith(".info.json"))
+    t = load_template(template) if isinstance(template, str) else template
+    prev = cv2.resize(t.albedo.astype(np.float32), (texture_size, texture_size),
+                      interpolation=cv2.INTER_AREA)
+    out = {}
+    for view in names:
+        cam = Camera.from_json((poses / f"{view}.json").read_text())
+        photo_path = next((capture / f"{view}{ext}" for ext in (".jpg", ".png", ".exr")
+                           if (capture / f"{view}{ext}").is_file()), capture / f"{view}.jpg")
+        img = load_image(photo_path)
+        if img.shape[:2] != (cam.height, cam.width):
+            img = cv2.resize(img, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
+        tex, cov = project_photons(img, t.mesh, cam, texture_size, prev, p=p, k=k)
+        out[view] = save_surrogate(run, view, SurrogateTexture(tex, cov, view))
+        meta = {"view": view, "p": p, "k": k, "texture_size": texture_size, "flow": "none (f = 0)",
+                "covered_texels": int((cov > 0.5).sum())}
+        from mitsuface.imageio import _atomic_write
+        _atomic_write(run / "surrogate" / f"{view}.json", json.dumps(meta, indent=1).encode())
+    return out
