@@ -274,8 +274,8 @@ def laplace_postprocess(f: np.ndarray, seg_photo: np.ndarray) -> np.ndarray:
     Solves Δ u = 0 (5-point stencil, :func:`grid_laplacian`) with u = f on the Dirichlet set
     D = :func:`dirichlet_mask` of Seg(I^R) carried onto f's grid (``warp_labels(seg_photo, f)``,
     i.e. the pixels where the warped photo segmentation changes label) and Neumann conditions on
-    the image border. Pixel sets not connected to D (e.g. a label map with one label) keep f via
-    a 1e-9 tie to the input. Sparse direct solve (SuperLU, COLAMD ordering), both components at once.
+    the image border. A 1e-9 tie to the input keeps the system regular: a pixel set not connected
+    to D (e.g. a label map with one label) becomes the constant mean of f over it. Sparse direct solve (SuperLU, COLAMD ordering), both components at once.
 
     f: (H, W, 2) px; seg_photo: (H, W) integer labels of the photo. Returns (H, W, 2) float32.
     """
@@ -407,17 +407,29 @@ def synthetic_labels(size: int, g: np.ndarray | None = None, jitter: np.ndarray 
     return out
 
 
-def smooth_flow(size: int, max_px: float, seed: int) -> np.ndarray:
-    """(size, size, 2) float32 random smooth field: affine part + 3 broad Gaussian bumps per
-    component (σ = size/4 .. size/2.5), scaled so that max |g| = ``max_px`` pixels."""
+def smooth_flow(size: int, max_px: float, seed: int, kind: str = "harmonic") -> np.ndarray:
+    """(size, size, 2) float32 random smooth field scaled so that max |g| = ``max_px`` pixels.
+
+    kind "harmonic": each component is Re of a random complex cubic in z = (x + iy)/size − 0.5
+    (affine + z² + z³ terms), so Δg = 0 and the Laplace post-process can represent it exactly;
+    "bumps": affine + 3 broad Gaussian bumps per component (σ = size/4 .. size/2.5), not harmonic.
+    """
     rng = np.random.default_rng(seed)
     rows, cols = np.mgrid[0:size, 0:size].astype(np.float64) / size - 0.5
     g = np.zeros((size, size, 2))
-    for c in range(2):
-        g[..., c] = rng.normal() + rng.normal() * cols + rng.normal() * rows
-        for _ in range(3):
-            cx, cy = rng.uniform(-0.4, 0.4, 2)
-            s = rng.uniform(1 / 4, 1 / 2.5)
-            g[..., c] += rng.normal() * np.exp(-((cols - cx) ** 2 + (rows - cy) ** 2) / (2 * s * s))
+    if kind == "harmonic":
+        z = cols + 1j * rows
+        for c in range(2):
+            coef = rng.normal(size=4) + 1j * rng.normal(size=4)
+            g[..., c] = np.real(coef[0] + coef[1] * z + 2 * coef[2] * z ** 2 + 4 * coef[3] * z ** 3)
+    elif kind == "bumps":
+        for c in range(2):
+            g[..., c] = rng.normal() + rng.normal() * cols + rng.normal() * rows
+            for _ in range(3):
+                cx, cy = rng.uniform(-0.4, 0.4, 2)
+                s = rng.uniform(1 / 4, 1 / 2.5)
+                g[..., c] += rng.normal() * np.exp(-((cols - cx) ** 2 + (rows - cy) ** 2) / (2 * s * s))
+    else:
+        raise ValueError(f"smooth_flow(): kind {kind!r}: expected 'harmonic' or 'bumps'")
     g *= max_px / np.max(np.linalg.norm(g, axis=2))
     return g.astype(np.float32)

@@ -1,0 +1,116 @@
+"""§4.2 segmentation flow: η/η* adjointness, AD vs finite differences, Laplace post-process,
+warp round trip and flow recovery on procedural face label maps with a known smooth warp."""
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mitsuface.backend import mitsuba
+from mitsuface import warp_flow as wf
+
+mi = mitsuba()
+import drjit as dr  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "plugins"))
+from mf_seg_flow import MfSegFlow  # noqa: E402
+
+
+def _tiny(seed=0, h=24, w=24, c=3):
+    rng = np.random.default_rng(seed)
+    a = rng.random((h, w, c)).astype(np.float32)
+    b = rng.random((h, w, c)).astype(np.float32)
+    # fractional parts away from integers: the bilinear warp is smooth there (no kinks)
+    f = (rng.integers(-3, 4, (h, w, 2)) + rng.uniform(0.2, 0.8, (h, w, 2))).astype(np.float32)
+    return a, b, f
+
+
+def test_warp_adjoint():
+    a, b, f = _tiny()
+    lhs = np.sum(wf.warp_image(a, f).astype(np.float64) * b)
+    rhs = np.sum(a.astype(np.float64) * wf.warp_adjoint(b, f))
+    assert abs(lhs - rhs) < 1e-5 * abs(lhs)
+    # identity and integer shift
+    assert np.allclose(wf.warp_image(a, np.zeros_like(f)), a)
+    shift = np.zeros_like(f); shift[..., 0] = 1.0
+    assert np.allclose(wf.warp_image(a, shift)[:, :-1], a[:, 1:])
+
+
+def test_loss_gradient_matches_finite_differences():
+    a, b, f = _tiny(1)
+    lam_n, lam_l = 1e-2, 0.5
+    flow = MfSegFlow(a, b, f, lam_n, lam_l)
+    assert set(flow.parameters()) == {"f"}
+    loss = flow.loss()
+    dr.backward(loss)
+    g = np.array(dr.grad(flow.f))
+    assert abs(float(loss[0]) - wf.loss_seg_np(f, a, b, lam_n, lam_l)) < 1e-4 * float(loss[0])
+    eps = 1e-4
+    rng = np.random.default_rng(2)
+    for i, j, k in zip(rng.integers(0, 24, 12), rng.integers(0, 24, 12), rng.integers(0, 2, 12)):
+        fp, fm = f.astype(np.float64), f.astype(np.float64)
+        fp[i, j, k] += eps
+        fm[i, j, k] -= eps
+        fd = (wf.loss_seg_np(fp, a, b, lam_n, lam_l) - wf.loss_seg_np(fm, a, b, lam_n, lam_l)) / (2 * eps)
+        assert abs(g[i, j, k] - fd) < 1e-4 + 1e-3 * abs(fd), (i, j, k, g[i, j, k], fd)
+
+
+def test_laplace_stencil_kernel():
+    assert np.isclose(wf.LAPLACE_5X5.sum(), 0.0)
+    y, x = np.mgrid[0:12, 0:12].astype(np.float64)
+    quad = np.stack([x * x, 3 * y * y + x * y], axis=2)
+    assert np.allclose(wf.laplacian5x5(quad), [2.0, 6.0])  # exact on quadratics
+
+
+def test_laplace_postprocess_dirichlet_harmonic_neumann():
+    rng = np.random.default_rng(3)
+    seg = wf.synthetic_labels(64)
+    f = rng.normal(0, 2, (64, 64, 2)).astype(np.float32)
+    out = wf.laplace_postprocess(f, seg)
+    d = wf.dirichlet_mask(wf.warp_labels(seg, f))
+    assert d.any() and (~d).any()
+    assert np.array_equal(out[d], f[d])                       # Dirichlet pixels kept exactly
+    lap = (wf.grid_laplacian(64, 64) @ out.reshape(-1, 2).astype(np.float64)).reshape(64, 64, 2)
+    assert np.abs(lap[~d]).max() < 1e-4                      # harmonic (incl. Neumann border rows)
+    # a constant field is reproduced everywhere; with one label (no D) f becomes its mean
+    c = np.full((64, 64, 2), 1.5, np.float32)
+    assert np.allclose(wf.laplace_postprocess(c, seg), 1.5, atol=1e-5)
+    assert np.allclose(wf.laplace_postprocess(f, np.zeros((64, 64), np.uint8)), f.mean((0, 1)),
+                       atol=1e-3)
+
+
+def test_bad_input():
+    seg = wf.synthetic_labels(32)
+    with pytest.raises(ValueError, match="same size"):
+        wf.compute_flow(seg, seg[:16])
+    with pytest.raises(ValueError, match=r"\(H, W, 2\)"):
+        wf.warp_image(np.zeros((32, 32)), np.zeros((32, 32, 3)))
+    with pytest.raises(ValueError, match="integer labels"):
+        wf.compute_flow(seg.astype(np.float32), seg)
+    with pytest.raises(ValueError, match="NaN"):
+        wf.laplace_postprocess(np.full((32, 32, 2), np.nan), seg)
+
+
+@pytest.fixture(scope="module")
+def recovered():
+    """Procedural face (photo labels) and the same face warped by a known smooth field g
+    (render labels = label(x + g(x)), harmonic g, max |g| = 8 px at 128²); f = compute_flow(photo, render)."""
+    size = 128
+    g = wf.smooth_flow(size, 8.0, seed=1, kind="harmonic")
+    photo, render = wf.synthetic_labels(size), wf.synthetic_labels(size, g)
+    return photo, render, g, wf.compute_flow(photo, render)
+
+
+def test_round_trip_reproduces_target_labels(recovered):
+    photo, render, g, f = recovered
+    assert (photo == render).mean() < 0.97                    # the start is not aligned
+    assert (wf.warp_labels(photo, f) == render).mean() > 0.995
+
+
+def test_flow_recovery_epe(recovered):
+    photo, render, g, f = recovered
+    face = render > 0
+    epe = np.linalg.norm(f - g, axis=2)[face]
+    epe0 = np.linalg.norm(g, axis=2)[face]
+    assert np.median(epe0) > 1.0 and np.percentile(epe0, 90) > 2.0
+    assert np.median(epe) <= 0.5, np.median(epe)
