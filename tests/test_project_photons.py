@@ -23,10 +23,12 @@ def albedo_image(mesh, albedo, cam):
     m = rc["mask"]
     uv = np.einsum("nk,nkj->nj", rc["bary"][m], mesh.uv[mesh.face_uv[rc["face_id"][m]]])
     n = albedo.shape[0]
-    mx = (uv[:, 0] * n - 0.5).astype(np.float32)[None]
-    my = ((1 - uv[:, 1]) * n - 0.5).astype(np.float32)[None]
+    pad = -len(uv) % 1024                 # cv2.remap maps must stay below 32767 columns
+    mx = np.pad(uv[:, 0] * n - 0.5, (0, pad)).astype(np.float32).reshape(-1, 1024)
+    my = np.pad((1 - uv[:, 1]) * n - 0.5, (0, pad)).astype(np.float32).reshape(-1, 1024)
     img = np.zeros((cam.height, cam.width, 3), np.float32)
-    img[m] = cv2.remap(albedo, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)[0]
+    look = cv2.remap(albedo, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    img[m] = look.reshape(-1, 3)[:len(uv)]
     return img, rc
 
 
