@@ -1,4 +1,4 @@
-"""§4.1 rigid alignment over synthetic subjects: median rotation / camera-position error per view.
+"""§4.1 rigid alignment over synthetic subjects: median rotation / camera-centre / translation error per view.
 
     .venv/bin/python benchmarks/align.py --seeds 1-10 --data runs/bench-align [--size 512]
 
@@ -41,7 +41,8 @@ def main():
             align_capture(subj, run, progress=False)
             times.append(time.perf_counter() - t0)
         ev = evaluate_run(run, subj / "truth")
-        per_seed[seed] = {v: {k: r[k] for k in ("rotation_error_deg", "position_error_mm")}
+        per_seed[seed] = {v: {k: r[k] for k in ("rotation_error_deg", "position_error_mm",
+                                                 "translation_error_mm")}
                           for v, r in ev["views"].items()}
         print(seed, per_seed[seed], flush=True)
     views = ("front", "left45", "right45", "left90", "right90")
@@ -50,7 +51,8 @@ def main():
         rs = [p[v] for p in per_seed.values() if v in p]
         med[v] = {"n_aligned": len(rs), "n_seeds": len(seeds),
                   "rotation_error_deg_median": float(np.median([r["rotation_error_deg"] for r in rs])) if rs else None,
-                  "position_error_mm_median": float(np.median([r["position_error_mm"] for r in rs])) if rs else None}
+                  "position_error_mm_median": float(np.median([r["position_error_mm"] for r in rs])) if rs else None,
+                  "translation_error_mm_median": float(np.median([r["translation_error_mm"] for r in rs])) if rs else None}
     write_json(a.out, {"machine": machine(), "size": a.size, "spp": a.spp, "seeds": seeds,
                        "median": med, "per_seed": per_seed,
                        "seconds_per_capture_median": float(np.median(times)) if times else None})

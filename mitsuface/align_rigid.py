@@ -24,6 +24,23 @@ subject's head is assumed to sit where the template sits, so a camera pose is a
   Gauss–Newton-like step of L_rigid; the loop stops when the pose moves by less than
   :data:`STOP_DEG` and :data:`STOP_MM` (camera centre) or after ``iters`` iterations.
 
+* :func:`fit_identity_and_poses` — bundle adjustment over **all** views at once: the head is one
+  rigid shape shared by the views, the template fitted to the landmarks by its identity basis
+  (the ``n_identity`` largest targets at the landmarks) while every view keeps its own pose:
+
+      L_BA(w, {R_i, t_i}) = Σ_i Σ_l |π(K_i (R_i X_l(w) + t_i)) − ζ(I_i)_l|² / σ_px² + Σ_k w_k² / σ_w²
+      X_l(w) = Σ_k bary_lk · (N₀ + N·w)[face_l, k]
+
+  (scipy ``least_squares``, started from per-view :func:`initial_pose`).
+
+Measured on seeds 1–10 at 512 px (cached landmarks, front/±45°): the rotation error is dominated
+by the tracker, not the template's shape — PnP on the subject's *true* surface points still has a
+median of 2.3–3.5° (front pitch up to 13°), the same MediaPipe indices sit 3–7 px RMS away from
+where the truth camera projects the subject's points, and that offset is subject-specific (a
+leave-one-out per-landmark bias correction gains < 0.8°). Stable-point subsets (no face oval, no
+lips, no lower face) and robust losses change the median by < 0.5° either way. The joint identity
+fit gains a little (3.3/3.5/4.3° → see README); sliding on the neutral template loses (3.3° → 3.7°).
+
 Units: rotations in degrees at the API, positions in metres (diagnostics in mm), pixels in the
 OpenCV convention of :mod:`mitsuface.camera`.
 """
@@ -235,3 +252,75 @@ def align_view(photo_rgb8: np.ndarray, template, albedo: np.ndarray, K: np.ndarr
         return cam0, {"initial": cam0, "sliding": [{"iter": 0, "status": "no_face_in_photo"}]}
     cam, diag = refine_pose_sliding(photo, mesh, albedo, cam0, iters=iters, photo_landmarks=lm)
     return cam, {"initial": cam0, "sliding": diag}
+
+
+#: Joint identity + pose fit: number of identity targets (largest RMS at the landmarks), the prior
+#: σ of their weights (unitless, the basis is in metres per unit weight) and the landmark σ (px).
+BA_N_IDENTITY, BA_SIGMA_W, BA_SIGMA_PX = 30, 0.05, 3.0
+
+
+def _landmark_basis(template):
+    """(indices (L,), X₀ (L, 3) m, B (K, L, 3) m per unit weight): the correspondence points of
+    the neutral template and of every identity target (barycentric, so linear in w)."""
+    from mitsuface.detect_landmarks import _load_correspondence, correspondence_path
+    from mitsuface.detect_landmarks import template_landmark_points
+    idx, X0 = template_landmark_points(template)
+    c = _load_correspondence(str(correspondence_path(template.name)))
+    tri = template.identity_basis[:, template.mesh.faces[c["face_id"]]].astype(np.float64)
+    return idx, X0, np.einsum("lk,nlkj->nlj", c["bary"], tri)
+
+
+def fit_identity_and_poses(views, template, n_identity: int = BA_N_IDENTITY,
+                           sigma_w: float = BA_SIGMA_W, sigma_px: float = BA_SIGMA_PX):
+    """Joint fit of the template's identity weights and every view's pose (L_BA above).
+
+    views:    list of ``(Landmarks, Camera)``: the photo's landmarks and a start camera (its
+              intrinsics and an initial head-frame pose, e.g. from :func:`initial_pose`).
+    template: :class:`~mitsuface.types.Template`.
+    Returns ``(w, cameras, info)``: w (K,) float32 identity weights (zero outside the fitted
+    subset; ``template.shape(identity=w)`` is the fitted head), the fitted :class:`Camera` per
+    view, and ``info`` (``identity_indices``, ``rms_px_before``, ``rms_px_after`` per view, ``cost``).
+    """
+    from scipy.optimize import least_squares
+    from scipy.spatial.transform import Rotation
+    if not views:
+        raise ValueError("fit_identity_and_poses(): no views")
+    idx, X0, B = _landmark_basis(template)
+    mag = np.sqrt((B ** 2).sum(2).mean(1))
+    sel = np.sort(np.argsort(-mag)[:max(0, min(int(n_identity), len(mag)))])
+    Bs, nk = B[sel], len(sel)
+    obs = []
+    for lm, cam in views:
+        if lm.xy.shape[0] <= idx.max():
+            raise ValueError(f"fit_identity_and_poses(): expected {idx.max() + 1}+ landmarks, "
+                             f"got {lm.xy.shape[0]}")
+        x = lm.xy[idx]
+        ok = np.all(np.isfinite(x), axis=1)
+        obs.append((x[ok], ok, cam))
+
+    def project(X, q, K):
+        pc = X @ Rotation.from_rotvec(q[:3]).as_matrix().T + q[3:]
+        return pc[:, :2] / pc[:, 2:3] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+
+    def residuals(p):
+        w = p[:nk]
+        X = X0 + np.tensordot(w, Bs, 1)
+        r = [((project(X[ok], p[nk + 6 * i: nk + 6 * i + 6], cam.K) - x) / sigma_px).ravel()
+             for i, (x, ok, cam) in enumerate(obs)]
+        return np.concatenate(r + [w / sigma_w])
+
+    p0 = np.concatenate([np.zeros(nk)] + [np.r_[Rotation.from_matrix(c.R).as_rotvec(), c.t]
+                                          for _, _, c in obs])
+    sol = least_squares(residuals, p0, x_scale="jac", max_nfev=200)
+    cams, before, after = [], [], []
+    X = X0 + np.tensordot(sol.x[:nk], Bs, 1)
+    for i, (x, ok, cam) in enumerate(obs):
+        q = sol.x[nk + 6 * i: nk + 6 * i + 6]
+        R = Rotation.from_rotvec(q[:3]).as_matrix()
+        cams.append(Camera(cam.K, cam.width, cam.height, R, q[3:].copy()))
+        before.append(round(_rms_px(cam.R, cam.t, cam.K, X0[ok], x), 4))
+        after.append(round(_rms_px(R, q[3:], cam.K, X[ok], x), 4))
+    w = np.zeros(len(template.identity_names), np.float32)
+    w[sel] = sol.x[:nk]
+    return w, cams, {"identity_indices": sel.tolist(), "rms_px_before": before,
+                     "rms_px_after": after, "cost": float(sol.cost), "status": int(sol.status)}

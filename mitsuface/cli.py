@@ -126,7 +126,7 @@ def cmd_evaluate(args) -> int:
                 print(json.dumps({"alignment": run}, indent=2))
                 return 0
             for v, r in run["views"].items():
-                print(f"{v}: rotation {r['rotation_error_deg']:.2f} deg, position {r['position_error_mm']:.1f} mm")
+                print(f"{v}: rotation {r['rotation_error_deg']:.2f} deg, translation {r['translation_error_mm']:.1f} mm, camera centre {r['position_error_mm']:.1f} mm")
             return 0
     res = evaluate_cli(args.pred, truth, pred_albedo=args.pred_albedo,
                        pred_landmarks=args.pred_landmarks, heatmap_png=args.heatmap)
@@ -287,7 +287,7 @@ def build_parser() -> argparse.ArgumentParser:
     al.add_argument("capture", help="synthetic subject folder, its capture/, or images + cameras.json")
     al.add_argument("--out", required=True, help="run folder (resumed if unfinished, never overwritten)")
     al.add_argument("--template", default="makehuman")
-    al.add_argument("--iters", type=int, default=5, help="sliding refinement iterations")
+    al.add_argument("--iters", type=int, default=0, help="sliding refinement iterations (0: joint landmark fit only)")
     al.set_defaults(func=cmd_align)
 
     f = sub.add_parser("fetch-assets", help="download the MakeHuman data and landmarker model")

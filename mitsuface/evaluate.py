@@ -822,7 +822,9 @@ def evaluate_cli(pred_path, truth_dir, pred_albedo=None, pred_landmarks=None,
 
 # ------------------------------------------------------------------------------ §4.1 alignment runs
 def evaluate_run(run_dir, truth_dir) -> dict:
-    """Per view rotation error (geodesic, degrees) and camera-centre error (mm, head frame) of
+    """Per view rotation error (geodesic, degrees), camera-centre error (``position_error_mm``,
+    head frame) and translation error (``translation_error_mm`` = |t_est − t_true|, the head
+    origin in the camera frame) of
     ``run_dir/poses/<view>.json`` against ``truth_dir/views.json``, and per-class segmentation
     IoU of ``run_dir/segmentation/<view>_photo.png`` against ``truth_to_seg(labels_<view>.png)``
     when both and :mod:`mitsuface.segment_face` exist. Medians over views under ``"median"``.
@@ -849,7 +851,11 @@ def evaluate_run(run_dir, truth_dir) -> dict:
             continue
         est, tc = Camera.from_json(pf.read_text()), Camera.from_json(truth[view]["camera"])
         d_deg, d_mm = pose_change(est, tc)
+        # translation error: |t_est − t_true|, the head origin in the camera frame (the usual pose
+        # error); position error: the camera centre in the head frame (≈ rotation error × distance)
+        t_mm = float(np.linalg.norm(est.t - tc.t) * 1e3)
         rec = {"rotation_error_deg": round(d_deg, 4), "position_error_mm": round(d_mm, 3),
+               "translation_error_mm": round(t_mm, 3),
                "head_yaw_truth_deg": round(float(truth[view]["head_yaw_deg"]), 3)}
         sp, tl = run_dir / "segmentation" / f"{view}_photo.png", truth_dir / f"labels_{view}.png"
         if seg is not None and regions is not None and sp.is_file() and tl.is_file():
@@ -866,5 +872,5 @@ def evaluate_run(run_dir, truth_dir) -> dict:
     if not out:
         raise InputError(f"{run_dir}: no pose of a truth view")
     med = {k: float(np.median([r[k] for r in out.values()]))
-           for k in ("rotation_error_deg", "position_error_mm")}
+           for k in ("rotation_error_deg", "position_error_mm", "translation_error_mm")}
     return {"views": out, "median": med}

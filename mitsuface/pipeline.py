@@ -229,12 +229,15 @@ def _overlay(photo, lm, mask):
     return out
 
 
-def align_capture(capture, out, template="makehuman", iters=5, progress=True) -> dict:
+def align_capture(capture, out, template="makehuman", iters=0, progress=True) -> dict:
     """§4.1 rigid alignment of every photo of a capture, then SH lighting over all views.
 
-    Per view: MediaPipe landmarks, :func:`~mitsuface.align_rigid.initial_pose` (PnP on the
-    template's stored landmark points), :func:`~mitsuface.align_rigid.refine_pose_sliding`
-    (neutral template mesh + default albedo, ambient light), segmentation of the photo
+    Per view: MediaPipe landmarks and :func:`~mitsuface.align_rigid.initial_pose` (PnP on the
+    template's stored landmark points); then one joint fit over all views with landmarks,
+    :func:`~mitsuface.align_rigid.fit_identity_and_poses` (identity weights of the shared head +
+    every pose, written to ``identity.json``); with ``iters > 0`` the sliding refinement
+    :func:`~mitsuface.align_rigid.refine_pose_sliding` on the fitted head (default off: on the
+    benchmark it did not help); segmentation of the photo
     (``segment_face``) and of the aligned render (exact, from the template regions via
     ``truth_to_seg``) when :mod:`mitsuface.segment_face` exists. A view without a detectable
     face gets a pose prior when its name is ``left90``/``right90`` (the front view's pose with
@@ -245,7 +248,7 @@ def align_capture(capture, out, template="makehuman", iters=5, progress=True) ->
     turns), on renders downsampled ×4, over the render's silhouette (eroded 2 px; and the photo's
     skin class when segmentation exists).
 
-    Writes ``out/poses/<view>.json`` (Camera.to_json), ``landmarks/<view>.json``,
+    Writes ``out/poses/<view>.json`` (Camera.to_json), ``identity.json``, ``landmarks/<view>.json``,
     ``segmentation/<view>_{photo,render}.png``, ``overlay/<view>.png``, ``lighting.json``,
     ``summary.json``. An unfinished run (``out/poses/`` but no ``summary.json``) is resumed:
     views whose pose file exists are not recomputed; a finished run, or any other non-empty
@@ -253,7 +256,8 @@ def align_capture(capture, out, template="makehuman", iters=5, progress=True) ->
     """
     import cv2
     from tqdm import tqdm
-    from mitsuface.align_rigid import (align_view, head_yaw_from_camera, yawed_camera)
+    from mitsuface.align_rigid import (fit_identity_and_poses, head_yaw_from_camera, initial_pose,
+                                       refine_pose_sliding, yawed_camera)
     from mitsuface.camera import Camera
     from mitsuface.detect_landmarks import detect_landmarks, load_rgb8
     from mitsuface.imageio import save_png_srgb8, srgb_decode
@@ -273,12 +277,13 @@ def align_capture(capture, out, template="makehuman", iters=5, progress=True) ->
     seg = _segment_module()
     views, messages, order = {}, [], sorted(imgs, key=lambda p: p.stem != "front")
     front_cam = None
-    for path in tqdm(order, desc="align", unit="view", disable=not progress):
+    # 1. Landmarks and per-view PnP start; views whose pose file exists are resumed.
+    todo = []
+    for path in order:
         view = path.stem
         pose_file = out / "poses" / f"{view}.json"
         if pose_file.is_file():  # resumable
-            rec = json.loads((out / "poses" / f"{view}.info.json").read_text())
-            views[view] = rec
+            views[view] = json.loads((out / "poses" / f"{view}.info.json").read_text())
             if view == "front":
                 front_cam = Camera.from_json(pose_file.read_text())
             continue
@@ -289,7 +294,31 @@ def align_capture(capture, out, template="makehuman", iters=5, progress=True) ->
             print(f"mitsuface: align: {exc}; skipped", file=sys.stderr)
             continue
         K = _intrinsics_of(intr, view, path)
+        h, w = photo.shape[:2]
         lm = detect_landmarks(photo)
+        cam0 = None
+        if lm is not None:
+            R, tv = initial_pose(lm, t, K)
+            cam0 = Camera(K, w, h, R, tv)
+        todo.append((path, photo, K, lm, cam0))
+    # 2. One head for all views: identity weights + every pose from all landmarks (L_BA).
+    ident = json.loads((out / "identity.json").read_text()) if (out / "identity.json").is_file() else None
+    fitted = {}
+    lm_views = [v for v in todo if v[3] is not None]
+    if lm_views and ident is None:
+        wid, cams, binfo = fit_identity_and_poses([(v[3], v[4]) for v in lm_views], t)
+        fitted = {v[0].stem: c for v, c in zip(lm_views, cams)}
+        ident = {"identity_names": list(t.identity_names),
+                 "identity": np.round(wid.astype(np.float64), 7).tolist(),
+                 "views": [v[0].stem for v in lm_views], "method": "fit_identity_and_poses", **binfo}
+        _write_json_atomic(out / "identity.json", ident)
+    wid = np.asarray(ident["identity"], np.float32) if ident is not None else None
+    mesh = t.mesh if wid is None else t.mesh.with_vertices(t.shape(identity=wid).astype(np.float32))
+    if "front" in fitted:
+        front_cam = fitted["front"]
+    # 3. Per view: optional sliding refinement on the fitted head, segmentation, overlay.
+    for path, photo, K, lm, cam0 in tqdm(todo, desc="align", unit="view", disable=not progress):
+        view = path.stem
         prior = None
         if lm is None:
             if view in _PROFILE_YAW and front_cam is not None:
@@ -301,22 +330,29 @@ def align_capture(capture, out, template="makehuman", iters=5, progress=True) ->
             print(f"mitsuface: align: {msg}", file=sys.stderr)
             if prior is None:
                 continue
-        cam, info = align_view(photo, t, t.albedo, K, iters=iters, prior=prior, landmarks=lm)
+        start_cam = prior if prior is not None else fitted.get(view, cam0)
+        if lm is not None and iters > 0:
+            cam, sliding = refine_pose_sliding(photo, mesh, t.albedo, start_cam, iters=iters,
+                                               photo_landmarks=lm)
+        else:
+            cam, sliding = start_cam, []
         if view == "front":
             front_cam = cam
-        mask = raycast(t.mesh, cam)["mask"]
+        mask = raycast(mesh, cam)["mask"]
         if lm is not None:
             _write_json_atomic(out / "landmarks" / f"{view}.json", {"image": str(path), **lm.to_dict()})
         if seg is not None:
             from mitsuface.synth import label_map
-            render_seg = seg.truth_to_seg(label_map(t, t.mesh, cam), t.region_names)
+            render_seg = seg.truth_to_seg(label_map(t, mesh, cam), t.region_names)
             photo_seg = seg.segment_face(photo, lm, prior=render_seg)
             _write_png_atomic(out / "segmentation" / f"{view}_photo.png", photo_seg)
             _write_png_atomic(out / "segmentation" / f"{view}_render.png", render_seg)
         save_png_srgb8(out / "overlay" / f"{view}.png", _overlay(photo, lm, mask))
         rec = {"image": str(path), "source": "prior" if prior is not None else "landmarks",
                "head_yaw_deg": head_yaw_from_camera(cam),
-               "initial": json.loads(info["initial"].to_json()), "sliding": info["sliding"]}
+               "initial": json.loads((cam0 or start_cam).to_json()),
+               "joint_fit": json.loads(fitted[view].to_json()) if view in fitted else None,
+               "sliding": sliding}
         _write_json_atomic(out / "poses" / f"{view}.info.json", rec)
         _write_json_atomic(out / "poses" / f"{view}.json", json.loads(cam.to_json()))
         views[view] = rec
@@ -330,7 +366,7 @@ def align_capture(capture, out, template="makehuman", iters=5, progress=True) ->
             small = _downsampled(cam, ALIGN_LIGHT_DOWNSAMPLE)
             photo = srgb_decode(load_rgb8(rec["image"]).astype(np.float32) / 255.0)
             photo = cv2.resize(photo, (small.width, small.height), interpolation=cv2.INTER_AREA)
-            mask = cv2.erode(raycast(t.mesh, small)["mask"].astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+            mask = cv2.erode(raycast(mesh, small)["mask"].astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
             segf = out / "segmentation" / f"{view}_photo.png"
             if seg is not None and segf.is_file() and "skin" in seg.SEG_CLASSES:
                 s = cv2.imread(str(segf), cv2.IMREAD_UNCHANGED)
@@ -340,7 +376,7 @@ def align_capture(capture, out, template="makehuman", iters=5, progress=True) ->
             if mask.any():
                 light_views.append((photo.astype(np.float32), mask, small, rec["head_yaw_deg"]))
         from mitsuface.estimate_lighting import estimate_sh
-        light = estimate_sh(light_views, t.mesh, t.albedo, iters=0, basis_spp=ALIGN_LIGHT_SPP)
+        light = estimate_sh(light_views, mesh, t.albedo, iters=0, basis_spp=ALIGN_LIGHT_SPP)
         _write_json_atomic(out / "lighting.json", {
             "frame": "world = head frame of a view at head yaw 0; per view head-frame lighting = "
                      "sh_rotation(R_y(-head_yaw)) @ sh_world", "sh_world": light.coeffs.tolist(),

@@ -6,7 +6,7 @@ import sys
 import numpy as np
 import pytest
 
-from mitsuface.align_rigid import initial_pose, pose_change
+from mitsuface.align_rigid import fit_identity_and_poses, initial_pose, pose_change
 from mitsuface.camera import Camera
 from mitsuface.detect_landmarks import N_LANDMARKS, template_landmark_points
 from mitsuface.types import Landmarks
@@ -50,6 +50,39 @@ def test_pnp_recovers_exact_pose(template):
     assert d_deg < 0.01 and d_mm < 0.01
 
 
+def test_joint_identity_fit_recovers_shape_and_poses(template):
+    """Exact landmarks of a head with identity weights on the fitted targets, seen from three
+    views: the per-view PnP on the neutral template is off, the joint fit recovers the poses."""
+    from mitsuface.align_rigid import _landmark_basis
+    idx, X0, B = _landmark_basis(template)
+    sel = np.argsort(-np.sqrt((B ** 2).sum(2).mean(1)))[:10]
+    w = np.zeros(len(template.identity_names), np.float32)
+    w[sel] = np.random.default_rng(1).normal(0.0, 0.25, 10)
+    _, X = template_landmark_points(template, template.shape(identity=w))
+    views, truth, err0 = [], [], []
+    for yaw, pitch in ((0.0, 3.0), (40.0, -2.0), (-40.0, 1.0)):
+        cam = Camera.orbit(yaw, pitch, 0.55, target=(0.0, 0.0, 0.03), fov_deg=30.0,
+                           width=512, height=512)
+        xy = np.full((N_LANDMARKS, 2), np.nan)
+        xy[idx] = cam.project(X)
+        lm = Landmarks(xy=xy, z=np.zeros(N_LANDMARKS), width=512, height=512)
+        R, t = initial_pose(lm, template, cam.K)
+        start = Camera(cam.K, 512, 512, R, t)
+        views.append((lm, start))
+        truth.append(cam)
+        err0.append(pose_change(start, cam)[0])
+    w_fit, cams, info = fit_identity_and_poses(views, template, n_identity=10, sigma_w=10.0)
+    err = [pose_change(c, tc)[0] for c, tc in zip(cams, truth)]
+    assert max(err0) > 0.5, err0  # the neutral template alone does not explain the landmarks
+    assert max(err) < 0.1, (err0, err)
+    assert max(info["rms_px_after"]) < 0.05
+    # (two targets shift the whole face, which the poses' translations absorb: w and the head
+    # position are not identifiable from landmarks; the fitted shape up to that shift is)
+    _, X_fit = template_landmark_points(template, template.shape(identity=w_fit))
+    d = X_fit - X
+    assert np.abs(d - d.mean(0)).max() < 3e-4
+
+
 def test_align_cli_writes_the_run(capture):
     subj, run, res = capture
     assert res.returncode == 0, res.stderr
@@ -58,6 +91,8 @@ def test_align_cli_writes_the_run(capture):
             assert (run / f).is_file(), f
         Camera.from_json((run / f"poses/{view}.json").read_text())
     assert (run / "lighting.json").is_file() and (run / "summary.json").is_file()
+    ident = json.loads((run / "identity.json").read_text())
+    assert len(ident["identity"]) == len(ident["identity_names"]) and ident["views"] == ["front", "left45"]
     assert json.loads((run / "summary.json").read_text())["views"] == ["front", "left45"]
     # A finished run is never overwritten.
     again = subprocess.run([sys.executable, "-m", "mitsuface", "align", str(subj), "--out", str(run)],
@@ -79,10 +114,10 @@ def test_pose_errors_against_truth(capture):
     ev = evaluate_run(run, subj / "truth")["views"]
     truth = json.loads((subj / "truth" / "views.json").read_text())
     for view in ("front", "left45"):
-        # Measured (seed 3, 320 px): front 11.6° → 8.1° after sliding, left45 1.9° → ~2.5°: the
-        # tracker's landmarks on this subject pin the template at a pitch error that PnP cannot
-        # see (EPnP, SQPnP and iterative agree). Loose bounds here; medians in benchmarks/align.py.
+        # Seed 3 is a hard one (front pitch error ~6–8° even on the subject's true shape: the
+        # tracker's own bias); loose bounds here, medians over seeds in benchmarks/align.py.
         assert ev[view]["rotation_error_deg"] <= 10.0, ev[view]
+        assert ev[view]["translation_error_mm"] <= 40.0, ev[view]
         # camera-centre error ≈ rotation error × 0.5–0.6 m distance (rotation about the head)
         assert ev[view]["position_error_mm"] <= 100.0, ev[view]
 
