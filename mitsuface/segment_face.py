@@ -158,6 +158,63 @@ def _atlas(template_name: str = "makehuman"):
     return _tessellation(), _sub_barycentrics(ATLAS_SUBDIV), labels
 
 
+#: Focal lengths tried for the landmark PnP when the camera is unknown, × the image's long side
+#: (phone main camera ≈ 0.8 to telephoto portrait ≈ 3); the one with the least reprojection error wins.
+PNP_FOCALS = (0.8, 1.2, 1.8, 2.6, 3.6)
+
+
+@lru_cache(maxsize=1)
+def _template_data(template_name: str = "makehuman"):
+    from mitsuface.detect_landmarks import template_landmark_points
+    from mitsuface.template import load_template
+    t = load_template(template_name)
+    idx, X = template_landmark_points(t)
+    lut = np.zeros(256, np.uint8)
+    for i, name in enumerate(t.region_names):
+        lut[i] = REGION_TO_SEG.get(name, 0)
+    neck = t.region_names.index("neck") if "neck" in t.region_names else -1
+    return t, idx, X, lut, neck
+
+
+def template_projection(shape, lm, template_name: str = "makehuman"):
+    """The neutral template posed by PnP on the landmarks and ray-cast (the landmark prior).
+
+    shape: (H, W) of the photo; lm: its :class:`~mitsuface.types.Landmarks`.
+    The camera is unknown: the focal length is the best of :data:`PNP_FOCALS` by reprojection
+    error. Returns ``(seg (H, W) uint8 SEG labels, neck (H, W) bool)`` — the template's face
+    classes (incl. ears as skin) and its neck region as seen from the fitted camera.
+    """
+    import cv2
+    from mitsuface.camera import Camera
+    from mitsuface.render import raycast
+    t, idx, X, lut, neck = _template_data(template_name)
+    h, w = shape
+    x = np.ascontiguousarray(lm.xy[idx], np.float64).reshape(-1, 1, 2)
+    Xc = np.ascontiguousarray(X, np.float64).reshape(-1, 1, 3)
+    best = None
+    for k in PNP_FOCALS:
+        f = k * max(h, w)
+        K = np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1]])
+        ok, rvec, tvec = cv2.solvePnP(Xc, x, K, np.zeros(4), flags=cv2.SOLVEPNP_EPNP)
+        if not ok:
+            continue
+        ok, rvec, tvec = cv2.solvePnP(Xc, x, K, np.zeros(4), rvec, tvec, True,
+                                      cv2.SOLVEPNP_ITERATIVE)
+        if not ok or tvec[2, 0] <= 0:
+            continue
+        err = np.linalg.norm(cv2.projectPoints(Xc, rvec, tvec, K, np.zeros(4))[0] - x, axis=2).mean()
+        if best is None or err < best[0]:
+            best = (err, K, cv2.Rodrigues(rvec)[0], tvec.reshape(3))
+    if best is None:
+        return np.zeros(shape, np.uint8), np.zeros(shape, bool)
+    _, K, R, tv = best
+    cam = Camera(K=K, width=w, height=h, R=R, t=tv)
+    fid = raycast(t.mesh, cam)["face_id"]
+    reg = np.full(fid.shape, 255, np.uint8)
+    reg[fid >= 0] = t.region[fid[fid >= 0]]
+    return lut[reg], reg == neck
+
+
 def _landmark_labels(shape, lm) -> np.ndarray:
     """(H, W) uint8: the template-labelled tessellation and eye/mouth holes drawn with ``lm``."""
     import cv2
@@ -288,24 +345,29 @@ def segment_face(image_rgb8: np.ndarray, landmarks=None, prior: np.ndarray | Non
     img, prior = _check(image_rgb8, landmarks, prior)
     h, w = img.shape[:2]
     if landmarks is not None:
+        import cv2
         inner = _landmark_labels((h, w), landmarks)
         mesh = inner > 0
         scale = np.sqrt(max(mesh.sum(), 1))            # ~ face size, px
-        import cv2
+        if prior is None:
+            proj, neck = template_projection((h, w), landmarks)
+        else:
+            proj, neck = prior, np.zeros((h, w), bool)
+        face_p = (proj > 0) | mesh
         skin = cv2.erode((inner == 1).astype(np.uint8), _disk(0.04 * scale)).astype(bool)
-        below = _below_jaw(mesh) & ~mesh
-        far = ~cv2.dilate(mesh.astype(np.uint8), _disk(0.6 * scale)).astype(bool)
-        if prior is not None:
-            far |= ~cv2.dilate((prior > 0).astype(np.uint8), _disk(0.05 * scale)).astype(bool)
+        sure_fg = skin | cv2.erode(face_p.astype(np.uint8), _disk(0.08 * scale)).astype(bool)
+        outer = cv2.dilate(face_p.astype(np.uint8), _disk(0.06 * scale)).astype(bool)
+        neck_bg = cv2.erode(neck.astype(np.uint8), _disk(0.02 * scale)).astype(bool) & ~mesh
+        sure_bg = ~outer | neck_bg
         # colour models: skin only for the face (features painted with the skin median), the
         # neck (same colour as the face) painted with the background so it cannot teach either
         work = img.copy()
-        work[mesh & ~skin] = np.median(img[skin], axis=0) if skin.any() else work[mesh & ~skin]
-        bg_ring = far & ~below
-        if bg_ring.any():
-            work[below] = np.median(img[bg_ring], axis=0)
-        fg = _grabcut(work, skin, _skin_like(img, skin) & ~far & ~below, far | below) | mesh
-        fg = _largest_component(fg & ~below)
+        if skin.any():
+            work[mesh & ~skin] = np.median(img[skin], axis=0)
+        if (~outer).any():
+            work[neck_bg] = np.median(img[~outer], axis=0)
+        fg = _grabcut(work, sure_fg & ~sure_bg, outer & ~sure_fg & ~sure_bg, sure_bg) | mesh
+        fg = _largest_component(fg & outer & ~neck_bg)
     else:
         import cv2
         pm = (prior > 0).astype(np.uint8)
