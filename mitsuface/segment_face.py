@@ -368,6 +368,7 @@ def segment_face(image_rgb8: np.ndarray, landmarks=None, prior: np.ndarray | Non
             work[neck_bg] = np.median(img[~outer], axis=0)
         fg = _grabcut(work, sure_fg & ~sure_bg, outer & ~sure_fg & ~sure_bg, sure_bg) | mesh
         fg = _largest_component(fg & outer & ~neck_bg)
+        inner = _fuse_labels(inner, proj)
     else:
         import cv2
         pm = (prior > 0).astype(np.uint8)
@@ -379,6 +380,28 @@ def segment_face(image_rgb8: np.ndarray, landmarks=None, prior: np.ndarray | Non
         inner = np.where(fg, prior, 0).astype(np.uint8)
     out = np.where(fg, np.maximum(inner, 1), 0).astype(np.uint8)
     out[fg & (inner > 1)] = inner[fg & (inner > 1)]
+    return out
+
+
+#: Weight of the template projection / prior against the landmark-mesh labels in
+#: :func:`_fuse_labels`, and the blur (px) of each class indicator.
+FUSE_WEIGHT, FUSE_SIGMA = 1.5, 1.5
+
+
+def _fuse_labels(mesh_labels: np.ndarray, proj_labels: np.ndarray) -> np.ndarray:
+    """(H, W) uint8: per pixel the class c ≥ 1 maximising G_σ * [mesh = c] + w · G_σ * [proj = c].
+
+    Two independent estimates of the same regions (the template's boundaries carried by the
+    2-D landmarks, and the template posed in 3-D with true occlusion): each boundary of the
+    result lies between theirs. Pixels that both call background stay 0.
+    """
+    import cv2
+    score = np.stack([cv2.GaussianBlur((mesh_labels == c).astype(np.float32), (0, 0), FUSE_SIGMA)
+                      + FUSE_WEIGHT * cv2.GaussianBlur((proj_labels == c).astype(np.float32),
+                                                       (0, 0), FUSE_SIGMA)
+                      for c in range(1, len(SEG_CLASSES))])
+    out = (1 + np.argmax(score, axis=0)).astype(np.uint8)
+    out[(mesh_labels == 0) & (proj_labels == 0)] = 0
     return out
 
 
