@@ -71,7 +71,9 @@ def photo_vs_render(seeds, size: int, spp: int, work: str) -> dict:
     from mitsuface.template import load_template
     from mitsuface import warp_flow as wf
     t = load_template("makehuman")
-    per = {v: {"before": [], "after": []} for v in VIEWS}
+    per = {v: {"before": [], "after": [], "after_shared": []} for v in VIEWS}
+    cls = {n: {"before": [], "after": []} for n in SEG_CLASSES[1:]}
+    only_render = {n: 0 for n in SEG_CLASSES[1:]}
     times = []
     for s in seeds:
         cap = Path(work) / f"seed{s:04d}_{size}_{spp}"
@@ -82,18 +84,32 @@ def photo_vs_render(seeds, size: int, spp: int, work: str) -> dict:
             img = load_rgb8(cap / "capture" / f"{v}.jpg")
             seg_render = template_prior(t, Camera.from_json(views[v]["camera"]))
             seg_photo = segment_face(img, detect_landmarks(img), None)
+            wf.compute_flow(seg_photo[:64, :64], seg_render[:64, :64]) if not times else None  # JIT warm-up
             t0 = time.perf_counter()
             f = wf.compute_flow(seg_photo, seg_render)
             times.append(time.perf_counter() - t0)
             warped = wf.warp_labels(seg_photo, f)
+            present = [c for c in range(1, len(SEG_CLASSES)) if (seg_render == c).any()]
+            shared = [c for c in present if (seg_photo == c).any()]
+            for c in present:
+                if c not in shared:
+                    only_render[SEG_CLASSES[c]] += 1
             for key, sp in (("before", seg_photo), ("after", warped)):
-                ious = {n: iou(sp == c, seg_render == c) for c, n in enumerate(SEG_CLASSES)
-                        if c > 0 and (seg_render == c).any()}
+                ious = {c: iou(sp == c, seg_render == c) for c in present}
                 per[v][key].append(float(np.mean(list(ious.values()))))
+                for c, x in ious.items():
+                    cls[SEG_CLASSES[c]][key].append(x)
+            per[v]["after_shared"].append(float(np.mean([iou(warped == c, seg_render == c) for c in shared])))
             print(f"seed {s} {v}: mean IoU before {per[v]['before'][-1]:.3f} after "
-                  f"{per[v]['after'][-1]:.3f}  {times[-1]:.1f} s", flush=True)
+                  f"{per[v]['after'][-1]:.3f} (classes in both maps {per[v]['after_shared'][-1]:.3f})  "
+                  f"{times[-1]:.1f} s", flush=True)
     return {"views": {v: {k: stats(x) for k, x in d.items()} for v, d in per.items()},
+            "per_class": {n: {k: stats(x) for k, x in d.items() if x} for n, d in cls.items() if d["after"]},
+            "class_in_render_only_count": {n: k for n, k in only_render.items() if k},
+            "note": "mean IoU is over the classes present in the render's segmentation; a class the "
+                    "photo's segmentation lacks scores 0 whatever the flow (after_shared leaves those out)",
             "mean_iou_after": float(np.mean([x for d in per.values() for x in d["after"]])),
+            "mean_iou_after_shared": float(np.mean([x for d in per.values() for x in d["after_shared"]])),
             "mean_iou_before": float(np.mean([x for d in per.values() for x in d["before"]])),
             "time_per_flow_s": stats(times)}
 

@@ -154,6 +154,19 @@ def cmd_align(args) -> int:
     return 0
 
 
+def cmd_surrogate(args) -> int:
+    from mitsuface.project_photons import surrogate_capture
+    res = surrogate_capture(args.capture, args.run, texture_size=args.texture_size, p=args.p,
+                            warp=not args.no_warp, laplace=not args.no_laplace,
+                            template=args.template)
+    for view, r in res.items():
+        print(f"{view}: error: {r['error']}" if "error" in r else
+              f"{view}: mean IoU {r['mean_iou_before']} -> {r['mean_iou_after']}, flow "
+              f"{r['flow_s']:.1f} s, projection {r['projection_s']:.1f} s")
+    print(f"surrogate textures are in {args.run}/surrogate")
+    return 1 if any("error" in r for r in res.values()) else 0
+
+
 def cmd_landmarks(args) -> int:
     from mitsuface.detect_landmarks import detect_landmarks, draw_landmarks, load_rgb8
     lm = detect_landmarks(args.image, model=args.model)
@@ -289,6 +302,16 @@ def build_parser() -> argparse.ArgumentParser:
     al.add_argument("--template", default="makehuman")
     al.add_argument("--iters", type=int, default=0, help="sliding refinement iterations (0: joint landmark fit only)")
     al.set_defaults(func=cmd_align)
+
+    su = sub.add_parser("surrogate", help="warp each aligned photo and project it into a surrogate texture (§4.2)")
+    su.add_argument("capture", help="the capture given to 'mitsuface align'")
+    su.add_argument("--run", required=True, help="run folder of 'mitsuface align' (resumed: done views skipped)")
+    su.add_argument("--no-warp", action="store_true", help="ablation: project the unwarped photo (f = 0)")
+    su.add_argument("--no-laplace", action="store_true", help="ablation: skip the Laplace post-process of f")
+    su.add_argument("--p", type=float, default=4.0, help="specular falloff exponent (0: no falloff)")
+    su.add_argument("--texture-size", type=int, default=1024)
+    su.add_argument("--template", default="makehuman")
+    su.set_defaults(func=cmd_surrogate)
 
     f = sub.add_parser("fetch-assets", help="download the MakeHuman data and landmarker model")
     f.set_defaults(func=cmd_fetch_assets)

@@ -309,41 +309,156 @@ def save_surrogate(run_dir, view: str, tex: SurrogateTexture) -> dict:
     return paths
 
 
+def _photo_path(capture: Path, run: Path, view: str) -> Path:
+    """The photo of ``view``: the image named in ``RUN/poses/<view>.info.json``, else searched."""
+    info = run / "poses" / f"{view}.info.json"
+    if info.is_file():
+        img = Path(json.loads(info.read_text()).get("image", ""))
+        if img.is_file():
+            return img
+    for folder in (capture / "capture", capture):
+        for ext in (".jpg", ".jpeg", ".png"):
+            if (folder / f"{view}{ext}").is_file():
+                return folder / f"{view}{ext}"
+    from mitsuface.errors import InputError
+    raise InputError(f"surrogate: no photo for view '{view}' in '{capture}'")
+
+
+def _run_mesh(run: Path, t) -> Mesh:
+    """The head ``mitsuface align`` fitted (template + ``RUN/identity.json`` weights, if any)."""
+    ident = run / "identity.json"
+    if not ident.is_file():
+        return t.mesh
+    wid = np.asarray(json.loads(ident.read_text())["identity"], np.float32)
+    return t.mesh.with_vertices(t.shape(identity=wid).astype(np.float32))
+
+
+def render_segmentation(t, mesh: Mesh, camera: Camera) -> np.ndarray:
+    """Seg(I^S): ray-cast face id → template region → :func:`~mitsuface.segment_face.truth_to_seg`.
+
+    Returns (H, W) uint8 labels (:data:`~mitsuface.segment_face.SEG_CLASSES`) on the camera grid.
+    """
+    from mitsuface.render import raycast
+    from mitsuface.segment_face import truth_to_seg
+    fid = raycast(mesh, camera)["face_id"]
+    reg = np.full(fid.shape, 255, np.uint8)
+    reg[fid >= 0] = t.region[fid[fid >= 0]]
+    return truth_to_seg(reg, t.region_names)
+
+
+def class_iou(seg: np.ndarray, ref: np.ndarray) -> dict:
+    """{class name: IoU of seg vs ref} over the non-background classes present in either map."""
+    from mitsuface.segment_face import SEG_CLASSES
+    out = {}
+    for c, name in enumerate(SEG_CLASSES):
+        a, b = seg == c, ref == c
+        if c > 0 and (a | b).any():
+            out[name] = round(float((a & b).sum() / (a | b).sum()), 4)
+    return out
+
+
+def surrogate_view(photo8: np.ndarray, seg_photo, t, mesh: Mesh, camera: Camera, view: str,
+                   texture_size: int = 1024, p: float = 4.0, k: int = 8, warp: bool = True,
+                   laplace: bool = True):
+    """§4.2 for one view: flow f from Seg(I^R) to Seg(I^S), I^W = η(I^R, f), photon projection.
+
+    photo8:    (H, W, 3) uint8 sRGB photo I^R (camera.height × camera.width).
+    seg_photo: (H, W) uint8 Seg(I^R) or None (then :func:`~mitsuface.segment_face.segment_face`
+               with the render's segmentation as prior).
+    Returns ``(SurrogateTexture, warped (H, W, 3) float32 linear I^W, info dict)`` (timings in
+    seconds, per-class IoU of Seg(I^R) vs Seg(I^S) before and after warping).
+    """
+    import time
+    import cv2
+    from mitsuface.imageio import srgb_decode
+    from mitsuface import warp_flow as wf
+    times = {}
+    t0 = time.perf_counter()
+    seg_render = render_segmentation(t, mesh, camera)
+    if seg_photo is None:
+        from mitsuface.detect_landmarks import detect_landmarks
+        from mitsuface.segment_face import segment_face
+        seg_photo = segment_face(photo8, detect_landmarks(photo8), prior=seg_render)
+    times["segmentation_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    if warp:
+        f = wf.compute_flow(seg_photo, seg_render, wf.FlowParams(no_laplace=not laplace))
+    else:
+        f = np.zeros(seg_render.shape + (2,), np.float32)
+    times["flow_s"] = time.perf_counter() - t0
+    photo = srgb_decode(photo8.astype(np.float32) / 255.0).astype(np.float32)
+    warped = wf.warp_image(photo, f)
+    prev = cv2.resize(t.albedo.astype(np.float32), (texture_size, texture_size),
+                      interpolation=cv2.INTER_AREA)
+    t0 = time.perf_counter()
+    tex, cov = project_photons(warped, mesh, camera, texture_size, prev, p=p, k=k)
+    times["projection_s"] = time.perf_counter() - t0
+    before, after = class_iou(seg_photo, seg_render), class_iou(wf.warp_labels(seg_photo, f), seg_render)
+    info = {"view": view, "p": p, "k": k, "texture_size": texture_size,
+            "flow": "none (f = 0)" if not warp else ("segmentation flow" + ("" if laplace else ", no Laplace")),
+            "iou_before": before, "iou_after": after,
+            "mean_iou_before": round(float(np.mean(list(before.values()))), 4) if before else None,
+            "mean_iou_after": round(float(np.mean(list(after.values()))), 4) if after else None,
+            "max_flow_px": round(float(np.linalg.norm(f, axis=2).max()), 3),
+            "covered_texels": int((cov > 0.5).sum()),
+            **{k_: round(v, 3) for k_, v in times.items()}}
+    return SurrogateTexture(tex, cov, view), warped, info
+
+
 def surrogate_capture(capture, run, views=None, texture_size: int = 1024, p: float = 4.0,
-                      k: int = 8, template="makehuman") -> dict:
+                      k: int = 8, warp: bool = True, laplace: bool = True, template="makehuman",
+                      progress: bool = True) -> dict:
     """Project every aligned view of ``capture`` into its own surrogate texture (§4.2–4.3).
 
-    capture: folder with ``<view>.jpg`` photos; run: a run folder written by ``mitsuface align``
-    (``RUN/poses/<view>.json``: camera in the template's head frame). The geometry is the
-    template's neutral mesh; the previous texture is the template's default albedo. If
-    :mod:`mitsuface.warp_flow` is importable its flow f is not yet wired here: the photo is
-    projected unwarped (f = 0, the "no warp" ablation). Returns {view: paths}.
+    capture: synthetic subject folder, its ``capture/`` or a folder of ``<view>.jpg`` photos;
+    run: a run folder written by ``mitsuface align`` (``RUN/poses/<view>.json``: camera in the
+    head frame; ``RUN/identity.json``: the fitted head; ``RUN/segmentation/<view>_photo.png``:
+    Seg(I^R), recomputed when missing). The previous texture is the template's default albedo.
+    Writes ``RUN/surrogate/<view>.{exr,png,json}``, ``<view>_coverage.png`` and
+    ``<view>_warped.png`` (I^W). Views whose ``<view>.json`` exists are skipped (resumable); a
+    failing view is reported by name and the others go on. Returns {view: info or {"error"}}.
     """
     import cv2
-    from mitsuface.camera import Camera
+    from tqdm import tqdm
+    from mitsuface.detect_landmarks import load_rgb8
     from mitsuface.errors import InputError
-    from mitsuface.imageio import load_image
+    from mitsuface.imageio import _atomic_write, save_png
     from mitsuface.template import load_template
     capture, run = Path(capture), Path(run)
     poses = run / "poses"
     if not poses.is_dir():
         raise InputError(f"surrogate: '{poses}' missing; run 'mitsuface align' first")
     names = views or sorted(q.stem for q in poses.glob("*.json") if not q.name.endswith(".info.json"))
+    if not names:
+        raise InputError(f"surrogate: no aligned view in '{poses}'")
     t = load_template(template) if isinstance(template, str) else template
-    prev = cv2.resize(t.albedo.astype(np.float32), (texture_size, texture_size),
-                      interpolation=cv2.INTER_AREA)
+    mesh = _run_mesh(run, t)
+    (run / "surrogate").mkdir(exist_ok=True)
     out = {}
-    for view in names:
-        cam = Camera.from_json((poses / f"{view}.json").read_text())
-        photo_path = next((capture / f"{view}{ext}" for ext in (".jpg", ".png", ".exr")
-                           if (capture / f"{view}{ext}").is_file()), capture / f"{view}.jpg")
-        img = load_image(photo_path)
-        if img.shape[:2] != (cam.height, cam.width):
-            img = cv2.resize(img, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
-        tex, cov = project_photons(img, t.mesh, cam, texture_size, prev, p=p, k=k)
-        out[view] = save_surrogate(run, view, SurrogateTexture(tex, cov, view))
-        meta = {"view": view, "p": p, "k": k, "texture_size": texture_size, "flow": "none (f = 0)",
-                "covered_texels": int((cov > 0.5).sum())}
-        from mitsuface.imageio import _atomic_write
-        _atomic_write(run / "surrogate" / f"{view}.json", json.dumps(meta, indent=1).encode())
+    for view in tqdm(names, desc="surrogate", unit="view", disable=not progress):
+        meta = run / "surrogate" / f"{view}.json"
+        if meta.is_file():
+            out[view] = json.loads(meta.read_text())
+            continue
+        try:
+            cam = Camera.from_json((poses / f"{view}.json").read_text())
+            photo8 = load_rgb8(_photo_path(capture, run, view))
+            if photo8.shape[:2] != (cam.height, cam.width):
+                photo8 = cv2.resize(photo8, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
+            segf = run / "segmentation" / f"{view}_photo.png"
+            seg = cv2.imread(str(segf), cv2.IMREAD_UNCHANGED) if segf.is_file() else None
+            if seg is not None and seg.shape != (cam.height, cam.width):
+                seg = None
+            tex, warped, info = surrogate_view(photo8, seg, t, mesh, cam, view, texture_size, p, k,
+                                               warp, laplace)
+            save_surrogate(run, view, tex)
+            save_png(run / "surrogate" / f"{view}_warped.png", warped)
+            _atomic_write(meta, json.dumps(info, indent=1).encode())
+            out[view] = info
+        except Exception as exc:  # one bad view must not stop the others
+            msg = f"surrogate: view '{view}': {exc}"
+            print(f"mitsuface: {msg}", file=__import__("sys").stderr)
+            out[view] = {"view": view, "error": str(exc)}
+    if all("error" in v for v in out.values()):
+        raise InputError("; ".join(f"{v}: {r['error']}" for v, r in out.items()))
     return out

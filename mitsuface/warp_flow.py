@@ -68,7 +68,7 @@ class FlowParams:
     lambda_n: float = 1e-6
     lambda_lap: float = 0.1
     min_size: int = 16
-    iters: tuple = (400, 200, 100, 40, 20)
+    iters: tuple = (400, 200, 100, 60, 100)
     lr: tuple = (0.02, 0.02, 0.03, 0.03, 0.03)
     blur_coarse: float = 1.5
     blur_fine: float = 0.7
