@@ -21,17 +21,22 @@ Method (:func:`segment_face`), the same for photos and renders so that the two a
    gives. The eye openings and the mouth opening (holes of the tessellation) are filled from the
    eyelid contours (eye) and the inner lip contour (inner mouth). Occlusion (45° views): painter's
    order by MediaPipe's relative depth ``z``, far triangles first.
-2. **Silhouette by GrabCut** (OpenCV, colour GMMs): sure foreground = the eroded landmark-mesh
-   face, probable foreground = a band around it, sure background = far outside. GrabCut extends
-   the face to its real outline (forehead to the hairline, cheeks, ears) and stops at hair and
-   background by colour. The neck has the colour of the face, so foreground below the jaw line
-   (the lowest landmark-mesh pixel of each column, held constant beyond the mesh's ends) is cut.
-3. **Prior path** (``landmarks is None``, e.g. full profiles where the landmarker fails): the
+2. **Template projection** (:func:`template_projection`): the neutral template posed by PnP on
+   the template landmark points (focal length: best of :data:`PNP_FOCALS`) and ray-cast. It has
+   what the 2-D mesh lacks: ears, hairline, the skin/neck boundary, and true 3-D occlusion of
+   the far-side brow and eye at 45°. The inner classes are a blur-weighted vote of the mesh
+   labels and the projection (:func:`_fuse_labels`; the mouth opening from the lips' contour).
+   When a ``prior`` is given it replaces the projection.
+3. **Silhouette by GrabCut** (OpenCV, colour GMMs) seeded by mesh ∪ projection: sure foreground =
+   the eroded mesh skin and eroded projection, probable foreground = a band around them, sure
+   background = outside the dilated band and the projection's (eroded) neck. GrabCut stops at
+   hair and background by colour; the neck (face-coloured) is cut by the template's neck.
+4. **Prior path** (``landmarks is None``, e.g. full profiles where the landmarker fails): the
    ``prior`` label map (the aligned template render's segmentation from the align stage) seeds
    GrabCut (eroded prior = sure fg, dilated-prior band = probable, rest = sure bg); the result is
    clipped to the dilated prior (no neck growth) and the prior's inner regions are kept as they
    are inside the new silhouette. When both landmarks and a prior are given, the landmark path is
-   used and the silhouette is also clipped to the dilated prior.
+   used with the prior in place of the template projection.
 
 Measured by ``benchmarks/segmentation.py`` (IoU per class vs truth, 0/±45/±90°).
 """
@@ -277,37 +282,10 @@ def _largest_component(m: np.ndarray) -> np.ndarray:
     return filled.astype(bool)
 
 
-def _skin_like(image_rgb8, skin: np.ndarray, chi2: float = 11.3) -> np.ndarray:
-    """(H, W) bool: pixels within the 99 % ellipsoid of the skin seed's colour (CIE Lab)."""
-    import cv2
-    if skin.sum() < 10:
-        return np.zeros_like(skin)
-    lab = cv2.cvtColor(image_rgb8, cv2.COLOR_RGB2LAB).reshape(-1, 3).astype(np.float64)
-    x = lab[skin.ravel()]
-    mu, cov = x.mean(axis=0), np.cov(x.T) + np.eye(3)
-    d = lab - mu
-    m2 = np.einsum("ni,ij,nj->n", d, np.linalg.inv(cov), d)
-    return (m2 < chi2).reshape(skin.shape)
-
-
 def _disk(r: int):
     import cv2
     r = max(1, int(r))
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
-
-
-def _below_jaw(mesh_mask: np.ndarray) -> np.ndarray:
-    """(H, W) bool: pixels below the lowest landmark-mesh pixel of their column (the jaw/chin
-    line), held constant to the left and right of the mesh."""
-    h, w = mesh_mask.shape
-    cols = np.nonzero(mesh_mask.any(axis=0))[0]
-    if len(cols) == 0:
-        return np.zeros_like(mesh_mask)
-    low = np.full(w, -1)
-    low[cols] = h - 1 - np.argmax(mesh_mask[::-1, cols], axis=0)
-    low[: cols[0]] = low[cols[0]]
-    low[cols[-1] + 1:] = low[cols[-1]]
-    return np.arange(h)[:, None] > low[None, :]
 
 
 def _check(image_rgb8, landmarks, prior):
@@ -393,7 +371,8 @@ def _fuse_labels(mesh_labels: np.ndarray, proj_labels: np.ndarray) -> np.ndarray
 
     Two independent estimates of the same regions (the template's boundaries carried by the
     2-D landmarks, and the template posed in 3-D with true occlusion): each boundary of the
-    result lies between theirs. Pixels that both call background stay 0.
+    result lies between theirs. Pixels that both call background stay 0; the mouth opening
+    (inner lip contour) is taken from the landmarks alone.
     """
     import cv2
     score = np.stack([cv2.GaussianBlur((mesh_labels == c).astype(np.float32), (0, 0), FUSE_SIGMA)
@@ -402,6 +381,7 @@ def _fuse_labels(mesh_labels: np.ndarray, proj_labels: np.ndarray) -> np.ndarray
                       for c in range(1, len(SEG_CLASSES))])
     out = (1 + np.argmax(score, axis=0)).astype(np.uint8)
     out[(mesh_labels == 0) & (proj_labels == 0)] = 0
+    out[mesh_labels == 5] = 5     # the neutral template's mouth is closed: the lips' contour decides
     return out
 
 
