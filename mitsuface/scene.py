@@ -1,7 +1,8 @@
 """The one place where Mitsuba scenes are built: ``scenes/*.xml`` loaded with ``$param`` values.
 
 Scenes (``SCENES``): ``head_sh`` (envmap from SH), ``head_envmap`` (HDR EXR), ``head_ambient``
-(constant emitter), ``geometry`` (mesh only, for ray casting). The head mesh is written as a
+(constant emitter), ``geometry`` (mesh only, for ray casting), ``refine_geometry`` (the head emits
+its surrogate texture, no lighting; :func:`build_refine_scene`). The head mesh is written as a
 binary PLY with per-vertex UVs (split at UV seams by :meth:`Mesh.split_for_render`, v flipped to
 Mitsuba's top-left texture origin: ``v' = 1 - v``) and smooth normals of the welded mesh; the
 albedo as a linear EXR. Parameter keys of a loaded head scene: ``head.vertex_positions``,
@@ -23,7 +24,7 @@ from mitsuface.sh import clamp_radiance, sh_to_envmap
 from mitsuface.types import LightingSH, Mesh
 
 SCENE_DIR = Path(__file__).resolve().parent.parent / "scenes"
-SCENES = ("head_sh", "head_envmap", "head_ambient", "geometry")
+SCENES = ("head_sh", "head_envmap", "head_ambient", "geometry", "refine_geometry")
 #: lat-long resolution (rows) of the envmap written for SH lighting (SH is smooth; 32 suffices).
 SH_ENVMAP_HEIGHT = 32
 
@@ -163,3 +164,30 @@ def build_geometry_scene(mesh: Mesh):
     """Mesh-only scene for ray casting (``scene.ray_intersect``)."""
     with tempfile.TemporaryDirectory(prefix="mitsuface-geo-") as tmp:
         return load_scene("geometry", mesh_file=write_mesh_ply(mesh, Path(tmp) / "head.ply"))
+
+
+def build_refine_scene(mesh: Mesh, texture: np.ndarray, camera: Camera, spp: int = 8, workdir=None):
+    """Load ``scenes/refine_geometry.xml``: the head shows its surrogate texture T, unlit (§4.4).
+
+    mesh:    :class:`Mesh` (world, metres), the geometry v being refined.
+    texture: (H, W, 3) float32 linear RGB surrogate texture T of one view (lighting baked in),
+             top row first (OBJ UV convention).
+    camera:  :class:`Camera` of that view (fx == fy).
+    The head is an ``area`` emitter with radiance T and a black BSDF (no other light), so a pixel
+    is T(uv) and Ψ(v, T, L^a, T) needs no lighting; integrator ``prb_projective`` (``sppi=0``,
+    max_depth 1). Keys: ``head.vertex_positions`` (render vertices, see
+    :meth:`Mesh.split_for_render`), ``head.emitter.radiance.data``. See docs/gradients.md.
+    """
+    if not isinstance(mesh, Mesh):
+        raise TypeError(f"build_refine_scene(): expected a Mesh, got {type(mesh).__name__}")
+    texture = _check_albedo(texture)
+    if spp < 1:
+        raise ValueError(f"build_refine_scene(): spp must be >= 1, got {spp}")
+    if workdir is None:
+        with tempfile.TemporaryDirectory(prefix="mitsuface-refine-") as tmp:
+            return build_refine_scene(mesh, texture, camera, spp, workdir=tmp)
+    work = Path(workdir)
+    work.mkdir(parents=True, exist_ok=True)
+    return load_scene("refine_geometry", spp=spp, **sensor_params(camera),
+                      mesh_file=write_mesh_ply(mesh, work / "head.ply"),
+                      texture_file=save_exr(work / "texture.exr", texture))
