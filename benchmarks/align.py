@@ -1,10 +1,14 @@
 """§4.1 rigid alignment over synthetic subjects: median rotation / camera-centre / translation error per view.
 
     .venv/bin/python benchmarks/align.py --seeds 1-10 --data runs/bench-align [--size 512]
+        [--method joint crossview]
 
 Subjects come from `mitsuface synth-set` (made if missing; resumable), the alignment from
-`pipeline.align_capture` (neutral template + default albedo), errors from `evaluate.evaluate_run`.
-Writes benchmarks/results/align.json.
+`pipeline.align_capture` per method (``joint``: joint identity + pose landmark fit, no refinement;
+``crossview``: then cross-view texture sliding, `align_rigid.refine_poses_crossview`), each in
+its own run folder ``align<seed>-<method>``, errors from `evaluate.evaluate_run`. Writes
+benchmarks/results/align.json: per method medians, per seed errors and seconds per capture
+(the whole `align_capture`, segmentation and lighting included).
 """
 import argparse
 import sys
@@ -23,6 +27,7 @@ def main():
     ap.add_argument("--data", default="runs/bench-align")
     ap.add_argument("--size", type=int, default=512)
     ap.add_argument("--spp", type=int, default=32)
+    ap.add_argument("--method", nargs="+", choices=("joint", "crossview"), default=["joint"])
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "align.json"))
     a = ap.parse_args()
     from mitsuface.cli import _parse_seeds
@@ -30,33 +35,36 @@ def main():
     from mitsuface.pipeline import align_capture
     from mitsuface.synth import synthesize
     seeds, root = _parse_seeds(a.seeds), Path(a.data)
-    per_seed, times = {}, []
-    for seed in seeds:
-        subj = root / f"seed{seed:04d}"
-        if not (subj / "truth" / "subject.json").is_file():
-            synthesize(seed, subj, size=a.size, spp=a.spp, progress=False)
-        run = root / f"align{seed:04d}"
-        if not (run / "summary.json").is_file():
-            t0 = time.perf_counter()
-            align_capture(subj, run, progress=False)
-            times.append(time.perf_counter() - t0)
-        ev = evaluate_run(run, subj / "truth")
-        per_seed[seed] = {v: {k: r[k] for k in ("rotation_error_deg", "position_error_mm",
-                                                 "translation_error_mm")}
-                          for v, r in ev["views"].items()}
-        print(seed, per_seed[seed], flush=True)
     views = ("front", "left45", "right45", "left90", "right90")
-    med = {}
-    for v in views:
-        rs = [p[v] for p in per_seed.values() if v in p]
-        med[v] = {"n_aligned": len(rs), "n_seeds": len(seeds),
-                  "rotation_error_deg_median": float(np.median([r["rotation_error_deg"] for r in rs])) if rs else None,
-                  "position_error_mm_median": float(np.median([r["position_error_mm"] for r in rs])) if rs else None,
-                  "translation_error_mm_median": float(np.median([r["translation_error_mm"] for r in rs])) if rs else None}
+    per_method = {}
+    for method in a.method:
+        per_seed, times = {}, []
+        for seed in seeds:
+            subj = root / f"seed{seed:04d}"
+            if not (subj / "truth" / "subject.json").is_file():
+                synthesize(seed, subj, size=a.size, spp=a.spp, progress=False)
+            run = root / f"align{seed:04d}-{method}"
+            if not (run / "summary.json").is_file():
+                t0 = time.perf_counter()
+                align_capture(subj, run, refine="none" if method == "joint" else method,
+                              progress=False)
+                times.append(time.perf_counter() - t0)
+            ev = evaluate_run(run, subj / "truth")
+            per_seed[seed] = {v: {k: r[k] for k in ("rotation_error_deg", "position_error_mm",
+                                                     "translation_error_mm")}
+                              for v, r in ev["views"].items()}
+            print(method, seed, per_seed[seed], flush=True)
+        med = {}
+        for v in views:
+            rs = [p[v] for p in per_seed.values() if v in p]
+            med[v] = {"n_aligned": len(rs), "n_seeds": len(seeds),
+                      **{f"{k}_median": float(np.median([r[k] for r in rs])) if rs else None
+                         for k in ("rotation_error_deg", "position_error_mm", "translation_error_mm")}}
+        per_method[method] = {"median": med, "per_seed": per_seed,
+                              "seconds_per_capture_median": float(np.median(times)) if times else None}
+        print(method, med, flush=True)
     write_json(a.out, {"machine": machine(), "size": a.size, "spp": a.spp, "seeds": seeds,
-                       "median": med, "per_seed": per_seed,
-                       "seconds_per_capture_median": float(np.median(times)) if times else None})
-    print(med)
+                       "methods": per_method})
 
 
 if __name__ == "__main__":

@@ -324,3 +324,82 @@ def fit_identity_and_poses(views, template, n_identity: int = BA_N_IDENTITY,
     w[sel] = sol.x[:nk]
     return w, cams, {"identity_indices": sel.tolist(), "rms_px_before": before,
                      "rms_px_after": after, "cost": float(sol.cost), "status": int(sol.status)}
+
+
+#: Cross-view sliding (§4.1/§4.4 "texture from the previous iteration"): texture size of the
+#: per-view photon projections, sliding iterations per view and alternation rounds.
+CROSSVIEW_TEXTURE_SIZE, CROSSVIEW_ITERS, CROSSVIEW_ROUNDS = 512, 3, 1
+
+
+def project_view_texture(photo_rgb8: np.ndarray, mesh: Mesh, camera: Camera, albedo: np.ndarray,
+                         texture_size: int = CROSSVIEW_TEXTURE_SIZE):
+    """Surrogate texture of one photo on ``mesh`` from ``camera`` (photon mapping, no warp).
+
+    photo_rgb8: (H, W, 3) uint8 sRGB; albedo: (h, w, 3) float32 linear, kept where the photo
+    says nothing. Returns ``(texture (T, T, 3) float32 linear, coverage (T, T) float32 in [0, 1])``
+    (lighting baked in: render it under ambient light).
+    """
+    import cv2
+    from mitsuface.imageio import srgb_decode
+    from mitsuface.project_photons import project_photons
+    T = int(texture_size)
+    prev = cv2.resize(np.asarray(albedo, np.float32), (T, T), interpolation=cv2.INTER_AREA)
+    img = srgb_decode(np.asarray(photo_rgb8, np.float32) / 255.0).astype(np.float32)
+    tex, cov = project_photons(img, mesh, camera, T, prev)
+    # Uncovered texels: the default albedo toned to the photo's skin (per-channel median ratio
+    # over well-covered texels), so the tracker does not see a seam where the photo ends.
+    # tex = cov·photo + (1 − cov)·prev exactly (project_photons), so swapping prev is exact.
+    well = cov > 0.9
+    if well.sum() > 100:
+        gain = np.median(tex[well], 0) / np.maximum(np.median(prev[well], 0), 1e-4)
+        tex = tex + (1.0 - cov)[..., None] * (prev * gain - prev)
+    return tex.astype(np.float32), cov
+
+
+def blend_textures(textures) -> np.ndarray:
+    """Coverage-weighted mean of ``[(texture (T, T, 3), coverage (T, T))]`` (plain mean where no
+    view covers a texel: each texture's own toned fill). Returns (T, T, 3) float32 linear RGB."""
+    num = sum((c[..., None] + 1e-3) * tx for tx, c in textures)
+    den = sum(c[..., None] + 1e-3 for _, c in textures)
+    return (num / den).astype(np.float32)
+
+
+def refine_poses_crossview(views: dict, mesh: Mesh, albedo: np.ndarray, front: str = "front",
+                           iters: int = CROSSVIEW_ITERS, rounds: int = CROSSVIEW_ROUNDS,
+                           texture_size: int = CROSSVIEW_TEXTURE_SIZE):
+    """Cross-view texture sliding (§4.1 L_rigid with T = the surrogate texture of *another* view).
+
+    A texture projected from a view's own (wrong) pose and rendered from that same pose
+    reproduces the photo, so the tracker finds the photo's landmarks again and L_rigid cannot
+    move the pose; the information is in the mismatch between one view's texture and another
+    view's photo. So, as the paper orders it (front first, then the others use it):
+
+    1. T_front = photon projection of the front photo from its current pose; every other view is
+       slid (:func:`refine_pose_sliding`) rendering ``mesh`` with T_front;
+    2. T_side = coverage-weighted mean of the other views' projections from their new poses; the
+       front view is slid with T_side. ``rounds`` > 1 repeats 1–2 from the new poses.
+
+    views: ``{name: (photo (H, W, 3) uint8 sRGB, Landmarks, Camera start pose)}`` (views whose
+    photo has no landmarks must be left out); mesh: the fitted head (head frame, metres);
+    albedo: (h, w, 3) float32 linear default texture for uncovered texels.
+    Returns ``({name: Camera}, {name: [sliding diagnostics per round]})``; without a ``front``
+    view (or with it alone) the start poses are returned unchanged.
+    """
+    cams = {v: c for v, (_, _, c) in views.items()}
+    diag = {v: [] for v in views}
+    others = [v for v in views if v != front]
+    if front not in views or not others:
+        return cams, diag
+    for _ in range(max(0, int(rounds))):
+        photo, lm, _ = views[front]
+        T_front = project_view_texture(photo, mesh, cams[front], albedo, texture_size)
+        for v in others:
+            cams[v], d = refine_pose_sliding(views[v][0], mesh, T_front[0], cams[v], iters=iters,
+                                             photo_landmarks=views[v][1])
+            diag[v].append(d)
+        T_side = blend_textures([project_view_texture(views[v][0], mesh, cams[v], albedo,
+                                                      texture_size) for v in others])
+        cams[front], d = refine_pose_sliding(photo, mesh, T_side, cams[front], iters=iters,
+                                             photo_landmarks=lm)
+        diag[front].append(d)
+    return cams, diag

@@ -149,7 +149,8 @@ def cmd_evaluate(args) -> int:
 
 def cmd_align(args) -> int:
     from mitsuface.pipeline import align_capture
-    s = align_capture(args.capture, args.out, template=args.template, iters=args.iters)
+    s = align_capture(args.capture, args.out, template=args.template, iters=args.iters,
+                      refine=args.refine)
     print(f"aligned {len(s['views'])} view(s) ({', '.join(s['views'])}) into {args.out}")
     return 0
 
@@ -301,6 +302,9 @@ def build_parser() -> argparse.ArgumentParser:
     al.add_argument("--out", required=True, help="run folder (resumed if unfinished, never overwritten)")
     al.add_argument("--template", default="makehuman")
     al.add_argument("--iters", type=int, default=0, help="sliding refinement iterations (0: joint landmark fit only)")
+    al.add_argument("--refine", choices=("none", "crossview"), default="none",
+                    help="pose refinement after the joint fit: crossview = slide each view on "
+                         "another view's projected texture (README: alignment)")
     al.set_defaults(func=cmd_align)
 
     su = sub.add_parser("surrogate", help="warp each aligned photo and project it into a surrogate texture (§4.2)")

@@ -229,7 +229,7 @@ def _overlay(photo, lm, mask):
     return out
 
 
-def align_capture(capture, out, template="makehuman", iters=0, progress=True) -> dict:
+def align_capture(capture, out, template="makehuman", iters=0, refine="none", progress=True) -> dict:
     """§4.1 rigid alignment of every photo of a capture, then SH lighting over all views.
 
     Per view: MediaPipe landmarks and :func:`~mitsuface.align_rigid.initial_pose` (PnP on the
@@ -237,7 +237,10 @@ def align_capture(capture, out, template="makehuman", iters=0, progress=True) ->
     :func:`~mitsuface.align_rigid.fit_identity_and_poses` (identity weights of the shared head +
     every pose, written to ``identity.json``); with ``iters > 0`` the sliding refinement
     :func:`~mitsuface.align_rigid.refine_pose_sliding` on the fitted head (default off: on the
-    benchmark it did not help); segmentation of the photo
+    benchmark it did not help); with ``refine="crossview"`` the cross-view texture sliding
+    :func:`~mitsuface.align_rigid.refine_poses_crossview` of the fitted poses (the front photo's
+    projected texture slides the other views, theirs slide the front; README for whether it
+    helps); segmentation of the photo
     (``segment_face``) and of the aligned render (exact, from the template regions via
     ``truth_to_seg``) when :mod:`mitsuface.segment_face` exists. A view without a detectable
     face gets a pose prior when its name is ``left90``/``right90`` (the front view's pose with
@@ -314,8 +317,18 @@ def align_capture(capture, out, template="makehuman", iters=0, progress=True) ->
         _write_json_atomic(out / "identity.json", ident)
     wid = np.asarray(ident["identity"], np.float32) if ident is not None else None
     mesh = t.mesh if wid is None else t.mesh.with_vertices(t.shape(identity=wid).astype(np.float32))
-    if "front" in fitted:
-        front_cam = fitted["front"]
+    if refine not in ("none", "crossview"):
+        raise ValueError(f"align_capture(): refine must be 'none' or 'crossview', got {refine!r}")
+    crossview = {}
+    if refine == "crossview" and fitted:
+        from mitsuface.align_rigid import refine_poses_crossview
+        xv = {v[0].stem: (v[1], v[3], fitted[v[0].stem]) for v in lm_views if v[0].stem in fitted}
+        cams_xv, crossview = refine_poses_crossview(xv, mesh, t.albedo)
+        fitted_xv = dict(fitted, **cams_xv)
+    else:
+        fitted_xv = fitted
+    if "front" in fitted_xv:
+        front_cam = fitted_xv["front"]
     # 3. Per view: optional sliding refinement on the fitted head, segmentation, overlay.
     for path, photo, K, lm, cam0 in tqdm(todo, desc="align", unit="view", disable=not progress):
         view = path.stem
@@ -330,12 +343,12 @@ def align_capture(capture, out, template="makehuman", iters=0, progress=True) ->
             print(f"mitsuface: align: {msg}", file=sys.stderr)
             if prior is None:
                 continue
-        start_cam = prior if prior is not None else fitted.get(view, cam0)
+        start_cam = prior if prior is not None else fitted_xv.get(view, cam0)
         if lm is not None and iters > 0:
             cam, sliding = refine_pose_sliding(photo, mesh, t.albedo, start_cam, iters=iters,
                                                photo_landmarks=lm)
         else:
-            cam, sliding = start_cam, []
+            cam, sliding = start_cam, crossview.get(view, [])
         if view == "front":
             front_cam = cam
         mask = raycast(mesh, cam)["mask"]

@@ -122,3 +122,29 @@ def test_pose_errors_against_truth(capture):
         assert ev[view]["position_error_mm"] <= 100.0, ev[view]
 
 
+
+
+def test_own_view_texture_keeps_the_pose_true_texture_corrects_it(template):
+    """The bias that makes refine_poses_crossview slide on *another* view's texture: a photo
+    projected from a wrong pose and rendered from that pose reproduces the photo, so the sliding
+    step stays at the wrong pose; with the true texture it moves towards the truth."""
+    from mitsuface.align_rigid import (project_view_texture, refine_pose_sliding,
+                                       render_for_tracker, yawed_camera)
+    truth = Camera.orbit(0.0, 0.0, 0.55, target=(0.0, 0.0, 0.03), fov_deg=30.0, width=320, height=320)
+    photo, _ = render_for_tracker(template.mesh, template.albedo, truth)
+    wrong = yawed_camera(truth, 4.0)
+    tex, cov = project_view_texture(photo, template.mesh, wrong, template.albedo, 256)
+    assert tex.shape == (256, 256, 3) and cov.max() > 0.99 and np.isfinite(tex).all()
+    own, _ = refine_pose_sliding(photo, template.mesh, tex, wrong, iters=1)
+    good, _ = refine_pose_sliding(photo, template.mesh, template.albedo, wrong, iters=2)
+    e0 = pose_change(wrong, truth)[0]
+    assert pose_change(own, wrong)[0] < 0.5 * e0, (e0, pose_change(own, truth))
+    assert pose_change(good, truth)[0] < 0.5 * e0, (e0, pose_change(good, truth))
+
+
+def test_crossview_without_a_front_view_keeps_the_poses(template):
+    from mitsuface.align_rigid import refine_poses_crossview
+    cam = Camera.orbit(30.0, 0.0, 0.55, fov_deg=30.0, width=64, height=64)
+    cams, diag = refine_poses_crossview({"left45": (np.zeros((64, 64, 3), np.uint8), None, cam)},
+                                        template.mesh, template.albedo)
+    assert cams == {"left45": cam} and diag == {"left45": []}
