@@ -124,3 +124,26 @@ def test_refine_scene_silhouette_gradient():
     radial = lambda n, c: n * np.clip(1 - np.abs(c) / 0.35, 0, 1)[:, None]  # noqa: E731
     cos, ad, fd = _scene_fd(160, radial)
     assert cos > 0.8, cos
+
+
+def test_refine_view_reduces_photo_loss_on_synthetic_subject():
+    """Truth-camera render of a subject as I^R, T projected onto the template: L_photo drops."""
+    from mitsuface.project_photons import project_photons
+    from mitsuface.refine_geometry import Weights, photo_loss, refine_view
+    from mitsuface.render import render
+    from mitsuface.synth import coverage, make_subject, view_camera
+    from mitsuface.template import load_template
+    t = load_template("makehuman")
+    subject = make_subject(t, 1, albedo_size=256)
+    _, cam = view_camera("front", 1, 96)
+    alpha = coverage(subject.mesh, cam)[..., None]
+    photo = (alpha * render(subject.mesh, subject.albedo, cam, "ambient", spp=32)).astype(np.float32)
+    tex, _ = project_photons(photo, t.mesh, cam, 256)
+    mask = np.ones((96, 96), bool)
+    res = refine_view(t.mesh, tex, cam, photo, mask, 8, Weights())
+    assert len(res.history["L_photo"]) == 8 and res.mesh.vertices.shape == t.mesh.vertices.shape
+    before, after = photo_loss(t.mesh, tex, cam, photo, mask), photo_loss(res.mesh, tex, cam, photo, mask)
+    assert after < 0.9 * before, (before, after)
+    # the welded mesh moved, but stayed a small, regularized refinement
+    move = np.linalg.norm(res.mesh.vertices - t.mesh.vertices, axis=1)
+    assert 0 < move.max() < 0.01
