@@ -2,11 +2,15 @@
 
 (a) Known warps: procedural face labels (warp_flow.synthetic_labels) warped by random smooth
     fields (harmonic and Gaussian-bump kinds, max |g| = --max-px at --size); end-point error of
-    compute_flow inside the face (median, p90), with and without the Laplace post-process.
+    compute_flow inside the face (median, p90), with and without the Laplace post-process, and
+    split into label-boundary band (where labels constrain f) vs region interiors.
 (b) Real pipeline inputs: segment_face of a synthetic subject's capture/<view>.jpg (the photo) vs
-    the truth-camera render of the *neutral template*'s regions (truth_to_seg), i.e. the aligned
-    template render. Per-class IoU of warp_labels(seg_photo, f) vs seg_render before/after, and the
-    time per flow. Captures are shared with benchmarks/segmentation.py (--work).
+    the segmentation of the *neutral template* seen from the truth camera (the aligned template
+    render), in the variants of VARIANTS: render segmentation = ray-cast template labels
+    (truth_to_seg) or segment_face of the template's RGB render (project_photons.segment_render,
+    the same function as for the photo); photo prior = PnP template projection or the ray-cast
+    labels. Per-class IoU of warp_labels(seg_photo, f) vs seg_render before/after and the time
+    per flow. Captures are shared with benchmarks/segmentation.py (--work).
 
     .venv/bin/python benchmarks/warp_flow.py --seeds 1-5 --fields 4
 """
@@ -33,48 +37,89 @@ def stats(x) -> dict:
             "min": float(x.min()), "max": float(x.max()), "n": int(x.size)}
 
 
-def known_warps(size: int, n: int, max_px: float) -> dict:
+#: Half-width (px) of the label-boundary band in which EPE counts as "boundary" in (a).
+BAND_PX = 2
+
+
+def boundary_band(labels: np.ndarray, r: int) -> np.ndarray:
+    """(H, W) bool: pixels within r px (Chebyshev) of a 4-neighbour label change."""
+    import cv2
+    from mitsuface.warp_flow import dirichlet_mask
+    m = dirichlet_mask(labels).astype(np.uint8)
+    return cv2.dilate(m, np.ones((2 * r + 1, 2 * r + 1), np.uint8)).astype(bool)
+
+
+def known_warps(size: int, n: int, max_px: float, params) -> dict:
     from dataclasses import replace
     from mitsuface import warp_flow as wf
     out = {}
     for kind in ("harmonic", "bumps"):
         med, p90, med_nl, p90_nl, times = [], [], [], [], []
+        split = {k: {"boundary": [], "interior": []} for k in ("laplace", "no_laplace")}
         for seed in range(n):
             g = wf.smooth_flow(size, max_px, seed, kind)
             photo, render = wf.synthetic_labels(size), wf.synthetic_labels(size, g)
             t0 = time.perf_counter()
-            f0 = wf.optimise_flow(photo, render, wf.FlowParams())
+            f0 = wf.optimise_flow(photo, render, params)
             t1 = time.perf_counter()
             f = wf.laplace_postprocess(f0, photo)
             times.append([t1 - t0, time.perf_counter() - t1])
             face = render > 0
+            bnd = face & boundary_band(render, BAND_PX)
             for ff, m, p in ((f, med, p90), (f0, med_nl, p90_nl)):
                 e = np.linalg.norm(ff - g, axis=2)[face]
                 m.append(float(np.median(e)))
                 p.append(float(np.percentile(e, 90)))
+            for ff, key in ((f, "laplace"), (f0, "no_laplace")):
+                e = np.linalg.norm(ff - g, axis=2)
+                split[key]["boundary"].append(float(np.median(e[bnd])))
+                split[key]["interior"].append(float(np.median(e[face & ~bnd])))
             print(f"{kind} seed {seed}: EPE median {med[-1]:.3f} p90 {p90[-1]:.3f} "
-                  f"(no_laplace {med_nl[-1]:.3f}) {times[-1][0]:.1f}+{times[-1][1]:.2f} s", flush=True)
+                  f"(no_laplace {med_nl[-1]:.3f}); boundary/interior "
+                  f"{split['laplace']['boundary'][-1]:.3f}/{split['laplace']['interior'][-1]:.3f} "
+                  f"(no_laplace {split['no_laplace']['boundary'][-1]:.3f}/"
+                  f"{split['no_laplace']['interior'][-1]:.3f}) "
+                  f"{times[-1][0]:.1f}+{times[-1][1]:.2f} s", flush=True)
         out[kind] = {"epe_median_px": stats(med), "epe_p90_px": stats(p90),
                      "no_laplace_epe_median_px": stats(med_nl),
                      "no_laplace_epe_p90_px": stats(p90_nl),
+                     **{f"{'' if k == 'laplace' else 'no_laplace_'}epe_median_{r}_px": stats(x)
+                        for k, d in split.items() for r, x in d.items()},
                      "time_opt_s": stats([t[0] for t in times]),
                      "time_laplace_s": stats([t[1] for t in times])}
+    out["note"] = (f"boundary = face pixels within {BAND_PX} px of a label change of the render "
+                   "labels (where L_seg constrains f, normal component); interior = the rest of "
+                   "the face. Inside a uniform region the labels carry no information about f: "
+                   "the optimiser fills it by the Δ₅ₓ₅ prior and the Laplace post-process by the "
+                   "harmonic interpolant of the boundary values, so a non-harmonic field "
+                   "(Gaussian bumps) is unobservable there and its interior EPE measures the prior")
     return out
 
 
-def photo_vs_render(seeds, size: int, spp: int, work: str) -> dict:
-    import cv2  # noqa: F401
+#: (photo segmentation prior, render segmentation) variants of (b). "template": segment_face's
+#: own PnP template projection; "raycast": the aligned template's ray-cast labels (truth_to_seg,
+#: what the pipeline passes as prior); render "segment_face": project_photons.segment_render.
+VARIANTS = {"photo_template__render_raycast": ("template", "raycast"),
+            "photo_template__render_segment_face": ("template", "segment_face"),
+            "photo_raycast__render_raycast": ("raycast", "raycast"),
+            "photo_raycast__render_segment_face": ("raycast", "segment_face")}
+
+
+def photo_vs_render(seeds, size: int, spp: int, work: str, params, variants=tuple(VARIANTS)) -> dict:
     from mitsuface.camera import Camera
     from mitsuface.detect_landmarks import detect_landmarks, load_rgb8
+    from mitsuface.project_photons import segment_render
     from mitsuface.segment_face import SEG_CLASSES, segment_face
     from mitsuface.synth import synthesize
     from mitsuface.template import load_template
     from mitsuface import warp_flow as wf
     t = load_template("makehuman")
-    per = {v: {"before": [], "after": [], "after_shared": []} for v in VIEWS}
-    cls = {n: {"before": [], "after": []} for n in SEG_CLASSES[1:]}
-    only_render = {n: 0 for n in SEG_CLASSES[1:]}
-    times = []
+    res = {}
+    acc = {k: {"per": {v: {"before": [], "after": [], "after_shared": []} for v in VIEWS},
+               "cls": {n: {"before": [], "after": []} for n in SEG_CLASSES[1:]},
+               "only_render": {n: 0 for n in SEG_CLASSES[1:]}, "times": [], "render_source": {}}
+           for k in variants}
+    warm = False
     for s in seeds:
         cap = Path(work) / f"seed{s:04d}_{size}_{spp}"
         if not (cap / "truth" / "subject.json").is_file():
@@ -82,36 +127,68 @@ def photo_vs_render(seeds, size: int, spp: int, work: str) -> dict:
         views = json.loads((cap / "truth" / "views.json").read_text())
         for v in VIEWS:
             img = load_rgb8(cap / "capture" / f"{v}.jpg")
-            seg_render = template_prior(t, Camera.from_json(views[v]["camera"]))
-            seg_photo = segment_face(img, detect_landmarks(img), None)
-            wf.compute_flow(seg_photo[:64, :64], seg_render[:64, :64]) if not times else None  # JIT warm-up
+            cam = Camera.from_json(views[v]["camera"])
+            lm = detect_landmarks(img)
+            raycast = template_prior(t, cam)
+            renders = {"raycast": (raycast, "raycast")}
             t0 = time.perf_counter()
-            f = wf.compute_flow(seg_photo, seg_render)
-            times.append(time.perf_counter() - t0)
-            warped = wf.warp_labels(seg_photo, f)
-            present = [c for c in range(1, len(SEG_CLASSES)) if (seg_render == c).any()]
-            shared = [c for c in present if (seg_photo == c).any()]
-            for c in present:
-                if c not in shared:
-                    only_render[SEG_CLASSES[c]] += 1
-            for key, sp in (("before", seg_photo), ("after", warped)):
-                ious = {c: iou(sp == c, seg_render == c) for c in present}
-                per[v][key].append(float(np.mean(list(ious.values()))))
-                for c, x in ious.items():
-                    cls[SEG_CLASSES[c]][key].append(x)
-            per[v]["after_shared"].append(float(np.mean([iou(warped == c, seg_render == c) for c in shared])))
-            print(f"seed {s} {v}: mean IoU before {per[v]['before'][-1]:.3f} after "
-                  f"{per[v]['after'][-1]:.3f} (classes in both maps {per[v]['after_shared'][-1]:.3f})  "
-                  f"{times[-1]:.1f} s", flush=True)
-    return {"views": {v: {k: stats(x) for k, x in d.items()} for v, d in per.items()},
-            "per_class": {n: {k: stats(x) for k, x in d.items() if x} for n, d in cls.items() if d["after"]},
-            "class_in_render_only_count": {n: k for n, k in only_render.items() if k},
-            "note": "mean IoU is over the classes present in the render's segmentation; a class the "
-                    "photo's segmentation lacks scores 0 whatever the flow (after_shared leaves those out)",
+            if any(VARIANTS[k][1] == "segment_face" for k in variants):
+                renders["segment_face"] = segment_render(t, t.mesh, cam, "ambient", spp=spp)
+            t_render_seg = time.perf_counter() - t0
+            photos = {"template": lambda: segment_face(img, lm, None),
+                      "raycast": lambda: segment_face(img, lm, raycast)}
+            photo_cache = {}
+            for key in variants:
+                pk, rk = VARIANTS[key]
+                if pk not in photo_cache:
+                    photo_cache[pk] = photos[pk]()
+                seg_photo = photo_cache[pk]
+                seg_render, source = renders[rk]
+                a = acc[key]
+                a["render_source"][f"{s}/{v}"] = source
+                if not warm:  # JIT warm-up
+                    wf.compute_flow(seg_photo[:64, :64], seg_render[:64, :64], params)
+                    warm = True
+                t0 = time.perf_counter()
+                f = wf.compute_flow(seg_photo, seg_render, params)
+                a["times"].append(time.perf_counter() - t0)
+                warped = wf.warp_labels(seg_photo, f)
+                present = [c for c in range(1, len(SEG_CLASSES)) if (seg_render == c).any()]
+                shared = [c for c in present if (seg_photo == c).any()]
+                for c in present:
+                    if c not in shared:
+                        a["only_render"][SEG_CLASSES[c]] += 1
+                for kk, sp in (("before", seg_photo), ("after", warped)):
+                    ious = {c: iou(sp == c, seg_render == c) for c in present}
+                    a["per"][v][kk].append(float(np.mean(list(ious.values()))))
+                    for c, x in ious.items():
+                        a["cls"][SEG_CLASSES[c]][kk].append(x)
+                a["per"][v]["after_shared"].append(
+                    float(np.mean([iou(warped == c, seg_render == c) for c in shared])))
+                print(f"seed {s} {v} {key} ({source}): mean IoU before {a['per'][v]['before'][-1]:.3f} "
+                      f"after {a['per'][v]['after'][-1]:.3f} (shared {a['per'][v]['after_shared'][-1]:.3f}) "
+                      f"{a['times'][-1]:.1f} s (render seg {t_render_seg:.1f} s)", flush=True)
+    for key, a in acc.items():
+        per = a["per"]
+        res[key] = {
+            "photo_prior": VARIANTS[key][0], "render_segmentation": VARIANTS[key][1],
+            "views": {v: {k: stats(x) for k, x in d.items()} for v, d in per.items()},
+            "per_class": {n: {k: stats(x) for k, x in d.items() if x}
+                          for n, d in a["cls"].items() if d["after"]},
+            "class_in_render_only_count": {n: k for n, k in a["only_render"].items() if k},
+            "render_segmentation_source_counts": {src: list(a["render_source"].values()).count(src)
+                                                  for src in set(a["render_source"].values())},
             "mean_iou_after": float(np.mean([x for d in per.values() for x in d["after"]])),
             "mean_iou_after_shared": float(np.mean([x for d in per.values() for x in d["after_shared"]])),
             "mean_iou_before": float(np.mean([x for d in per.values() for x in d["before"]])),
-            "time_per_flow_s": stats(times)}
+            "time_per_flow_s": stats(a["times"])}
+    res["note"] = ("mean IoU is over the classes present in the render's segmentation; a class the "
+                   "photo's segmentation lacks scores 0 whatever the flow (after_shared leaves those "
+                   "out). Render = neutral template from the truth camera (the aligned pose), "
+                   "template albedo, ambient light. The pipeline (align → surrogate) segments the "
+                   "photo with prior = raycast labels and, since this change, the render with "
+                   "segment_face (photo_raycast__render_segment_face)")
+    return res
 
 
 def main(argv=None) -> int:
@@ -123,17 +200,22 @@ def main(argv=None) -> int:
     ap.add_argument("--spp", type=int, default=16)
     ap.add_argument("--fields", type=int, default=4, help="random fields per kind in (a)")
     ap.add_argument("--max-px", type=float, default=25.0, help="max |g| in (a), pixels")
-    ap.add_argument("--skip", choices=("known", "photo"), default=None)
+    ap.add_argument("--skip", choices=("known", "photo"), default=None,
+                    help="skip one part; the other part's results already in --out are kept")
     ap.add_argument("--work", default="runs/bench/segment_captures")
     ap.add_argument("--out", default="benchmarks/results/warp_flow.json")
     args = ap.parse_args(argv)
-    res = {"machine": machine(), "size": args.size, "params": FlowParams().__dict__}
+    params = FlowParams()
+    out = Path(args.out)
+    res = json.loads(out.read_text()) if args.skip and out.is_file() else {}
+    res.update({"machine": machine(), "size": args.size, "params": params.__dict__})
     if args.skip != "known":
-        res["known_warps"] = {"max_px": args.max_px, **known_warps(args.size, args.fields, args.max_px)}
+        res["known_warps"] = {"max_px": args.max_px,
+                              **known_warps(args.size, args.fields, args.max_px, params)}
     if args.skip != "photo":
         res["photo_vs_template_render"] = {"seeds": args.seeds, "spp": args.spp,
                                            **photo_vs_render(_parse_seeds(args.seeds), args.size,
-                                                             args.spp, args.work)}
+                                                             args.spp, args.work, params)}
     res["peak_rss_mib"] = peak_rss_mib()
     print(f"wrote {write_json(args.out, res)}")
     return 0

@@ -346,6 +346,29 @@ def render_segmentation(t, mesh: Mesh, camera: Camera) -> np.ndarray:
     return truth_to_seg(reg, t.region_names)
 
 
+def segment_render(t, mesh: Mesh, camera: Camera, lighting="ambient", spp: int = 16):
+    """Seg(I^S) by the photo's own segmenter: :func:`~mitsuface.segment_face.segment_face` of an
+    RGB render of ``mesh`` with the template albedo, prior = :func:`render_segmentation`.
+
+    §4.2 segments photo and render with the same function so that the two are commensurate:
+    the ray-cast labels show template regions a photo segmentation never finds (the parted
+    lips' ``inner_mouth`` sliver of the neutral template), which no flow can match.
+    lighting: "ambient" or a :class:`~mitsuface.types.LightingSH` (the run's estimate).
+    Returns ``((H, W) uint8 labels, source)`` with source "segment_face" or, when no face is
+    found on the render (landmarker fails, e.g. profiles), "raycast" (the prior itself).
+    """
+    from mitsuface.detect_landmarks import detect_landmarks
+    from mitsuface.imageio import linear_to_srgb8
+    from mitsuface.render import render
+    from mitsuface.segment_face import segment_face
+    prior = render_segmentation(t, mesh, camera)
+    img8 = linear_to_srgb8(render(mesh, t.albedo, camera, lighting, spp=spp))
+    lm = detect_landmarks(img8)
+    if lm is None or not (prior > 0).any():
+        return prior, "raycast"
+    return segment_face(img8, lm, prior=prior), "segment_face"
+
+
 def class_iou(seg: np.ndarray, ref: np.ndarray) -> dict:
     """{class name: IoU of seg vs ref} over the non-background classes present in either map."""
     from mitsuface.segment_face import SEG_CLASSES
@@ -364,7 +387,9 @@ def surrogate_view(photo8: np.ndarray, seg_photo, t, mesh: Mesh, camera: Camera,
 
     photo8:    (H, W, 3) uint8 sRGB photo I^R (camera.height × camera.width).
     seg_photo: (H, W) uint8 Seg(I^R) or None (then :func:`~mitsuface.segment_face.segment_face`
-               with the render's segmentation as prior).
+               with the render's ray-cast labels as prior).
+    Seg(I^S) is :func:`segment_render` (segment_face of the template's ambient RGB render, the
+    ray-cast labels where no face is detected on it); ``info["render_segmentation"]`` says which.
     Returns ``(SurrogateTexture, warped (H, W, 3) float32 linear I^W, info dict)`` (timings in
     seconds, per-class IoU of Seg(I^R) vs Seg(I^S) before and after warping).
     """
@@ -374,11 +399,12 @@ def surrogate_view(photo8: np.ndarray, seg_photo, t, mesh: Mesh, camera: Camera,
     from mitsuface import warp_flow as wf
     times = {}
     t0 = time.perf_counter()
-    seg_render = render_segmentation(t, mesh, camera)
+    seg_render, render_source = segment_render(t, mesh, camera)
     if seg_photo is None:
         from mitsuface.detect_landmarks import detect_landmarks
         from mitsuface.segment_face import segment_face
-        seg_photo = segment_face(photo8, detect_landmarks(photo8), prior=seg_render)
+        seg_photo = segment_face(photo8, detect_landmarks(photo8),
+                                 prior=render_segmentation(t, mesh, camera))
     times["segmentation_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     if warp:
@@ -395,6 +421,7 @@ def surrogate_view(photo8: np.ndarray, seg_photo, t, mesh: Mesh, camera: Camera,
     times["projection_s"] = time.perf_counter() - t0
     before, after = class_iou(seg_photo, seg_render), class_iou(wf.warp_labels(seg_photo, f), seg_render)
     info = {"view": view, "p": p, "k": k, "texture_size": texture_size,
+            "render_segmentation": render_source,
             "flow": "none (f = 0)" if not warp else ("segmentation flow" + ("" if laplace else ", no Laplace")),
             "iou_before": before, "iou_after": after,
             "mean_iou_before": round(float(np.mean(list(before.values()))), 4) if before else None,

@@ -384,6 +384,30 @@ def compute_flow(seg_photo: np.ndarray, seg_render: np.ndarray,
     return f if params.no_laplace else laplace_postprocess(f, seg_photo)
 
 
+def compute_flow_at(seg_photo: np.ndarray, seg_render: np.ndarray, max_side: int,
+                    params: FlowParams = FlowParams()) -> np.ndarray:
+    """:func:`compute_flow` on label maps nearest-downsampled so the long side is ≤ ``max_side``,
+    f then bilinearly upsampled to the input grid (values × the scale). (H, W, 2) float32 px.
+
+    For photos larger than the flow needs (e.g. 1024 px photos, flow at 512): L_seg and the
+    Laplace solve cost grow with the pixel count, and f is smooth, so it loses little.
+    """
+    import cv2
+    seg_photo = check_labels(seg_photo, "compute_flow_at(): seg_photo")
+    seg_render = check_labels(seg_render, "compute_flow_at(): seg_render")
+    h, w = seg_render.shape
+    s = max(h, w) / max_side
+    if s <= 1.0:
+        return compute_flow(seg_photo, seg_render, params)
+    hs, ws = max(8, round(h / s)), max(8, round(w / s))
+    small = [cv2.resize(x, (ws, hs), interpolation=cv2.INTER_NEAREST) for x in (seg_photo, seg_render)]
+    f = compute_flow(small[0], small[1], params)
+    up = cv2.resize(f, (w, h), interpolation=cv2.INTER_LINEAR)
+    up[..., 0] *= w / ws
+    up[..., 1] *= h / hs
+    return up.astype(np.float32)
+
+
 # ---------------------------------------------------------------------------- synthetic truth
 #: Procedural face: (label, centre (x, y), semi-axes (a, b)) in units of the image size, drawn in
 #: order (later ellipses on top). Labels index :data:`SEG_CLASSES`.

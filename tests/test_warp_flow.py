@@ -114,3 +114,35 @@ def test_flow_recovery_epe(recovered):
     epe0 = np.linalg.norm(g, axis=2)[face]
     assert np.median(epe0) > 1.0 and np.percentile(epe0, 90) > 2.0
     assert np.median(epe) <= 0.5, np.median(epe)
+
+
+def _band(labels, r=2):
+    import cv2
+    m = wf.dirichlet_mask(labels).astype(np.uint8)
+    return cv2.dilate(m, np.ones((2 * r + 1, 2 * r + 1), np.uint8)).astype(bool)
+
+
+def test_bump_field_recovered_on_label_boundaries():
+    """A non-harmonic (Gaussian-bump) warp, max 8 px at 128²: where the labels constrain f
+    (within 2 px of a label change) the flow recovers it to ≤ 0.5 px median; region interiors
+    are unobservable from labels and are not asserted."""
+    size = 128
+    g = wf.smooth_flow(size, 8.0, seed=1, kind="bumps")
+    photo, render = wf.synthetic_labels(size), wf.synthetic_labels(size, g)
+    band = (render > 0) & _band(render)
+    assert np.median(np.linalg.norm(g, axis=2)[band]) > 1.0
+    f = wf.compute_flow(photo, render)
+    assert np.median(np.linalg.norm(f - g, axis=2)[band]) <= 0.5
+
+
+def test_compute_flow_at_lower_resolution_recovers_warp():
+    """Flow at 128 for 256² label maps, f upsampled ×2: median EPE ≤ 1 px (0.5 px at 128)."""
+    size = 256
+    g = wf.smooth_flow(size, 16.0, seed=1, kind="harmonic")
+    photo, render = wf.synthetic_labels(size), wf.synthetic_labels(size, g)
+    f = wf.compute_flow_at(photo, render, 128)
+    assert f.shape == (size, size, 2)
+    face = render > 0
+    assert np.median(np.linalg.norm(g, axis=2)[face]) > 2.0
+    assert np.median(np.linalg.norm(f - g, axis=2)[face]) <= 1.0
+    assert (wf.warp_labels(photo, f) == render).mean() > 0.99
