@@ -40,6 +40,8 @@ where the truth camera projects the subject's points, and that offset is subject
 leave-one-out per-landmark bias correction gains < 0.8°). Stable-point subsets (no face oval, no
 lips, no lower face) and robust losses change the median by < 0.5° either way. The joint identity
 fit gains a little (3.3/3.5/4.3° → see README); sliding on the neutral template loses (3.3° → 3.7°).
+Cross-view texture sliding (:func:`refine_poses_crossview`) on the joint fit, same seeds, medians
+front / ±45°: 2.53 / 3.67 / 3.65° → 2.96 / 4.29 / 2.70° (not adopted by ``align_capture``).
 
 Units: rotations in degrees at the API, positions in metres (diagnostics in mm), pixels in the
 OpenCV convention of :mod:`mitsuface.camera`.

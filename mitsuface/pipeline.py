@@ -267,6 +267,8 @@ def align_capture(capture, out, template="makehuman", iters=0, refine="none", pr
     from mitsuface.render import raycast
     from mitsuface.template import load_template
     from mitsuface.types import Landmarks
+    if refine not in ("none", "crossview"):
+        raise ValueError(f"align_capture(): refine must be 'none' or 'crossview', got {refine!r}")
     capture, out = Path(capture), Path(out)
     imgs, intr = _capture_images(capture)
     if (out / "summary.json").exists():
@@ -317,8 +319,6 @@ def align_capture(capture, out, template="makehuman", iters=0, refine="none", pr
         _write_json_atomic(out / "identity.json", ident)
     wid = np.asarray(ident["identity"], np.float32) if ident is not None else None
     mesh = t.mesh if wid is None else t.mesh.with_vertices(t.shape(identity=wid).astype(np.float32))
-    if refine not in ("none", "crossview"):
-        raise ValueError(f"align_capture(): refine must be 'none' or 'crossview', got {refine!r}")
     crossview = {}
     if refine == "crossview" and fitted:
         from mitsuface.align_rigid import refine_poses_crossview
