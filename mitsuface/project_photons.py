@@ -388,8 +388,9 @@ def surrogate_view(photo8: np.ndarray, seg_photo, t, mesh: Mesh, camera: Camera,
     photo8:    (H, W, 3) uint8 sRGB photo I^R (camera.height × camera.width).
     seg_photo: (H, W) uint8 Seg(I^R) or None (then :func:`~mitsuface.segment_face.segment_face`
                with the render's ray-cast labels as prior).
-    Seg(I^S) is :func:`segment_render` (segment_face of the template's ambient RGB render, the
-    ray-cast labels where no face is detected on it); ``info["render_segmentation"]`` says which.
+    Seg(I^S) is the ray-cast labels (:func:`render_segmentation`). :func:`segment_render` (the
+    same segment_face as the photo) helps only when the photo is segmented without the ray-cast
+    prior, not with it (the align stage's ``RUN/segmentation``): benchmarks/warp_flow.py.
     Returns ``(SurrogateTexture, warped (H, W, 3) float32 linear I^W, info dict)`` (timings in
     seconds, per-class IoU of Seg(I^R) vs Seg(I^S) before and after warping).
     """
@@ -399,12 +400,11 @@ def surrogate_view(photo8: np.ndarray, seg_photo, t, mesh: Mesh, camera: Camera,
     from mitsuface import warp_flow as wf
     times = {}
     t0 = time.perf_counter()
-    seg_render, render_source = segment_render(t, mesh, camera)
+    seg_render, render_source = render_segmentation(t, mesh, camera), "raycast"
     if seg_photo is None:
         from mitsuface.detect_landmarks import detect_landmarks
         from mitsuface.segment_face import segment_face
-        seg_photo = segment_face(photo8, detect_landmarks(photo8),
-                                 prior=render_segmentation(t, mesh, camera))
+        seg_photo = segment_face(photo8, detect_landmarks(photo8), prior=seg_render)
     times["segmentation_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     if warp:
