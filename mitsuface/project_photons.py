@@ -88,47 +88,22 @@ def uv_rasterize(mesh: Mesh, size: int, gutter: float = GUTTER_TEXELS):
     size = int(size)
     if size < 1:
         raise ValueError(f"uv_rasterize(): size must be positive, got {size}")
-    tri = mesh.uv[mesh.face_uv].astype(np.float64)
-    x = tri[..., 0] * size          # texel-centre coordinates: col + 0.5
-    y = (1.0 - tri[..., 1]) * size  # row + 0.5
-    cross = (x[:, 1] - x[:, 0]) * (y[:, 2] - y[:, 0]) - (x[:, 2] - x[:, 0]) * (y[:, 1] - y[:, 0])
+    from mitsuface.uv_raster import texel_candidates, uv_triangles
+    x, y, cross = uv_triangles(mesh, size)
     # Heights of the triangle over each edge (edge i is opposite corner i), texels.
     elen = np.stack([np.hypot(x[:, 2] - x[:, 1], y[:, 2] - y[:, 1]),
                      np.hypot(x[:, 0] - x[:, 2], y[:, 0] - y[:, 2]),
                      np.hypot(x[:, 1] - x[:, 0], y[:, 1] - y[:, 0])], axis=1)
     height = np.abs(cross)[:, None] / np.maximum(elen, 1e-12)
     g = float(gutter)
-    c0 = np.clip(np.floor(x.min(1) - 0.5 - g), 0, size - 1).astype(np.int64)
-    c1 = np.clip(np.ceil(x.max(1) - 0.5 + g), 0, size - 1).astype(np.int64)
-    r0 = np.clip(np.floor(y.min(1) - 0.5 - g), 0, size - 1).astype(np.int64)
-    r1 = np.clip(np.ceil(y.max(1) - 0.5 + g), 0, size - 1).astype(np.int64)
-    keep = np.nonzero(np.abs(cross) > 1e-12)[0]
-    bw, bh = c1 - c0 + 1, r1 - r0 + 1
-    n_pix = bw * bh
     best = np.full(size * size, -np.inf)
     face = np.full(size * size, -1, np.int32)
     bary = np.zeros((size * size, 3), np.float32)
-    budget, start = 1 << 21, 0
-    while start < len(keep):
-        csum = np.cumsum(n_pix[keep[start:]])
-        stop = start + max(1, int(np.searchsorted(csum, budget, side="right")))
-        f = keep[start:stop]
-        start = stop
-        counts = n_pix[f]
-        fi = np.repeat(np.arange(len(f)), counts)
-        local = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
-        fw = bw[f][fi]
-        cols = c0[f][fi] + local % fw
-        rows = r0[f][fi] + local // fw
-        px, py = cols + 0.5, rows + 0.5
-        xf, yf, af = x[f][fi], y[f][fi], cross[f][fi]
-        w0 = ((xf[:, 1] - px) * (yf[:, 2] - py) - (xf[:, 2] - px) * (yf[:, 1] - py)) / af
-        w1 = ((xf[:, 2] - px) * (yf[:, 0] - py) - (xf[:, 0] - px) * (yf[:, 2] - py)) / af
-        w = np.stack([w0, w1, 1.0 - w0 - w1], axis=1)
-        score = (w * height[f][fi]).min(1)          # signed distance to the triangle, texels
+    for fpair, rows, cols, w in texel_candidates(x, y, cross, size, gutter=g, budget=1 << 21):
+        score = (w * height[fpair]).min(1)          # signed distance to the triangle, texels
         ok = score >= -g
         lin = (rows * size + cols)[ok]
-        score, w, fid = score[ok], w[ok], f[fi[ok]]
+        score, w, fid = score[ok], w[ok], fpair[ok]
         order = np.lexsort((-score, lin))           # per texel, deepest first
         lin, score, w, fid = lin[order], score[order], w[order], fid[order]
         first = np.ones(len(lin), bool)

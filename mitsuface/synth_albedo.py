@@ -127,43 +127,13 @@ def uv_face_index(mesh: Mesh, size: int) -> np.ndarray:
     size = int(size)
     if size <= 0:
         raise InputError(f"uv_face_index(): size must be positive, got {size}")
+    from mitsuface.uv_raster import texel_candidates, uv_triangles
     out = np.full((size, size), -1, np.int32)
-    tri = mesh.uv[mesh.face_uv].astype(np.float64)            # (F, 3, 2)
-    x = tri[..., 0] * size                                     # texel-centre coords: c + 0.5
-    y = (1.0 - tri[..., 1]) * size
-    area = ((x[:, 1] - x[:, 0]) * (y[:, 2] - y[:, 0])
-            - (x[:, 2] - x[:, 0]) * (y[:, 1] - y[:, 0]))
-    c0 = np.clip(np.floor(x.min(1) - 0.5), 0, size - 1).astype(np.int64)
-    c1 = np.clip(np.ceil(x.max(1) - 0.5), 0, size - 1).astype(np.int64)
-    r0 = np.clip(np.floor(y.min(1) - 0.5), 0, size - 1).astype(np.int64)
-    r1 = np.clip(np.ceil(y.max(1) - 0.5), 0, size - 1).astype(np.int64)
-    keep = np.nonzero((np.abs(area) > 1e-12) & (c1 >= c0) & (r1 >= r0))[0]
-    bw, bh = c1 - c0 + 1, r1 - r0 + 1
-    n_pix = bw * bh
-    # Process faces in chunks of bounded (face, texel) pairs; order is preserved so the
-    # highest face index wins deterministically.
-    budget = 1 << 22
-    start = 0
-    while start < len(keep):
-        csum = np.cumsum(n_pix[keep[start:]])
-        stop = start + max(1, int(np.searchsorted(csum, budget, side="right")))
-        f = keep[start:stop]
-        start = stop
-        counts = n_pix[f]
-        fi = np.repeat(np.arange(len(f)), counts)
-        local = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
-        fw = bw[f][fi]
-        cols = c0[f][fi] + local % fw
-        rows = r0[f][fi] + local // fw
-        px, py = cols + 0.5, rows + 0.5
-        xf, yf, af = x[f][fi], y[f][fi], area[f][fi]
-        # Barycentric coordinates of the texel centre (signed areas / face area).
-        w0 = ((xf[:, 1] - px) * (yf[:, 2] - py) - (xf[:, 2] - px) * (yf[:, 1] - py)) / af
-        w1 = ((xf[:, 2] - px) * (yf[:, 0] - py) - (xf[:, 0] - px) * (yf[:, 2] - py)) / af
-        w2 = 1.0 - w0 - w1
-        eps = -1e-9
-        inside = (w0 >= eps) & (w1 >= eps) & (w2 >= eps)
-        out[rows[inside], cols[inside]] = f[fi[inside]]
+    x, y, area = uv_triangles(mesh, size)
+    # Chunks come in face order, so the highest face index wins deterministically.
+    for face, rows, cols, w in texel_candidates(x, y, area, size):
+        inside = (w >= -1e-9).all(1)
+        out[rows[inside], cols[inside]] = face[inside]
     return out
 
 
