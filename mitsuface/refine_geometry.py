@@ -15,7 +15,24 @@ not a BSDF: docs/gradients.md, "Surrogate-texture scene"). The objective of one 
   (uniform one-ring Laplacian of the *displacements*, not of the positions: smooth
   displacements are cheap, the features of v⁰ are kept).
 
-L_sem (the segmentation-flow term), the multi-view schedule and camera refinement are not here yet.
+§4.3 adds the segmentation-flow term L_sem^k (:func:`sample_points`, :func:`sem_targets`,
+:func:`L_sem`), §4.4 sums the per-view terms over views with one shared v (:func:`refine_views`)
+inside an outer schedule (:func:`refine_schedule`: front view first, then all views, re-align /
+re-flow / re-project between outer iterations). Camera refinement is not here yet.
+
+L_sem sign convention
+---------------------
+:func:`mitsuface.warp_flow.compute_flow` ``(seg_photo, seg_render_k)`` returns f on the render
+grid with ``η(1(Seg(I^R)), f)(x) = 1(Seg(I^R))(x + f(x)) ≈ 1(Seg(I^{S,k}))(x)``: what the render
+shows at pixel x the photo shows at x + f(x). So the surface point seen at render pixel x_j should
+move to x_j + f(x_j), and with *this* f
+
+    L_sem^k(v) = 1/J Σ_j ‖Ψ̃(v_j) − Ψ̃(v^k_j) − f(x_j)‖²,   Ψ̃(v^k_j) = x_j (the pixel centre).
+
+The paper writes "+ f^k_j" with f^k the flow that warps 1(Seg(I^{S,k})) *to* 1(Seg(I^R)), the
+opposite direction; to first order f^k = −f, the same objective. The target pixel
+x_j + f(x_j) is precomputed (:func:`sem_targets`); tests/test_refine_geometry.py checks that a
+photo segmentation shifted by +d px moves the optimum's projections by +d.
 
 Vertex arrays in Dr.Jit are flat ``mi.Float`` of length 3V (x0 y0 z0 x1 …), world space, metres,
 welded vertices (:class:`mitsuface.types.Mesh`); the render mesh is split at UV seams and gets its
@@ -52,12 +69,54 @@ class OneRing:
 
 @dataclass(frozen=True)
 class Weights:
-    """Weights of the terms of E(v) and the Adam step (metres per iteration, roughly)."""
+    """Weights of the terms of E(v) and the Adam step (metres per iteration, roughly).
+
+    sem weighs L_sem (px², so ~1e-3 puts a 3 px flow on the scale of a 0.01 L_photo);
+    views_scale_regularizers multiplies edge and laplace by the number of views (§4.4: balance the
+    forces of several views).
+    """
 
     photo: float = 1.0
     edge: float = 1.0
     laplace: float = 10.0
     lr: float = 2e-4
+    sem: float = 1e-3
+    views_scale_regularizers: bool = False
+
+
+@dataclass(frozen=True)
+class RefineView:
+    """One view of the multi-view objective (§4.4).
+
+    texture: (T, T, 3) float32 linear RGB surrogate texture of this view (lighting baked in).
+    camera:  its :class:`Camera`; photo: (H, W, 3) float32 linear RGB I^R;
+    mask:    (H, W) bool, True = not background for L_photo.
+    flow:    optional (H, W, 2) float32 px segmentation flow f on the render grid of the *start*
+             mesh of this refinement (:func:`mitsuface.warp_flow.compute_flow` (seg_photo,
+             seg_render)); None = no L_sem for this view.
+    sem_mask: optional (H, W) bool, the pixels whose sample points L_sem uses (e.g. non-background
+             of Seg(I^{S,k})); None = every pixel the start mesh covers.
+    """
+
+    texture: np.ndarray
+    camera: Camera
+    photo: np.ndarray
+    mask: np.ndarray
+    flow: np.ndarray | None = None
+    sem_mask: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class SemSamples:
+    """Sample points of L_sem^k (§4.3): sub-triangle locations seen at pixel centres.
+
+    face:  (J,) int32 index into ``mesh.faces`` (welded); bary: (J, 3) float32 corner weights;
+    pixel: (J, 2) float64 (u, v) OpenCV pixel centre each point rasterizes to (= Ψ̃(v^k_j)).
+    """
+
+    face: np.ndarray
+    bary: np.ndarray
+    pixel: np.ndarray
 
 
 @dataclass
@@ -147,6 +206,73 @@ def L_laplace(v, v0, ring: OneRing, scale: float):
     return dr.mean(dr.squared_norm(d - nb)) / (scale * scale)
 
 
+# ------------------------------------------------------------------------------ L_sem (§4.3)
+def sample_points(mesh: Mesh, camera: Camera, mask: np.ndarray | None = None) -> SemSamples:
+    """§4.3 sample points v^k_j: the surface points that ray-cast to non-background pixel centres.
+
+    mesh: :class:`Mesh` v^k (world, metres); camera: the view's :class:`Camera`;
+    mask: optional (H, W) bool restricting the pixels (e.g. non-background of Seg(I^{S,k}));
+    pixels the mesh does not cover are always dropped. Returns :class:`SemSamples` (J points,
+    row-major pixel order), barycentric in the welded faces, so v_j follows the vertices.
+    """
+    from mitsuface.render import raycast
+    rc = raycast(mesh, camera)
+    keep = rc["mask"]
+    if mask is not None:
+        m = np.asarray(mask, bool)
+        if m.shape != keep.shape:
+            raise ValueError(f"sample_points(): expected ({camera.height}, {camera.width}) mask, "
+                             f"got {m.shape}")
+        keep = keep & m
+    rows, cols = np.nonzero(keep)
+    return SemSamples(rc["face_id"][rows, cols].astype(np.int32),
+                      rc["bary"][rows, cols].astype(np.float32),
+                      np.stack([cols, rows], axis=1).astype(np.float64))
+
+
+def sem_targets(samples: SemSamples, flow: np.ndarray) -> np.ndarray:
+    """Target pixels x_j + f(x_j) (J, 2) float64 of L_sem, f from ``compute_flow(seg_photo,
+    seg_render_k)`` (H, W, 2) px on the render grid (sign: module docstring)."""
+    f = np.asarray(flow, np.float32)
+    if f.ndim != 3 or f.shape[2] != 2:
+        raise ValueError(f"sem_targets(): expected (H, W, 2) flow, got {f.shape}")
+    c, r = samples.pixel[:, 0].astype(np.int64), samples.pixel[:, 1].astype(np.int64)
+    if len(c) and (r.max() >= f.shape[0] or c.max() >= f.shape[1]):
+        raise ValueError(f"sem_targets(): flow {f.shape[:2]} smaller than the sampled image")
+    return samples.pixel + f[r, c].astype(np.float64)
+
+
+def project_dr(p, camera: Camera):
+    """Ψ̃: world ``mi.Point3f`` → OpenCV pixels (u, v) as two ``mi.Float`` (pinhole, differentiable)."""
+    R, t = camera.R.tolist(), camera.t.tolist()  # Python floats: numpy scalars would convert p
+    x, y, z = (R[i][0] * p.x + R[i][1] * p.y + R[i][2] * p.z + t[i] for i in range(3))
+    return camera.fx * x / z + camera.cx, camera.fy * y / z + camera.cy
+
+
+def L_sem(v, faces: np.ndarray, samples: SemSamples, camera: Camera, target_px: np.ndarray):
+    """§4.3 L_sem^k(v) = 1/J Σ_j ‖Ψ̃(v_j) − target_j‖², v_j = Σ_c bary_jc v_{faces[face_j, c]}.
+
+    v: flat ``mi.Float`` (3V,) welded positions, metres; faces: (F, 3) int32 welded faces;
+    samples: :class:`SemSamples` of v^k; target_px: (J, 2) px, Ψ̃(v^k_j) + f_j (:func:`sem_targets`).
+    Returns a ``mi.Float`` scalar in px² (0 when there are no samples).
+    """
+    import drjit as dr
+    mi = mitsuba()
+    tgt = np.asarray(target_px, np.float64)
+    J = len(samples.face)
+    if tgt.shape != (J, 2):
+        raise ValueError(f"L_sem(): expected ({J}, 2) target_px, got {tgt.shape}")
+    if J == 0:
+        return mi.Float(0.0)
+    corner = np.asarray(faces, np.int64)[samples.face]
+    p = dr.zeros(mi.Point3f, J)
+    for c in range(3):
+        p += _points(v, corner[:, c]) * mi.Float(samples.bary[:, c])
+    u, w = project_dr(p, camera)
+    return dr.mean(dr.square(u - mi.Float(tgt[:, 0].astype(np.float32)))
+                   + dr.square(w - mi.Float(tgt[:, 1].astype(np.float32))))
+
+
 # ------------------------------------------------------------------------------ optimization
 def render_index(mesh: Mesh) -> np.ndarray:
     """(3R,) uint32 indices into the flat welded positions for the flat render positions."""
@@ -157,42 +283,86 @@ def render_index(mesh: Mesh) -> np.ndarray:
 def refine_view(mesh: Mesh, texture: np.ndarray, camera: Camera, photo: np.ndarray,
                 mask: np.ndarray, iters: int, weights: Weights = Weights(), spp: int = 8,
                 seed: int = 0) -> RefineResult:
-    """Single-view §4.4 optimization of the welded vertex positions with Adam.
+    """Single-view §4.4 optimization (no L_sem): :func:`refine_views` with one :class:`RefineView`.
 
     mesh:    initial :class:`Mesh` v⁰ (world, metres) with UVs; texture: (T, T, 3) float32
              surrogate texture of this view; camera: its :class:`Camera`; photo: (H, W, 3)
              float32 linear RGB I^R; mask: (H, W) bool foreground (i ∉ B); iters: Adam steps.
-    Every iteration re-renders the same scene (``head.vertex_positions`` gathered from the
-    welded v, so UV seams stay closed) with a new seed. Returns the refined mesh and a history
-    of ``L_photo``, ``L_edge``, ``L_laplace``, ``E`` and ``seconds`` per iteration.
+    """
+    return refine_views(mesh, [RefineView(texture, camera, photo, mask)], iters, weights, spp, seed)
+
+
+def _check_view(view: RefineView, k: int) -> None:
+    cam = view.camera
+    hw = (cam.height, cam.width)
+    if np.asarray(view.photo).shape != hw + (3,):
+        raise ValueError(f"refine_views(): view {k}: expected {hw + (3,)} photo, "
+                         f"got {np.asarray(view.photo).shape}")
+    if np.asarray(view.mask).shape != hw:
+        raise ValueError(f"refine_views(): view {k}: expected {hw} mask, got {np.asarray(view.mask).shape}")
+    if view.flow is not None and np.asarray(view.flow).shape != hw + (2,):
+        raise ValueError(f"refine_views(): view {k}: expected {hw + (2,)} flow, "
+                         f"got {np.asarray(view.flow).shape}")
+
+
+def refine_views(mesh: Mesh, views, iters: int, weights: Weights = Weights(), spp: int = 8,
+                 seed: int = 0) -> RefineResult:
+    """§4.4 multi-view optimization of one welded geometry v with Adam:
+
+        E(v) = Σ_views [w_photo L_photo + w_sem L_sem^k] + s (w_edge L_edge + w_laplace L_laplace)
+
+    (s = number of views if ``weights.views_scale_regularizers`` else 1). Each view
+    (:class:`RefineView`) gets its own scene, built once (:func:`mitsuface.scene.build_refine_scene`)
+    with its surrogate texture and camera; every iteration gathers the render positions from the
+    shared welded v (UV seams stay closed) and renders each view with seed
+    ``seed + it + 1000·view``. L_sem (views with a flow) samples the start mesh = v^k once
+    (:func:`sample_points`). Returns the refined mesh and a history with per-iteration
+    ``L_photo`` and ``L_sem`` (summed over views), ``L_edge``, ``L_laplace``, ``E``, ``seconds``.
     """
     import drjit as dr
     from mitsuface.scene import build_refine_scene
     mi = mitsuba()
+    views = list(views)
     if iters < 0:
-        raise ValueError(f"refine_view(): iters must be >= 0, got {iters}")
-    if np.asarray(photo).shape != (camera.height, camera.width, 3):
-        raise ValueError(f"refine_view(): expected ({camera.height}, {camera.width}, 3) photo, "
-                         f"got {np.asarray(photo).shape}")
-    scene = build_refine_scene(mesh, texture, camera, spp=spp)
-    params = mi.traverse(scene)
+        raise ValueError(f"refine_views(): iters must be >= 0, got {iters}")
+    if not views:
+        raise ValueError("refine_views(): expected at least one view, got none")
+    for k, view in enumerate(views):
+        _check_view(view, k)
+    scenes = [build_refine_scene(mesh, vw.texture, vw.camera, spp=spp) for vw in views]
+    params = [mi.traverse(sc) for sc in scenes]
+    sem = []
+    for vw in views:
+        if vw.flow is None:
+            sem.append(None)
+            continue
+        smp = sample_points(mesh, vw.camera, vw.sem_mask)
+        sem.append((smp, sem_targets(smp, vw.flow)))
     idx = mi.UInt32(render_index(mesh))
     edges = mesh_edges(mesh.faces)
     ring = one_ring(mesh.faces, mesh.n_vertices)
     scale = mean_edge_length(mesh.vertices, edges)
+    s_reg = len(views) if weights.views_scale_regularizers else 1.0
     v0 = mi.Float(mesh.vertices.astype(np.float32).ravel())
     opt = mi.ad.Adam(lr=weights.lr)
     opt["v"] = mi.Float(mesh.vertices.astype(np.float32).ravel())
-    hist = {k: [] for k in ("L_photo", "L_edge", "L_laplace", "E", "seconds")}
+    hist = {k: [] for k in ("L_photo", "L_sem", "L_edge", "L_laplace", "E", "seconds")}
     for it in range(iters):
         t0 = time.perf_counter()
         v = opt["v"]
-        params[KEY] = dr.gather(mi.Float, v, idx)
-        params.update()
-        img = mi.render(scene, params, seed=seed + it, spp=spp)
-        terms = {"L_photo": L_photo(img, photo, mask), "L_edge": L_edge(v, v0, edges, scale),
+        pos = dr.gather(mi.Float, v, idx)
+        photo_sum, sem_sum = mi.Float(0.0), mi.Float(0.0)
+        for k, (vw, sc, pr) in enumerate(zip(views, scenes, params)):
+            pr[KEY] = pos
+            pr.update()
+            img = mi.render(sc, pr, seed=seed + it + 1000 * k, spp=spp)
+            photo_sum += L_photo(img, vw.photo, vw.mask)
+            if sem[k] is not None:
+                sem_sum += L_sem(v, mesh.faces, sem[k][0], vw.camera, sem[k][1])
+        terms = {"L_photo": photo_sum, "L_sem": sem_sum, "L_edge": L_edge(v, v0, edges, scale),
                  "L_laplace": L_laplace(v, v0, ring, scale)}
-        E = weights.photo * terms["L_photo"] + weights.edge * terms["L_edge"] + weights.laplace * terms["L_laplace"]
+        E = (weights.photo * photo_sum + weights.sem * sem_sum
+             + s_reg * (weights.edge * terms["L_edge"] + weights.laplace * terms["L_laplace"]))
         dr.backward(E)
         opt.step()
         for k, x in terms.items():
@@ -201,6 +371,44 @@ def refine_view(mesh: Mesh, texture: np.ndarray, camera: Camera, photo: np.ndarr
         hist["seconds"].append(time.perf_counter() - t0)
     out = np.array(opt["v"], np.float32).reshape(-1, 3)
     return RefineResult(mesh.with_vertices(out), hist)
+
+
+def refine_schedule(mesh: Mesh, views, outer: int, iters: int, weights: Weights = Weights(),
+                    front: int = 0, realign=None, reflow=None, reproject=None, spp: int = 8,
+                    seed: int = 0):
+    """§4.4 outer schedule: outer iteration 0 refines with the front view only, later ones with
+    all views; before every outer iteration but the first, each view used is updated by
+
+        camera  = realign(mesh, view)     (rigid re-alignment, :class:`Camera`)
+        flow    = reflow(mesh, view)      (f^k of the render of v^k, (H, W, 2) px or None)
+        texture = reproject(mesh, view)   (warp + project the photo, (T, T, 3) float32)
+
+    in that order, each called with the current mesh and the view updated so far (None = keep).
+    views: list of :class:`RefineView`, ``views[front]`` the front view; outer ≥ 1 outer
+    iterations of ``iters`` Adam steps (:func:`refine_views`). Returns ``(RefineResult, views)``,
+    the result's history a list of the inner histories, views as last updated.
+    """
+    from dataclasses import replace
+    views = list(views)
+    if outer < 1:
+        raise ValueError(f"refine_schedule(): outer must be >= 1, got {outer}")
+    if not 0 <= front < len(views):
+        raise ValueError(f"refine_schedule(): front {front} is not a view index (0..{len(views) - 1})")
+    history = []
+    for k in range(outer):
+        used = [front] if k == 0 else list(range(len(views)))
+        if k > 0:
+            for i in used:
+                if realign is not None:
+                    views[i] = replace(views[i], camera=realign(mesh, views[i]))
+                if reflow is not None:
+                    views[i] = replace(views[i], flow=reflow(mesh, views[i]))
+                if reproject is not None:
+                    views[i] = replace(views[i], texture=reproject(mesh, views[i]))
+        res = refine_views(mesh, [views[i] for i in used], iters, weights, spp, seed + 100000 * k)
+        mesh = res.mesh
+        history.append(res.history)
+    return RefineResult(mesh, {"outer": history}), views
 
 
 def photo_loss(mesh: Mesh, texture: np.ndarray, camera: Camera, photo: np.ndarray,

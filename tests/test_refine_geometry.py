@@ -147,3 +147,162 @@ def test_refine_view_reduces_photo_loss_on_synthetic_subject():
     # the welded mesh moved, but stayed a small, regularized refinement
     move = np.linalg.norm(res.mesh.vertices - t.mesh.vertices, axis=1)
     assert 0 < move.max() < 0.01
+
+
+# ------------------------------------------------------------------------------ §4.3 L_sem
+def _sem_setup(size=48):
+    from mitsuface.refine_geometry import sample_points
+    mesh = uv_sphere(8, 10, 0.1)
+    cam = Camera.orbit(15, 10, 0.45, fov_deg=40, width=size, height=size)
+    return mesh, cam, sample_points(mesh, cam)
+
+
+def _projections(mesh_vertices, faces, samples, cam):
+    p = np.einsum("jc,jcx->jx", samples.bary.astype(np.float64),
+                  np.asarray(mesh_vertices, np.float64)[faces[samples.face]])
+    return cam.project(p)
+
+
+def test_sample_points_project_to_their_pixel_centres():
+    mesh, cam, smp = _sem_setup()
+    assert len(smp.face) > 200 and smp.bary.shape == (len(smp.face), 3)
+    err = np.abs(_projections(mesh.vertices, mesh.faces, smp, cam) - smp.pixel).max()
+    assert err < 1e-3, err
+    # a mask restricts the samples; a wrong-size mask is refused
+    from mitsuface.refine_geometry import sample_points
+    m = np.zeros((48, 48), bool)
+    m[:, :24] = True
+    half = sample_points(mesh, cam, m)
+    assert 0 < len(half.face) < len(smp.face) and half.pixel[:, 0].max() < 24
+    with pytest.raises(ValueError, match=r"\(48, 48\) mask"):
+        sample_points(mesh, cam, m[:10])
+
+
+def test_L_sem_gradient_matches_finite_differences():
+    import drjit as dr
+    from mitsuface.refine_geometry import L_sem
+    mesh, cam, smp = _sem_setup()
+    rng = np.random.default_rng(1)
+    V = mesh.vertices.astype(np.float64)
+    tgt = smp.pixel + rng.normal(0, 1.5, smp.pixel.shape)
+    v = V + 0.002 * rng.standard_normal(V.shape)
+    d = rng.standard_normal(V.shape)
+    fn = lambda x: L_sem(x, mesh.faces, smp, cam, tgt)  # noqa: E731
+    x = _f(v)
+    dr.enable_grad(x)
+    dr.backward(fn(x))
+    ad = float(np.dot(np.array(dr.grad(x), np.float64), d.ravel()))
+    h = 1e-4
+    fd = (float(fn(_f(v + h * d))[0]) - float(fn(_f(v - h * d))[0])) / (2 * h)
+    assert abs(ad - fd) < 1e-2 * abs(fd), (ad, fd)
+    # and the value is the mean squared pixel distance, computed in numpy
+    ref = np.mean(np.sum((_projections(v, mesh.faces, smp, cam) - tgt) ** 2, axis=1))
+    assert abs(float(fn(_f(v))[0]) - ref) < 1e-3 * ref
+
+
+def _minimise_sem(mesh, smp, cam, tgt, iters=100):
+    import drjit as dr
+    from mitsuface.refine_geometry import L_sem
+    mi = mitsuba()
+    opt = mi.ad.Adam(lr=4e-4)
+    opt["v"] = _f(mesh.vertices)
+    for _ in range(iters):
+        dr.backward(L_sem(opt["v"], mesh.faces, smp, cam, tgt))
+        opt.step()
+    return np.array(opt["v"], np.float64).reshape(-1, 3)
+
+
+def test_L_sem_optimum_follows_a_shifted_photo_segmentation():
+    """Photo segmentation = render segmentation shifted by +d px: compute_flow gives f ≈ +d on
+    the render grid, and minimising L_sem moves the sample points' projections by +d."""
+    from mitsuface.refine_geometry import sem_targets
+    from mitsuface.render import raycast
+    from mitsuface.warp_flow import compute_flow
+    mesh, cam, smp = _sem_setup()
+    d = np.array([2.0, -1.0])  # (dx, dy) px
+    rc = raycast(mesh, cam)
+    p = np.nan_to_num(rc["position"])  # four labelled regions, so f is pinned inside the silhouette too
+    seg_render = np.where(rc["mask"], 1 + (p[..., 0] > 0.02) + 2 * (p[..., 1] > 0.0), 0).astype(np.int32)
+    seg_photo = np.roll(seg_render, (int(d[1]), int(d[0])), axis=(0, 1))  # photo(x) = render(x - d)
+    flow = compute_flow(seg_photo, seg_render)
+    f_s = flow[smp.pixel[:, 1].astype(int), smp.pixel[:, 0].astype(int)]
+    assert np.abs(np.median(f_s, axis=0) - d).max() < 0.2, np.median(f_s, axis=0)
+    for f in (np.broadcast_to(d.astype(np.float32), flow.shape), flow):
+        v = _minimise_sem(mesh, smp, cam, sem_targets(smp, f))
+        shift = _projections(v, mesh.faces, smp, cam) - smp.pixel
+        assert np.abs(shift.mean(axis=0) - d).max() < 0.3, shift.mean(axis=0)
+        assert np.sign(shift.mean(axis=0)).tolist() == np.sign(d).tolist()
+
+
+# ------------------------------------------------------------------------------ §4.4 multi-view
+def _two_view_toy():
+    from mitsuface.refine_geometry import RefineView
+    from mitsuface.render import raycast
+    from mitsuface.scene import build_refine_scene
+    mi = mitsuba()
+    mesh = uv_sphere(14, 16, 0.1)
+    V = mesh.vertices.astype(np.float64)
+    truth = mesh.with_vertices((V * [1.06, 0.95, 1.0] + [0.003, 0.0, 0.0]).astype(np.float32))
+    tex = checker(64, 8)
+    views, vis = [], np.zeros(len(V), bool)
+    for yaw in (0, 60):
+        cam = Camera.orbit(yaw, 5, 0.45, fov_deg=35, width=96, height=96)
+        img = mi.render(build_refine_scene(truth, tex, cam, spp=64), seed=7, spp=64)
+        views.append(RefineView(tex, cam, np.array(img, np.float32)[..., :3], np.ones((96, 96), bool)))
+        rc = raycast(mesh, cam)
+        vis[np.unique(mesh.faces[rc["face_id"][rc["mask"]]])] = True
+    err = lambda m: float(np.linalg.norm(m.vertices[vis] - truth.vertices[vis], axis=1).mean())  # noqa: E731
+    return mesh, views, err
+
+
+def test_refine_views_two_views_recover_deformed_sphere():
+    """Photos rendered from a stretched, shifted sphere (same texture) in two views: refining the
+    round sphere against both lowers the mean distance of visible vertices to the truth ≥ 30 %."""
+    from mitsuface.refine_geometry import Weights, refine_views
+    mesh, views, err = _two_view_toy()
+    res = refine_views(mesh, views, 20, Weights(lr=5e-4))
+    before, after = err(mesh), err(res.mesh)
+    assert before > 4e-3, before
+    assert after < 0.7 * before, (before, after)
+    assert res.history["L_photo"][-1] < 0.5 * res.history["L_photo"][0]
+    assert res.history["L_sem"] == [0.0] * 20  # no flows given
+
+
+def test_refine_views_bad_input():
+    from dataclasses import replace
+    from mitsuface.refine_geometry import refine_views
+    mesh, views, _ = _two_view_toy()
+    with pytest.raises(ValueError, match="at least one view"):
+        refine_views(mesh, [], 1)
+    with pytest.raises(ValueError, match=r"view 1: expected \(96, 96, 2\) flow"):
+        refine_views(mesh, [views[0], replace(views[1], flow=np.zeros((96, 96), np.float32))], 1)
+
+
+def test_refine_schedule_front_first_then_all_views_with_updates():
+    """Outer schedule with stand-in re-align/re-flow/re-project callables (no heavy stages)."""
+    from mitsuface.refine_geometry import Weights, refine_schedule
+    mesh, views, _ = _two_view_toy()
+    calls = []
+
+    def realign(m, vw):
+        calls.append(("align", id(vw.camera)))
+        return vw.camera
+
+    def reflow(m, vw):
+        calls.append(("flow", m.n_vertices))
+        return np.zeros((96, 96, 2), np.float32)
+
+    def reproject(m, vw):
+        calls.append(("proj", vw.flow is not None))  # sees the new flow: called after reflow
+        return vw.texture
+
+    res, out = refine_schedule(mesh, views, 2, 2, Weights(), front=0, realign=realign,
+                               reflow=reflow, reproject=reproject)
+    h = res.history["outer"]
+    assert len(h) == 2 and len(h[0]["E"]) == 2
+    assert [c[0] for c in calls] == ["align", "flow", "proj"] * 2  # only before outer 1, both views
+    assert all(c[1] is True for c in calls if c[0] == "proj")
+    assert out[0].flow is not None and out[1].flow is not None and views[0].flow is None
+    assert h[0]["L_sem"][0] == 0.0 and h[1]["L_sem"][0] < 1e-6  # zero flow: samples at their pixels
+    with pytest.raises(ValueError, match="outer must be >= 1"):
+        refine_schedule(mesh, views, 0, 1)
