@@ -60,7 +60,9 @@ def raycast(mesh: Mesh, camera: Camera) -> dict:
     pi = scene.ray_intersect_preliminary(ray, coherent=True)
     h, w = camera.height, camera.width
     mask = np.array(pi.is_valid()).reshape(h, w)
-    b1, b2 = (np.nan_to_num(np.array(c, dtype=np.float64), posinf=0.0, neginf=0.0) for c in pi.prim_uv)
+    with np.errstate(invalid="ignore", over="ignore"):  # missed rays carry NaN/inf prim_uv
+        b1, b2 = (np.nan_to_num(np.array(c, dtype=np.float64), nan=0.0, posinf=0.0, neginf=0.0)
+                  for c in pi.prim_uv)
     prim = np.array(pi.prim_index).astype(np.int64)
     t = np.array(pi.t, dtype=np.float64)
     p = o + np.where(np.isfinite(t), t, 0)[:, None] * d
@@ -86,7 +88,9 @@ def raycast_pixels(mesh: Mesh, camera: Camera, pixels: np.ndarray) -> dict:
     ray = mi.Ray3f(mi.Point3f(o.T.astype(np.float32)), mi.Vector3f(d.T.astype(np.float32)))
     pi = scene.ray_intersect_preliminary(ray, coherent=False)
     mask = np.array(pi.is_valid()).astype(bool).reshape(-1)
-    b1, b2 = (np.nan_to_num(np.array(c, dtype=np.float64), posinf=0.0, neginf=0.0) for c in pi.prim_uv)
+    with np.errstate(invalid="ignore", over="ignore"):  # missed rays carry NaN/inf prim_uv
+        b1, b2 = (np.nan_to_num(np.array(c, dtype=np.float64), nan=0.0, posinf=0.0, neginf=0.0)
+                  for c in pi.prim_uv)
     face_id = np.where(mask, np.array(pi.prim_index).astype(np.int64), -1).astype(np.int32)
     bary = np.where(mask[:, None], np.stack([1 - b1 - b2, b1, b2], axis=1), 0.0)
     f = mesh.faces[np.maximum(face_id, 0)]
