@@ -67,6 +67,8 @@ def raycast(mesh: Mesh, camera: Camera) -> dict:
     t = np.array(pi.t, dtype=np.float64)
     p = o + np.where(np.isfinite(t), t, 0)[:, None] * d
     face_id = np.where(mask.ravel(), prim, -1).astype(np.int32).reshape(h, w)
+    hit = mask.ravel()
+    b1, b2 = np.where(hit, b1, 0.0), np.where(hit, b2, 0.0)  # misses carry garbage
     bary = np.stack([1 - b1 - b2, b1, b2], axis=1).astype(np.float32).reshape(h, w, 3)
     pos = np.where(mask.ravel()[:, None], p, np.nan).reshape(h, w, 3)
     depth = np.where(mask, camera.to_camera(np.nan_to_num(pos.reshape(-1, 3)))[:, 2].reshape(h, w), np.inf)
