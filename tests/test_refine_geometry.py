@@ -32,6 +32,17 @@ def _f(x):
     return mi.Float(np.asarray(x, np.float32).ravel())
 
 
+def _ad_and_fd(fn, v, d, h=1e-4):
+    """Directional derivative of the scalar ``fn`` at ``v`` along ``d``: (Dr.Jit AD, central FD)."""
+    x = _f(v)
+    import drjit as dr
+    dr.enable_grad(x)
+    dr.backward(fn(x))
+    ad = float(np.dot(np.array(dr.grad(x), np.float64), d.ravel()))
+    fd = (float(fn(_f(v + h * d))[0]) - float(fn(_f(v - h * d))[0])) / (2 * h)
+    return ad, fd
+
+
 def test_regularizers_zero_for_rest_and_rigid_positive_for_bump():
     mesh, V, e, ring, s = _setup()
     v0 = _f(V)
@@ -58,12 +69,7 @@ def test_regularizer_gradients_match_finite_differences(which):
     d = rng.standard_normal(V.shape)
     v0 = _f(V)
     fn = (lambda x: L_edge(x, v0, e, s)) if which == "edge" else (lambda x: L_laplace(x, v0, ring, s))
-    x = _f(v)
-    dr.enable_grad(x)
-    dr.backward(fn(x))
-    ad = float(np.dot(np.array(dr.grad(x), np.float64), d.ravel()))
-    h = 1e-4
-    fd = (float(fn(_f(v + h * d))[0]) - float(fn(_f(v - h * d))[0])) / (2 * h)
+    ad, fd = _ad_and_fd(fn, v, d)
     assert abs(ad - fd) < 2e-3 * abs(fd), (ad, fd)
 
 
@@ -188,12 +194,7 @@ def test_L_sem_gradient_matches_finite_differences():
     v = V + 0.002 * rng.standard_normal(V.shape)
     d = rng.standard_normal(V.shape)
     fn = lambda x: L_sem(x, mesh.faces, smp, cam, tgt)  # noqa: E731
-    x = _f(v)
-    dr.enable_grad(x)
-    dr.backward(fn(x))
-    ad = float(np.dot(np.array(dr.grad(x), np.float64), d.ravel()))
-    h = 1e-4
-    fd = (float(fn(_f(v + h * d))[0]) - float(fn(_f(v - h * d))[0])) / (2 * h)
+    ad, fd = _ad_and_fd(fn, v, d)
     assert abs(ad - fd) < 1e-2 * abs(fd), (ad, fd)
     # and the value is the mean squared pixel distance, computed in numpy
     ref = np.mean(np.sum((_projections(v, mesh.faces, smp, cam) - tgt) ** 2, axis=1))
