@@ -1,0 +1,568 @@
+"""`mitsuface refine`: alignment → surrogate textures → geometry refinement, as a resumable run (§4.1–4.4).
+
+One job, in stages, each written to the run folder ``RUN`` atomically (built in
+``RUN/.partial-<stage>/`` and renamed) and then recorded in ``RUN/stages.json``:
+
+* ``align``       :func:`mitsuface.pipeline.align_capture` (§4.1): per-view poses, landmarks,
+                  segmentations Seg(I^R), SH lighting, and the template fitted to the landmarks
+                  by its identity basis (``identity.json``).
+* ``start``       the start geometry v⁰ = template + identity weights (``mesh.ply``/``.obj``),
+                  and its self-intersecting triangle pairs (the template has some).
+* ``prepare_k``   for the views of outer iteration k (§4.4: k = 0 the front view only, then all
+                  views): camera (k > 0: re-aligned on v^k by the sliding landmark refinement with
+                  that view's texture from the previous iteration), Seg(I^{S,k}) of v^k, the flow
+                  f^k = ``compute_flow(Seg(I^R), Seg(I^{S,k}))``, the warped photo I^W = η(I^R, f^k)
+                  and its projection into the view's surrogate texture T^k (§4.2).
+* ``refine_k``    :func:`mitsuface.refine_geometry.refine_views` from v^k with every prepared view
+                  (E = Σ_views [w L_photo + w L_sem^k] + w L_edge + w L_laplace): the mesh v^{k+1}
+                  (PLY, OBJ with UVs), the losses per iteration, renders beside the photos, and the
+                  mesh-validity counts (:mod:`mitsuface.mesh_validity`).
+* ``report``      ``log.json`` (config, losses and seconds per iteration, peak memory, validity)
+                  and ``summary.json``.
+
+Images: the photos are resized so their long side is ``size`` px for the flow, the projection
+and the refinement (cameras scaled to match, :func:`scale_camera`); the alignment runs on the full
+photos. L_photo's background B is the photo segmentation's background class (hair and body merged
+into it, §4.4). A killed run continues with ``resume=True`` from the last finished stage; a
+finished stage is never recomputed or overwritten, and the config must be the run's own.
+"""
+from __future__ import annotations
+
+import json
+import os
+import resource
+import shutil
+import sys
+import time
+import tomllib
+from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
+
+import numpy as np
+
+from mitsuface.camera import Camera
+from mitsuface.errors import InputError
+from mitsuface.types import Mesh
+
+DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "scenes" / "refine.toml"
+#: [weights] keys (paper names) → :class:`mitsuface.refine_geometry.Weights` fields.
+PAPER_WEIGHTS = {"L_photo": "photo", "L_sem": "sem", "L_edge": "edge", "L_laplace": "laplace"}
+
+
+@dataclass(frozen=True)
+class RefineConfig:
+    """Stage config (``scenes/refine.toml``; tables [run], [weights], [align], [ablation]).
+
+    outer: outer iterations (§4.4); iters: Adam steps per outer iteration; size: long side (px)
+    of the images the refinement uses; spp: samples per pixel of the differentiable renders;
+    texture_size: T of the surrogate textures (T × T); views: names of the capture's views to use
+    (those the alignment could not place are dropped with a message); front: the front view;
+    realign_iters: sliding re-alignment steps per view between outer iterations (0 = keep the
+    cameras); weights: {Weights field: value} (from the paper names L_photo, L_sem, L_edge,
+    L_laplace, plus lr and the other :class:`~mitsuface.refine_geometry.Weights` fields);
+    warp / sem / front_only: ablation switches (no warp: textures from the unwarped photos;
+    no L_sem; every outer iteration with the front view only).
+    """
+
+    outer: int = 3
+    iters: int = 40
+    size: int = 512
+    spp: int = 8
+    texture_size: int = 1024
+    views: tuple = ("front", "left45", "right45", "left90", "right90")
+    front: str = "front"
+    seed: int = 0
+    template: str = "makehuman"
+    render_spp: int = 16
+    realign_iters: int = 2
+    weights: dict = field(default_factory=dict)
+    warp: bool = True
+    sem: bool = True
+    front_only: bool = False
+
+    def to_json(self) -> dict:
+        d = asdict(self)
+        d["views"] = list(self.views)
+        return d
+
+
+_TABLES = {
+    "run": {"outer": int, "iters": int, "size": int, "spp": int, "texture_size": int,
+            "views": list, "front": str, "seed": int, "template": str, "render_spp": int},
+    "align": {"realign_iters": int},
+    "ablation": {"warp": bool, "sem": bool, "front_only": bool},
+}
+
+
+def _weight_fields() -> dict:
+    from mitsuface.refine_geometry import Weights
+    return {f.name: f.type for f in fields(Weights)}
+
+
+def load_config(path=None, **overrides) -> RefineConfig:
+    """Parse a stage config TOML (default ``scenes/refine.toml``) into :class:`RefineConfig`.
+
+    ``overrides`` (e.g. ``outer=2``) replace [run] / [align] / [ablation] values (None = keep).
+    Unknown tables or keys, wrong types and out-of-range values raise InputError naming the file.
+    """
+    path = Path(path) if path is not None else DEFAULT_CONFIG
+    if not path.is_file():
+        raise InputError(f"--config '{path}': file not found")
+    try:
+        data = tomllib.loads(path.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(f"--config '{path}': not valid TOML ({exc})") from None
+    kw, wf = {}, _weight_fields()
+    for table, body in data.items():
+        if table == "weights":
+            if not isinstance(body, dict):
+                raise InputError(f"--config '{path}': [weights] must be a table")
+            w = {}
+            for k, v in body.items():
+                name = PAPER_WEIGHTS.get(k, k if k not in PAPER_WEIGHTS.values() else None)
+                if name not in wf:
+                    raise InputError(f"--config '{path}': unknown key 'weights.{k}' (known: "
+                                     f"{', '.join(list(PAPER_WEIGHTS) + [n for n in wf if n not in PAPER_WEIGHTS.values()])})")
+                if isinstance(v, bool) != (wf[name] in (bool, "bool")) or not isinstance(v, (int, float)):
+                    raise InputError(f"--config '{path}': 'weights.{k}' has the wrong type ({v!r})")
+                if not isinstance(v, bool) and not (np.isfinite(v) and v >= 0):
+                    raise InputError(f"--config '{path}': 'weights.{k}' must be finite and >= 0, got {v}")
+                w[name] = v
+            kw["weights"] = w
+            continue
+        if table not in _TABLES or not isinstance(body, dict):
+            raise InputError(f"--config '{path}': unknown table [{table}] (known: "
+                             f"{', '.join(list(_TABLES) + ['weights'])})")
+        for k, v in body.items():
+            typ = _TABLES[table].get(k)
+            if typ is None:
+                raise InputError(f"--config '{path}': unknown key '{table}.{k}' (known: "
+                                 f"{', '.join(_TABLES[table])})")
+            if type(v) is not typ:
+                raise InputError(f"--config '{path}': '{table}.{k}' must be {typ.__name__}, got {v!r}")
+            kw[k] = tuple(v) if typ is list else v
+    kw.update({k: v for k, v in overrides.items() if v is not None})
+    cfg = RefineConfig(**kw)
+    _check_config(cfg, path)
+    return cfg
+
+
+def _check_config(c: RefineConfig, path) -> None:
+    where = f"--config '{path}'"
+    for name, lo in (("outer", 1), ("iters", 0), ("size", 32), ("spp", 1), ("texture_size", 16),
+                     ("render_spp", 1), ("realign_iters", 0)):
+        if getattr(c, name) < lo:
+            raise InputError(f"{where}: {name} must be >= {lo}, got {getattr(c, name)}")
+    if c.size > 8192 or c.texture_size > 8192:
+        raise InputError(f"{where}: size and texture_size must be <= 8192")
+    if not c.views or not all(isinstance(v, str) and v for v in c.views):
+        raise InputError(f"{where}: views must be a non-empty list of view names")
+    if c.front not in c.views:
+        raise InputError(f"{where}: front view '{c.front}' is not in views {list(c.views)}")
+
+
+def weights_of(c: RefineConfig):
+    """The :class:`~mitsuface.refine_geometry.Weights` of a config (defaults for missing keys)."""
+    from mitsuface.refine_geometry import Weights
+    return Weights(**c.weights)
+
+
+# ------------------------------------------------------------------------------ small helpers
+def scale_camera(camera: Camera, size: int) -> Camera:
+    """``camera`` for the image resized so its long side is ``size`` px (pixel centres kept:
+    c' = (c + 0.5)·s − 0.5, f' = f·s, s = new width / old width)."""
+    s0 = size / max(camera.width, camera.height)
+    w, h = max(1, round(camera.width * s0)), max(1, round(camera.height * s0))
+    sx, sy = w / camera.width, h / camera.height
+    K = camera.K.copy()
+    K[0, 0] *= sx
+    K[1, 1] *= sx  # square pixels stay square (fx == fy for Mitsuba)
+    K[0, 2] = (camera.cx + 0.5) * sx - 0.5
+    K[1, 2] = (camera.cy + 0.5) * sy - 0.5
+    return Camera(K, w, h, camera.R, camera.t)
+
+
+def peak_rss_mib() -> float:
+    """Peak resident memory of this process so far (MiB; ``ru_maxrss``, KiB on Linux)."""
+    return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)
+
+
+def _json_atomic(path: Path, obj) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(obj, indent=1))
+    os.replace(tmp, path)
+
+
+def _mesh_files(mesh: Mesh, folder: Path) -> None:
+    from mitsuface.synth import write_mesh_files
+    write_mesh_files(mesh, folder, "mesh")
+    np.save(folder / "vertices.npy", mesh.vertices.astype(np.float32))
+
+
+def _labels_png(path: Path, labels: np.ndarray) -> None:
+    import cv2
+    if not cv2.imwrite(str(path), np.asarray(labels, np.uint8)):
+        raise OSError(f"cannot write '{path}'")
+
+
+class _Run:
+    """The run folder: ``stages.json`` bookkeeping and atomic stage folders."""
+
+    def __init__(self, out: Path, capture: Path, config: RefineConfig, resume: bool):
+        self.out, self.marker = out, out / "stages.json"
+        meta = {"capture": str(capture), "config": config.to_json()}
+        if out.exists() and not out.is_dir():
+            raise InputError(f"--out '{out}': exists and is not a folder")
+        nonempty = out.is_dir() and any(out.iterdir())
+        if nonempty and not resume:
+            raise InputError(f"--out '{out}': is not empty; pass --resume to continue a refine "
+                             f"run there (nothing is overwritten)")
+        if nonempty and not self.marker.is_file():
+            raise InputError(f"--out '{out}': not a refine run (no stages.json); nothing was touched")
+        if self.marker.is_file():
+            try:
+                self.state = json.loads(self.marker.read_text())
+                old = self.state["config"]
+            except (ValueError, KeyError) as exc:
+                raise InputError(f"'{self.marker}': corrupt ({exc})") from None
+            diff = sorted(k for k in set(old) | set(meta["config"])
+                          if old.get(k) != meta["config"].get(k))
+            new = meta["config"]
+            if diff:
+                raise InputError(f"--out '{out}': the run was made with another config "
+                                 f"({', '.join(f'{k}: {old.get(k)} vs {new.get(k)}' for k in diff)}); "
+                                 f"use a new --out")
+        else:
+            out.mkdir(parents=True, exist_ok=True)
+            self.state = {**meta, "finished": [], "seconds": {}, "peak_rss_mib": {}}
+            _json_atomic(self.marker, self.state)
+        for p in out.glob(".partial-*"):  # a killed stage: start it again (align resumes itself)
+            if p.name != ".partial-align" and p.is_dir():
+                shutil.rmtree(p)
+
+    def done(self, stage: str) -> bool:
+        return stage in self.state["finished"]
+
+    def partial(self, stage: str) -> Path:
+        p = self.out / f".partial-{stage}"
+        p.mkdir(exist_ok=True)
+        return p
+
+    def finish(self, stage: str, seconds: float, folder: bool = True) -> None:
+        if folder:
+            os.replace(self.out / f".partial-{stage}", self.out / stage)
+        self.state["finished"].append(stage)
+        self.state["seconds"][stage] = round(seconds, 2)
+        self.state["peak_rss_mib"][stage] = peak_rss_mib()
+        _json_atomic(self.marker, self.state)
+
+
+# ------------------------------------------------------------------------------ view data
+@dataclass
+class _Photo:
+    """One aligned photo: name, full-size (H, W, 3) uint8 sRGB, Seg(I^R) (H, W) uint8, landmarks."""
+
+    view: str
+    rgb8: np.ndarray
+    seg: np.ndarray
+    landmarks: object
+
+
+def _load_photos(align_dir: Path, capture: Path, views) -> dict:
+    import cv2
+    from mitsuface.detect_landmarks import load_rgb8
+    from mitsuface.project_photons import _photo_path
+    from mitsuface.types import Landmarks
+    out = {}
+    for v in views:
+        if not (align_dir / "poses" / f"{v}.json").is_file():
+            continue
+        rgb = load_rgb8(_photo_path(capture, align_dir, v))
+        segf = align_dir / "segmentation" / f"{v}_photo.png"
+        seg = cv2.imread(str(segf), cv2.IMREAD_UNCHANGED) if segf.is_file() else None
+        if seg is None or seg.shape != rgb.shape[:2]:
+            raise InputError(f"'{segf}': photo segmentation missing or not {rgb.shape[1]}x{rgb.shape[0]}")
+        lm = None
+        lmf = align_dir / "landmarks" / f"{v}.json"
+        if lmf.is_file():
+            d = json.loads(lmf.read_text())
+            lm = Landmarks(np.asarray(d["xy"], np.float64), np.asarray(d["z"], np.float64),
+                           d["width"], d["height"], d.get("tracker", "mediapipe_face_landmarker_478"))
+        out[v] = _Photo(v, rgb, seg, lm)
+    return out
+
+
+def _small(photo: _Photo, cam: Camera):
+    """(photo (h, w, 3) float32 linear, Seg(I^R) (h, w) uint8) at the size of ``cam``."""
+    import cv2
+    from mitsuface.imageio import srgb_decode
+    size = (cam.width, cam.height)
+    rgb = photo.rgb8 if photo.rgb8.shape[1::-1] == size else \
+        cv2.resize(photo.rgb8, size, interpolation=cv2.INTER_AREA)
+    seg = photo.seg if photo.seg.shape[::-1] == size else \
+        cv2.resize(photo.seg, size, interpolation=cv2.INTER_NEAREST)
+    return srgb_decode(rgb.astype(np.float32) / 255.0).astype(np.float32), seg
+
+
+def prepare_view(t, mesh: Mesh, photo: _Photo, cam_full: Camera, cfg: RefineConfig,
+                 prev_texture: np.ndarray) -> dict:
+    """§4.2 for one view of v^k at ``cfg.size``: Seg(I^{S,k}), f^k, I^W, surrogate texture T^k.
+
+    Returns {"camera": full-size Camera, "texture": (T, T, 3) float32, "flow": (h, w, 2) float32
+    px or None, "seg_render": (h, w) uint8, "info": dict of timings and flow size}.
+    """
+    from mitsuface.project_photons import class_iou, project_photons, render_segmentation
+    from mitsuface.warp_flow import compute_flow, warp_image, warp_labels
+    cam = scale_camera(cam_full, cfg.size)
+    img, seg_photo = _small(photo, cam)
+    info = {}
+    t0 = time.perf_counter()
+    seg_render = render_segmentation(t, mesh, cam)
+    f = None
+    if cfg.warp or cfg.sem:
+        f = compute_flow(seg_photo, seg_render)
+        info["max_flow_px"] = round(float(np.linalg.norm(f, axis=2).max()), 3)
+        info["mean_iou_before"] = round(float(np.mean(list(class_iou(seg_photo, seg_render).values()) or [0])), 4)
+        info["mean_iou_after"] = round(float(np.mean(list(class_iou(warp_labels(seg_photo, f), seg_render).values()) or [0])), 4)
+    info["flow_s"] = round(time.perf_counter() - t0, 2)
+    t0 = time.perf_counter()
+    tex, cov = project_photons(warp_image(img, f) if cfg.warp else img, mesh, cam,
+                               cfg.texture_size, prev_texture)
+    info["projection_s"] = round(time.perf_counter() - t0, 2)
+    info["covered_texels"] = int((cov > 0.5).sum())
+    return {"camera": cam_full, "texture": tex, "flow": f if cfg.sem else None,
+            "seg_render": seg_render, "info": info}
+
+
+def realign_view(mesh: Mesh, photo: _Photo, cam: Camera, texture: np.ndarray, iters: int):
+    """§4.4 re-alignment of one view on the current geometry with a texture of the previous
+    iteration (:func:`~mitsuface.align_rigid.refine_pose_sliding`, full-size photo). Views
+    without photo landmarks keep ``cam``. Returns ``(camera, diagnostics)``."""
+    from mitsuface.align_rigid import refine_pose_sliding
+    if iters == 0 or photo.landmarks is None:
+        return cam, [{"status": "kept" if iters == 0 else "no_photo_landmarks"}]
+    try:
+        return refine_pose_sliding(photo.rgb8, mesh, texture, cam, iters=iters,
+                                   photo_landmarks=photo.landmarks)
+    except ValueError as exc:
+        return cam, [{"status": f"kept ({exc})"}]
+
+
+def render_view(mesh: Mesh, texture: np.ndarray, cam: Camera, spp: int, seed: int = 0) -> np.ndarray:
+    """Ψ(v, T, L^a, T_cam): (h, w, 3) float32 linear render of the refine scene (no gradients)."""
+    from mitsuface.backend import mitsuba
+    from mitsuface.scene import build_refine_scene
+    mi = mitsuba()
+    img = mi.render(build_refine_scene(mesh, texture, cam, spp=spp), seed=seed, spp=spp)
+    return np.asarray(img, np.float32)[..., :3]
+
+
+def side_by_side(photo: np.ndarray, before: np.ndarray, after: np.ndarray, out: Path) -> None:
+    """PNG (sRGB) of photo | render of v^k | render of v^{k+1} | |after − photo| ×4, labelled."""
+    from mitsuface.pipeline import contact_sheet
+    diff = np.clip(4 * np.abs(after - photo), 0, 1).astype(np.float32)
+    contact_sheet([photo, before, after, diff], ["photo", "before", "after", "|diff| x4"], out)
+
+
+# ------------------------------------------------------------------------------ the job
+def refine_capture(capture, out, config=None, resume: bool = False, progress: bool = True,
+                   align_run=None, stop_after: str | None = None) -> dict:
+    """Run alignment → surrogate textures → refinement for ``config.outer`` outer iterations.
+
+    capture: synthetic subject folder, its ``capture/``, or a folder of photos + cameras.json.
+    out: the run folder (new or empty; with ``resume=True`` an unfinished run of the same config).
+    config: a :class:`RefineConfig`, a TOML path, or None (``scenes/refine.toml``).
+    align_run: optional finished ``mitsuface align`` run folder of this capture to copy instead
+    of aligning again (e.g. several configs on one capture). stop_after: stop once this stage is
+    finished (staged runs, tests). Returns the summary dict (``RUN/summary.json``).
+    Module docstring: the stages and the files.
+    """
+    from tqdm import tqdm
+    from mitsuface.mesh_validity import self_intersecting_pairs, validity_report
+    from mitsuface.pipeline import align_capture
+    from mitsuface.refine_geometry import RefineView, refine_views
+    from mitsuface.template import load_template
+    from mitsuface.imageio import load_image, save_exr
+    cfg = config if isinstance(config, RefineConfig) else load_config(config)
+    capture, out = Path(capture), Path(out)
+    if not capture.exists():
+        raise InputError(f"'{capture}': capture folder not found")
+    run = _Run(out, capture, cfg, resume)
+    t_start = time.perf_counter()
+    stages = ["align", "start"] + [s for k in range(cfg.outer) for s in (f"prepare_{k}", f"refine_{k}")] + ["report"]
+    bar = tqdm(stages, desc="refine stages", unit="stage", disable=not progress)
+    t = load_template(cfg.template)
+    photos, used_views = None, None
+
+    def stopped(stage):
+        return stop_after is not None and stage == stop_after
+
+    # ---- align (§4.1)
+    if not run.done("align"):
+        t0 = time.perf_counter()
+        part = run.partial("align")
+        if align_run is not None:
+            src = Path(align_run)
+            if not (src / "summary.json").is_file():
+                raise InputError(f"--align-run '{src}': not a finished alignment run")
+            shutil.rmtree(part)
+            shutil.copytree(src, part)
+        else:
+            align_capture(capture, part, template=cfg.template, progress=progress)
+        run.finish("align", time.perf_counter() - t0)
+    bar.update()
+    if stopped("align"):
+        return {"stopped_after": "align"}
+    align_dir = out / "align"
+    photos = _load_photos(align_dir, capture, cfg.views)
+    if cfg.front not in photos:
+        raise InputError(f"'{capture}': the front view '{cfg.front}' could not be aligned")
+    missing = [v for v in cfg.views if v not in photos]
+    if missing:
+        print(f"mitsuface: refine: view(s) {', '.join(missing)} not aligned; left out", file=sys.stderr)
+    views_all = [v for v in cfg.views if v in photos]
+
+    # ---- start geometry v⁰ (template fitted to the landmarks by its identity basis)
+    if not run.done("start"):
+        t0 = time.perf_counter()
+        part = run.partial("start")
+        from mitsuface.project_photons import _run_mesh
+        mesh0 = _run_mesh(align_dir, t)
+        _mesh_files(mesh0, part)
+        np.save(part / "self_intersecting_pairs.npy", self_intersecting_pairs(mesh0))
+        run.finish("start", time.perf_counter() - t0)
+    bar.update()
+    if stopped("start"):
+        return {"stopped_after": "start"}
+    mesh0 = t.mesh.with_vertices(np.load(out / "start" / "vertices.npy"))
+    pairs0 = np.load(out / "start" / "self_intersecting_pairs.npy")
+    albedo_T = None
+    mesh, cams, textures = mesh0, {}, {}
+    for v in views_all:
+        cams[v] = Camera.from_json((align_dir / "poses" / f"{v}.json").read_text())
+
+    for k in range(cfg.outer):
+        used = [cfg.front] if (k == 0 or cfg.front_only) else views_all
+        # ---- prepare_k: cameras, flows, surrogate textures on v^k
+        stage = f"prepare_{k}"
+        if not run.done(stage):
+            t0 = time.perf_counter()
+            part = run.partial(stage)
+            meta = {"views": used, "outer": k, "info": {}, "realign": {}}
+            for v in tqdm(used, desc=f"outer {k}: flow + texture", unit="view", leave=False,
+                          disable=not progress):
+                cam = cams[v]
+                if k > 0:
+                    ref_tex = textures.get(v, textures.get(cfg.front))
+                    cam, diag = realign_view(mesh, photos[v], cam, ref_tex, cfg.realign_iters)
+                    meta["realign"][v] = diag
+                if v in textures:
+                    prev = textures[v]
+                else:
+                    import cv2
+                    if albedo_T is None:
+                        albedo_T = cv2.resize(t.albedo.astype(np.float32),
+                                              (cfg.texture_size, cfg.texture_size),
+                                              interpolation=cv2.INTER_AREA)
+                    prev = albedo_T
+                r = prepare_view(t, mesh, photos[v], cam, cfg, prev)
+                _json_atomic(part / f"{v}_camera.json", json.loads(cam.to_json()))
+                save_exr(part / f"{v}_texture.exr", r["texture"])
+                if r["flow"] is not None:
+                    np.save(part / f"{v}_flow.npy", r["flow"])
+                _labels_png(part / f"{v}_seg_render.png", r["seg_render"])
+                meta["info"][v] = r["info"]
+            _json_atomic(part / "prepare.json", meta)
+            run.finish(stage, time.perf_counter() - t0)
+        bar.update()
+        prep = out / stage
+        for v in used:
+            cams[v] = Camera.from_json((prep / f"{v}_camera.json").read_text())
+            textures[v] = load_image(prep / f"{v}_texture.exr")
+        if stopped(stage):
+            return {"stopped_after": stage}
+
+        # ---- refine_k: v^{k+1}
+        stage = f"refine_{k}"
+        if not run.done(stage):
+            t0 = time.perf_counter()
+            part = run.partial(stage)
+            rviews, small = [], {}
+            for v in used:
+                cam = scale_camera(cams[v], cfg.size)
+                img, seg = _small(photos[v], cam)
+                flow = np.load(prep / f"{v}_flow.npy") if (prep / f"{v}_flow.npy").is_file() else None
+                seg_r = None
+                if flow is not None:
+                    import cv2
+                    seg_r = cv2.imread(str(prep / f"{v}_seg_render.png"), cv2.IMREAD_UNCHANGED) > 0
+                rviews.append(RefineView(textures[v], cam, img, seg > 0, flow=flow, sem_mask=seg_r))
+                small[v] = (img, cam)
+            t1 = time.perf_counter()
+            res = refine_views(mesh, rviews, cfg.iters, weights_of(cfg), spp=cfg.spp,
+                               seed=cfg.seed + 100000 * k)
+            refine_s = time.perf_counter() - t1
+            _mesh_files(res.mesh, part)
+            (part / "renders").mkdir()
+            for v in tqdm(used, desc=f"outer {k}: renders", unit="view", leave=False,
+                          disable=not progress):
+                img, cam = small[v]
+                side_by_side(img, render_view(mesh, textures[v], cam, cfg.render_spp),
+                             render_view(res.mesh, textures[v], cam, cfg.render_spp),
+                             part / "renders" / f"{v}.png")
+            validity = validity_report(res.mesh, mesh0, pairs0)
+            sec = res.history.get("seconds", [])
+            _json_atomic(part / "history.json", {
+                "outer": k, "views": used, "iters": cfg.iters, "history": res.history,
+                "refine_s": round(refine_s, 2),
+                "s_per_iter_median": round(float(np.median(sec[1:] or sec)), 4) if sec else None,
+                "max_vertex_move_mm": round(float(1e3 * np.linalg.norm(
+                    res.mesh.vertices - mesh.vertices, axis=1).max()), 4),
+                "validity": validity, "peak_rss_mib": peak_rss_mib()})
+            run.finish(stage, time.perf_counter() - t0)
+        bar.update()
+        mesh = t.mesh.with_vertices(np.load(out / stage / "vertices.npy"))
+        if stopped(stage):
+            return {"stopped_after": stage}
+
+    # ---- report
+    if not run.done("report"):
+        t0 = time.perf_counter()
+        log = _log(out, cfg, run.state)
+        _json_atomic(out / "log.json", log)
+        summary = {k: log[k] for k in ("capture", "outer", "views", "final_mesh", "validity",
+                                       "seconds_total", "s_per_iter_median", "peak_rss_mib")}
+        _json_atomic(out / "summary.json", summary)
+        run.finish("report", time.perf_counter() - t0, folder=False)
+    bar.update()
+    bar.close()
+    return json.loads((out / "summary.json").read_text())
+
+
+def _log(out: Path, cfg: RefineConfig, state: dict) -> dict:
+    """log.json: per outer iteration the views, losses and seconds per iteration, validity."""
+    outer, secs = [], []
+    for k in range(cfg.outer):
+        h = json.loads((out / f"refine_{k}" / "history.json").read_text())
+        p = json.loads((out / f"prepare_{k}" / "prepare.json").read_text())
+        secs += h["history"].get("seconds", [])[1:]
+        outer.append({"outer": k, "views": h["views"], "iters": h["iters"],
+                      "losses": {n: h["history"][n] for n in h["history"] if n != "seconds"},
+                      "seconds_per_iter": h["history"].get("seconds", []),
+                      "s_per_iter_median": h["s_per_iter_median"], "refine_s": h["refine_s"],
+                      "prepare": p["info"], "realign": p["realign"],
+                      "mesh": f"refine_{k}/mesh.ply", "mesh_obj": f"refine_{k}/mesh.obj",
+                      "renders": sorted(f"refine_{k}/renders/{q.name}"
+                                        for q in (out / f"refine_{k}" / "renders").glob("*.png")),
+                      "max_vertex_move_mm": h["max_vertex_move_mm"], "validity": h["validity"],
+                      "peak_rss_mib": h["peak_rss_mib"]})
+    last = outer[-1]
+    return {"capture": state["capture"], "config": cfg.to_json(), "outer": outer,
+            "views": sorted({v for o in outer for v in o["views"]}),
+            "start_mesh": "start/mesh.ply", "final_mesh": last["mesh"],
+            "validity": last["validity"],
+            "stage_seconds": state["seconds"], "seconds_total": round(sum(state["seconds"].values()), 2),
+            "s_per_iter_median": round(float(np.median(secs)), 4) if secs else None,
+            "peak_rss_mib": max(list(state["peak_rss_mib"].values()) + [peak_rss_mib()]),
+            "note": "seconds_total sums the stages' wall time (over resumed sessions); peak_rss_mib "
+                    "is the largest ru_maxrss of the processes that ran the stages"}
