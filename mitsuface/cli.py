@@ -168,6 +168,22 @@ def cmd_surrogate(args) -> int:
     return 1 if any("error" in r for r in res.values()) else 0
 
 
+def cmd_refine(args) -> int:
+    from mitsuface.refine_run import load_config, refine_capture
+    for name in ("outer", "iters"):
+        v = getattr(args, name)
+        if v is not None and v < (1 if name == "outer" else 0):
+            raise InputError(f"--{name} {v}: expected {'>= 1' if name == 'outer' else '>= 0'}")
+    cfg = load_config(args.config, outer=args.outer, iters=args.iters)
+    s = refine_capture(args.capture, args.out, cfg, resume=args.resume, align_run=args.align_run)
+    v = s["validity"]
+    print(f"refined {args.capture} into {args.out}: {s['outer']} outer iteration(s), views "
+          f"{', '.join(s['views'])}; {s['s_per_iter_median']} s/iteration, peak {s['peak_rss_mib']} MiB; "
+          f"{v['flipped_triangles']} flipped triangles, {v['new_self_intersecting_pairs']} new "
+          f"self-intersecting pairs; final mesh {args.out}/{s['final_mesh']}")
+    return 0
+
+
 def cmd_landmarks(args) -> int:
     from mitsuface.detect_landmarks import detect_landmarks, draw_landmarks, load_rgb8
     lm = detect_landmarks(args.image, model=args.model)
@@ -316,6 +332,20 @@ def build_parser() -> argparse.ArgumentParser:
     su.add_argument("--texture-size", type=int, default=1024)
     su.add_argument("--template", default="makehuman")
     su.set_defaults(func=cmd_surrogate)
+
+    rf = sub.add_parser("refine", help="alignment, surrogate textures and geometry refinement "
+                        "over all views (§4.1–4.4), resumable")
+    rf.add_argument("capture", help="synthetic subject folder, its capture/, or images + cameras.json")
+    rf.add_argument("--out", required=True, help="run folder (new or empty; see --resume)")
+    rf.add_argument("--config", default=None, help="stage config TOML (default: scenes/refine.toml)")
+    rf.add_argument("--resume", action="store_true", help="continue an unfinished run in --out "
+                    "from its last finished stage (same config)")
+    rf.add_argument("--outer", type=int, default=None, help="outer iterations (overrides the config)")
+    rf.add_argument("--iters", type=int, default=None, help="Adam steps per outer iteration "
+                    "(overrides the config)")
+    rf.add_argument("--align-run", default=None, help="reuse a finished 'mitsuface align' run "
+                    "of this capture instead of aligning again")
+    rf.set_defaults(func=cmd_refine)
 
     f = sub.add_parser("fetch-assets", help="download the MakeHuman data and landmarker model")
     f.set_defaults(func=cmd_fetch_assets)

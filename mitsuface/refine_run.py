@@ -530,8 +530,11 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
         t0 = time.perf_counter()
         log = _log(out, cfg, run.state)
         _json_atomic(out / "log.json", log)
-        summary = {k: log[k] for k in ("capture", "outer", "views", "final_mesh", "validity",
+        summary = {k: log[k] for k in ("capture", "views", "final_mesh", "validity",
                                        "seconds_total", "s_per_iter_median", "peak_rss_mib")}
+        summary["outer"] = cfg.outer
+        summary["L_photo_first_last"] = [[o["losses"]["L_photo"][0], o["losses"]["L_photo"][-1]]
+                                         if o["losses"].get("L_photo") else None for o in log["outer"]]
         _json_atomic(out / "summary.json", summary)
         run.finish("report", time.perf_counter() - t0, folder=False)
     bar.update()

@@ -1,0 +1,193 @@
+"""`mitsuface refine` end to end on a tiny synthetic subject (192 px photos, refined at 96 px).
+
+Checks the run folder (meshes with UVs, renders, log with losses per iteration, validity counts),
+that --resume recomputes nothing of a finished run, that a run stopped after a stage resumes from
+there without touching the finished stages, the one-line errors for bad configs and a non-empty
+--out, and the validity counters on meshes with a known flipped / intersecting triangle.
+"""
+import json
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+from mitsuface.mesh_validity import flipped_triangles, self_intersecting_pairs, validity_report
+from mitsuface.refine_run import RefineConfig, load_config, refine_capture
+from mitsuface.synth import synthesize
+from mitsuface.types import Mesh
+
+TINY = dict(outer=2, iters=2, size=96, spp=2, texture_size=128, views=("front", "left45"),
+            render_spp=2, realign_iters=0)
+TOML = """[run]
+outer = 2
+iters = 2
+size = 96
+spp = 2
+texture_size = 128
+views = ["front", "left45"]
+render_spp = 2
+[align]
+realign_iters = 0
+"""
+
+
+def _cli(*args):
+    return subprocess.run([sys.executable, "-m", "mitsuface", *map(str, args)],
+                          capture_output=True, text=True, timeout=300)
+
+
+def _one_line_error(p, *words):
+    lines = p.stderr.strip().splitlines()
+    assert p.returncode == 2, (p.returncode, p.stderr[-2000:])
+    assert len(lines) == 1 and lines[0].startswith("mitsuface: error: "), p.stderr[-2000:]
+    for w in words:
+        assert w in lines[0], (w, lines[0])
+
+
+def _mtimes(folder):
+    return {p: p.stat().st_mtime_ns for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("refine_run")
+    subj = root / "subject"
+    synthesize(4, subj, size=192, spp=4, views=("front", "left45"), progress=False)
+    out = root / "run"
+    summary = refine_capture(subj, out, RefineConfig(**TINY), progress=False)
+    return subj, out, summary
+
+
+def test_run_writes_meshes_renders_and_log(run):
+    subj, out, summary = run
+    from mitsuface.evaluate import load_mesh_file
+    stages = json.loads((out / "stages.json").read_text())
+    assert stages["finished"] == ["align", "start", "prepare_0", "refine_0", "prepare_1",
+                                  "refine_1", "report"]
+    assert not list(out.glob(".partial-*"))
+    start = load_mesh_file(out / "start" / "mesh.ply")
+    for k, views in ((0, ["front"]), (1, ["front", "left45"])):   # §4.4: front first, then all
+        d = out / f"refine_{k}"
+        m = load_mesh_file(d / "mesh.ply")
+        assert m.n_vertices == start.n_vertices and np.array_equal(m.faces, start.faces)
+        assert np.isfinite(m.vertices).all()
+        obj = (d / "mesh.obj").read_text()
+        assert obj.count("\nvt ") > 1000 and "/" in obj.split("\nf ", 1)[1].split("\n", 1)[0]
+        for v in views:
+            img = cv2.imread(str(d / "renders" / f"{v}.png"))
+            assert img is not None and img.shape == (96, 4 * 96, 3) and img.std() > 5
+        h = json.loads((d / "history.json").read_text())
+        assert h["views"] == views and len(h["history"]["L_photo"]) == 2
+        assert all(np.isfinite(h["history"][n]).all() for n in ("L_photo", "L_edge", "E"))
+    # the head moved (refinement happened) but stayed within a few mm
+    v0, v1 = np.load(out / "start/vertices.npy"), np.load(out / "refine_1/vertices.npy")
+    assert 1e-6 < np.abs(v1 - v0).max() < 5e-3
+    log = json.loads((out / "log.json").read_text())
+    assert [o["views"] for o in log["outer"]] == [["front"], ["front", "left45"]]
+    assert len(log["outer"][1]["losses"]["L_sem"]) == 2 and log["outer"][1]["losses"]["L_sem"][0] > 0
+    assert log["peak_rss_mib"] > 100 and log["s_per_iter_median"] > 0
+    for key in ("flipped_triangles", "self_intersecting_pairs", "new_self_intersecting_pairs"):
+        assert isinstance(log["validity"][key], int) and log["validity"][key] >= 0
+    assert summary["validity"] == log["validity"]
+    assert (out / "prepare_1" / "left45_texture.exr").is_file()
+    assert (out / "prepare_1" / "left45_flow.npy").is_file()
+
+
+def test_resume_of_a_finished_run_recomputes_nothing(run):
+    subj, out, _ = run
+    before = _mtimes(out)
+    p = _cli("refine", subj, "--out", out, "--config", _toml(out.parent), "--resume")
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert _mtimes(out) == before
+
+
+def _toml(folder):
+    path = folder / "tiny.toml"
+    path.write_text(TOML)
+    return path
+
+
+def test_stopped_run_resumes_from_the_last_finished_stage(run, tmp_path):
+    subj, full, _ = run
+    out = tmp_path / "run"
+    cfg = load_config(_toml(tmp_path), outer=1)
+    r = refine_capture(subj, out, cfg, progress=False, align_run=full / "align",
+                       stop_after="prepare_0")
+    assert r == {"stopped_after": "prepare_0"}
+    assert json.loads((out / "stages.json").read_text())["finished"] == ["align", "start", "prepare_0"]
+    (out / ".partial-refine_0").mkdir()                # what a killed refine stage leaves behind
+    (out / ".partial-refine_0" / "mesh.ply").write_bytes(b"half")
+    done = _mtimes(out / "prepare_0") | _mtimes(out / "start")
+    with pytest.raises(Exception, match="--resume"):    # never continued without --resume
+        refine_capture(subj, out, cfg, progress=False)
+    refine_capture(subj, out, cfg, resume=True, progress=False)
+    assert (_mtimes(out / "prepare_0") | _mtimes(out / "start")) == done
+    assert json.loads((out / "stages.json").read_text())["finished"][-2:] == ["refine_0", "report"]
+    assert not (out / ".partial-refine_0").exists()
+    assert (out / "refine_0" / "mesh.ply").stat().st_size > 1000
+
+
+@pytest.mark.parametrize("text, words", [
+    ("[run]\nouter = 2\nbogus = 1\n", ["bad.toml", "run.bogus"]),
+    ("[weights]\nL_fancy = 1.0\n", ["bad.toml", "weights.L_fancy"]),
+    ("[speed]\nfast = true\n", ["bad.toml", "[speed]"]),
+    ("[run]\nouter = 'two'\n", ["bad.toml", "run.outer"]),
+    ("[run]\nouter = 0\n", ["bad.toml", "outer"]),
+    ("[weights]\nL_edge = -1.0\n", ["bad.toml", "L_edge"]),
+    ("[run\nouter = 2\n", ["bad.toml", "TOML"]),
+])
+def test_bad_config_is_one_line_exit_2(tmp_path, text, words):
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text(text)
+    p = _cli("refine", tmp_path, "--out", tmp_path / "out", "--config", cfg)
+    _one_line_error(p, *words)
+    assert not (tmp_path / "out").exists()
+
+
+def test_non_empty_out_and_missing_capture_are_refused(tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "notes.txt").write_text("mine")
+    p = _cli("refine", tmp_path, "--out", out)
+    _one_line_error(p, "--resume", str(out))
+    p = _cli("refine", tmp_path, "--out", out, "--resume")
+    _one_line_error(p, "not a refine run")
+    assert (out / "notes.txt").read_text() == "mine" and len(list(out.iterdir())) == 1
+    p = _cli("refine", tmp_path / "nope", "--out", tmp_path / "o2")
+    _one_line_error(p, "nope")
+    p = _cli("refine", tmp_path, "--out", tmp_path / "o3", "--outer", "0")
+    _one_line_error(p, "--outer")
+
+
+def _quad():
+    """Two triangles of a unit square in z = 0, normals +z."""
+    v = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], np.float32)
+    f = np.array([[0, 1, 2], [0, 2, 3]], np.int32)
+    return Mesh(v, f, np.zeros((1, 2), np.float32), np.zeros_like(f))
+
+
+def test_flipped_triangle_counter():
+    m0 = _quad()
+    v = m0.vertices.copy()
+    v[3] = [1.5, -0.5, 0.0]          # vertex 3 across edge 0–2: triangle 1 turns over
+    flipped = flipped_triangles(m0.with_vertices(v), m0)
+    assert flipped.tolist() == [1]
+    v = m0.vertices.copy()
+    v[3] = [0.2, 1.3, 0.1]           # moved but not flipped
+    assert len(flipped_triangles(m0.with_vertices(v), m0)) == 0
+
+
+def test_self_intersection_counter():
+    # a triangle in z = 0 and one that pierces it vertically, sharing no vertex
+    v = np.array([[0, 0, 0], [2, 0, 0], [0, 2, 0],
+                  [0.5, 0.5, -1], [0.6, 0.5, 1], [0.5, 0.7, 1]], np.float32)
+    f = np.array([[0, 1, 2], [3, 4, 5]], np.int32)
+    m = Mesh(v, f, np.zeros((1, 2), np.float32), np.zeros_like(f))
+    assert self_intersecting_pairs(m).tolist() == [[0, 1]]
+    apart = m.with_vertices(v + np.array([[0, 0, 0]] * 3 + [[0, 0, 3]] * 3, np.float32))
+    assert len(self_intersecting_pairs(apart)) == 0
+    rep = validity_report(m, apart)
+    assert rep["self_intersecting_pairs"] == 1 and rep["new_self_intersecting_pairs"] == 1
+    assert rep["self_intersecting_pairs_start"] == 0
