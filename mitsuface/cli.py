@@ -56,7 +56,7 @@ def cmd_render(args) -> int:
 def cmd_demo(args) -> int:
     from mitsuface.pipeline import demo
     out = demo(args.out, size=args.size, spp=args.spp)
-    print(f"demo results are in {out}")
+    print(f"demo results are in {out} (refinement report: {out}/report.html)")
     return 0
 
 

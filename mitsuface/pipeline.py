@@ -122,9 +122,14 @@ def contact_sheet(images, labels, out):
     save_png_srgb8(out, np.concatenate(tiles, axis=1))
 
 
-def demo(out="runs/demo", size=384, spp=32, template="makehuman"):
-    """Embedded demo: template renders (views, expressions, lightings) into a new run folder.
+def demo(out="runs/demo", size=384, spp=32, template="makehuman", refine=True):
+    """Embedded demo: template renders (views, expressions, lightings) into a new run folder, and
+    (``refine``) the geometry refinement of one small synthetic subject with an HTML report.
 
+    Refinement: :data:`~mitsuface.refine_run.DEMO_SUBJECT` synthesized into ``RUN/subject``,
+    :func:`~mitsuface.refine_run.refine_capture` with :data:`~mitsuface.refine_run.DEMO_CONFIG`
+    into ``RUN/refine``, and :func:`~mitsuface.refine_run.refine_report` → ``RUN/report.html``
+    (before/after scan-to-mesh error maps from front and side, the numbers, the renders).
     Never overwrites: if ``out`` exists and is not empty, results go to ``out-2``, ``out-3``...
     Returns the run folder.
     """
@@ -145,7 +150,21 @@ def demo(out="runs/demo", size=384, spp=32, template="makehuman"):
         files.append(f"{stem}.png")
     contact_sheet(images, labels, run / "contact_sheet.png")
     summary = {"template": template_info(t), "images": files, "size": size, "spp": spp,
-               "seconds": round(time.time() - t0, 2)}
+               "seconds_renders": round(time.time() - t0, 2)}
+    if refine:
+        from mitsuface.refine_run import DEMO_CONFIG, DEMO_SUBJECT, refine_capture, refine_report
+        from mitsuface.synth import synthesize
+        t1 = time.time()
+        d = DEMO_SUBJECT
+        synthesize(d["seed"], run / "subject", views=d["views"], size=d["size"], spp=d["spp"],
+                   progress=False)
+        refine_capture(run / "subject", run / "refine", DEMO_CONFIG)
+        numbers = refine_report(run / "refine", run / "subject", run / "report.html",
+                                title=f"mitsuface refine: synthetic subject {d['seed']}")
+        summary["refine"] = {"report": "report.html", "subject": d, "errors": numbers["errors"],
+                             "validity": numbers["validity"],
+                             "seconds": round(time.time() - t1, 2)}
+    summary["seconds"] = round(time.time() - t0, 2)
     _write_json_atomic(run / "summary.json", summary)
     return run
 

@@ -569,3 +569,89 @@ def _log(out: Path, cfg: RefineConfig, state: dict) -> dict:
             "peak_rss_mib": max(list(state["peak_rss_mib"].values()) + [peak_rss_mib()]),
             "note": "seconds_total sums the stages' wall time (over resumed sessions); peak_rss_mib "
                     "is the largest ru_maxrss of the processes that ran the stages"}
+
+
+# ------------------------------------------------------------------------------ report (synthetic)
+def refine_report(run, truth, out_html, title: str = "mitsuface refine") -> dict:
+    """HTML report of a finished refine run on a synthetic subject with truth.
+
+    run: the refine run folder; truth: the subject's ``truth/`` folder (or the subject folder);
+    out_html: the report path. Scan-to-mesh errors (``evaluate_cli``, face crop, per region) of
+    the start mesh and of each outer iteration's mesh; per-vertex error maps of the start and the
+    final mesh (front and side, on the truth mesh: :func:`~mitsuface.evaluate.error_heatmap`) as
+    PNGs beside the HTML, with the side-by-side renders of the last outer iteration. Returns the
+    numbers written (also ``<out_html stem>.json``).
+    """
+    import html
+    from mitsuface.evaluate import evaluate_cli
+    run, truth, out_html = Path(run), Path(truth), Path(out_html)
+    if (truth / "truth").is_dir():
+        truth = truth / "truth"
+    log_file = run / "log.json"
+    if not log_file.is_file():
+        raise InputError(f"'{run}': not a finished refine run (no log.json)")
+    log = json.loads(log_file.read_text())
+    folder = out_html.parent
+    folder.mkdir(parents=True, exist_ok=True)
+    stem = out_html.stem
+    meshes = [("start", run / log["start_mesh"])] + \
+        [(f"outer {o['outer']}", run / o["mesh"]) for o in log["outer"]]
+    rows, maps = [], {}
+    for i, (name, path) in enumerate(meshes):
+        heat = None
+        if i in (0, len(meshes) - 1):
+            heat = folder / f"{stem}_error_{'before' if i == 0 else 'after'}.png"
+        g = evaluate_cli(path, truth, heatmap_png=heat)["geometry"]
+        if heat is not None:
+            maps["before" if i == 0 else "after"] = heat.name
+        rows.append({"mesh": name, "median_mm": round(g["median_mm"], 4), "mean_mm": round(g["mean_mm"], 4),
+                     "p95_mm": round(g["p95_mm"], 4),
+                     "regions_median_mm": {k: round(v["median_mm"], 4) for k, v in g["regions"].items()
+                                           if v.get("n")}})
+    renders = []
+    for rel in log["outer"][-1]["renders"]:
+        dst = folder / f"{stem}_render_{Path(rel).name}"
+        shutil.copyfile(run / rel, dst)
+        renders.append(dst.name)
+    numbers = {"errors": rows, "validity": log["validity"], "seconds_total": log["seconds_total"],
+               "s_per_iter_median": log["s_per_iter_median"], "peak_rss_mib": log["peak_rss_mib"],
+               "config": log["config"], "error_maps": maps, "renders": renders}
+    _json_atomic(folder / f"{stem}.json", numbers)
+    regions = sorted({k for r in rows for k in r["regions_median_mm"]})
+    head = "".join(f"<th>{html.escape(x)}</th>" for x in ["mesh", "median", "mean", "p95"] + regions)
+    body = "".join("<tr>" + "".join(f"<td>{html.escape(str(x))}</td>" for x in
+                                    [r["mesh"], r["median_mm"], r["mean_mm"], r["p95_mm"]]
+                                    + [r["regions_median_mm"].get(k, "") for k in regions]) + "</tr>"
+                   for r in rows)
+    v = log["validity"]
+    doc = f"""<!doctype html><html><head><meta charset="utf-8"><title>{html.escape(title)}</title>
+<style>body{{font-family:sans-serif;margin:2em}}td,th{{padding:2px 8px;text-align:right}}
+table{{border-collapse:collapse}}tr:nth-child(even){{background:#eee}}img{{max-width:100%}}</style></head><body>
+<h1>{html.escape(title)}</h1>
+<p>Run <code>{html.escape(str(run))}</code>, truth <code>{html.escape(str(truth))}</code>.
+Scan-to-mesh error (mm, face crop, truth points to the mesh; <code>mitsuface evaluate</code>):</p>
+<table><tr>{head}</tr>{body}</table>
+<p>Outer iterations {len(log['outer'])} ({html.escape(', '.join('+'.join(o['views']) for o in log['outer']))}),
+{log['config']['iters']} Adam steps each at {log['config']['size']} px;
+{log['s_per_iter_median']} s per iteration (median), {log['seconds_total']} s in all, peak memory
+{log['peak_rss_mib']} MiB. Final mesh: {v['flipped_triangles']} flipped triangles (vs the start),
+{v['new_self_intersecting_pairs']} new self-intersecting triangle pairs
+({v['self_intersecting_pairs']} in all, {v['self_intersecting_pairs_start']} already in the start mesh).</p>
+<h2>Error maps (per truth vertex, 0–3 mm)</h2>
+<p>Before (start: template fitted to the landmarks)</p><img src="{maps.get('before', '')}">
+<p>After (final mesh)</p><img src="{maps.get('after', '')}">
+<h2>Last outer iteration: photo | before | after | |after − photo| ×4</h2>
+{''.join(f'<p><img src="{r}"></p>' for r in renders)}
+</body></html>
+"""
+    tmp = out_html.with_name(f".{out_html.name}.tmp")
+    tmp.write_text(doc)
+    os.replace(tmp, out_html)
+    return numbers
+
+
+#: `make demo`'s refinement: one small synthetic subject (a seed not used in development or in
+#: benchmarks/refine.py), three views, two outer iterations; a few minutes on 2 cores at most.
+DEMO_SUBJECT = {"seed": 31, "size": 256, "spp": 16, "views": ("front", "left45", "right45")}
+DEMO_CONFIG = RefineConfig(outer=2, iters=10, size=160, spp=4, texture_size=512,
+                           views=DEMO_SUBJECT["views"], render_spp=8, realign_iters=1)

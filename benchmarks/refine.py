@@ -1,0 +1,193 @@
+"""`mitsuface refine` over synthetic subjects: scan-to-mesh error before/after, time, memory, ablations.
+
+Subjects: seeds not used while developing (default 21–25), made with ``mitsuface synth --seed N
+--size S`` into ``runs/bench/refine_captures/seed00NN_S`` (kept; a finished subject is reused).
+Variants (each a ``mitsuface refine`` run in its own process, so its peak memory is its own):
+
+  full        scenes/refine.toml as is (§4.4: front first, then all views; warp + L_sem)
+  no_warp     ablation.warp = false   (surrogate textures from the unwarped photos)
+  no_sem      ablation.sem = false    (no L_sem)
+  front_only  ablation.front_only = true
+
+The alignment is computed once per subject (by the first variant) and reused by the others
+(``--align-run``), so their wall time excludes it; ``align_s`` is reported separately.
+Error: ``evaluate_cli`` (= ``mitsuface evaluate``) of the start mesh (template fitted to the
+landmarks by its identity basis) and of each outer iteration's mesh: face-crop median and per
+region. Runs are resumable (a finished run is read back, not recomputed).
+
+``python benchmarks/refine.py [--seeds 21-25] [--size 512] [--outer 3] [--iters 40] [--smoke]``
+→ benchmarks/results/refine.json (rewritten after every run).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+CAPTURES = REPO / "runs" / "bench" / "refine_captures"
+RUNS = REPO / "runs" / "bench" / "refine"
+OUT = REPO / "benchmarks" / "results" / "refine.json"
+VARIANTS = {"full": {}, "no_warp": {"warp": False}, "no_sem": {"sem": False},
+            "front_only": {"front_only": True}}
+
+
+def _toml_value(v):
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(json.dumps(x) for x in v) + "]"
+    return json.dumps(v)
+
+
+def write_config(path: Path, run: dict, ablation: dict) -> Path:
+    """The default stage config with [run] and [ablation] values replaced."""
+    import tomllib
+    base = tomllib.loads((REPO / "scenes" / "refine.toml").read_text())
+    base["run"].update(run)
+    base["ablation"].update(ablation)
+    lines = []
+    for table, body in base.items():
+        lines.append(f"[{table}]")
+        lines += [f"{k} = {_toml_value(v)}" for k, v in body.items()]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def make_capture(seed: int, size: int, spp: int) -> Path:
+    folder = CAPTURES / f"seed{seed:04d}_{size}"
+    if not (folder / "truth" / "subject.json").is_file():
+        subprocess.run([sys.executable, "-m", "mitsuface", "synth", "--seed", str(seed), "--out",
+                        str(folder), "--size", str(size), "--spp", str(spp)], check=True)
+    return folder
+
+
+def geometry(mesh_file: Path, truth: Path) -> dict:
+    from mitsuface.evaluate import evaluate_cli
+    g = evaluate_cli(mesh_file, truth)["geometry"]
+    return {"median_mm": round(g["median_mm"], 4), "mean_mm": round(g["mean_mm"], 4),
+            "p95_mm": round(g["p95_mm"], 4),
+            "regions_median_mm": {k: round(v["median_mm"], 4) for k, v in g["regions"].items()
+                                  if v.get("n")}}
+
+
+def run_variant(capture: Path, run: Path, cfg: Path, align_run: Path | None) -> dict:
+    cmd = [sys.executable, "-m", "mitsuface", "refine", str(capture), "--out", str(run),
+           "--config", str(cfg)]
+    if (run / "stages.json").is_file():
+        cmd.append("--resume")
+    if align_run is not None:
+        cmd += ["--align-run", str(align_run)]
+    t0 = time.perf_counter()
+    p = subprocess.run(cmd, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    if p.returncode != 0:
+        return {"error": p.stderr.strip().splitlines()[-1] if p.stderr.strip() else f"rc {p.returncode}"}
+    log = json.loads((run / "log.json").read_text())
+    truth = capture / "truth"
+    rec = {"process_wall_s": round(wall, 1), "seconds_total": log["seconds_total"],
+           "stage_seconds": log["stage_seconds"], "s_per_iter_median": log["s_per_iter_median"],
+           "peak_rss_mib": log["peak_rss_mib"], "validity": log["validity"],
+           "before": geometry(run / "start" / "mesh.ply", truth),
+           "outer": [{"views": o["views"], "L_photo_first_last": [o["losses"]["L_photo"][0],
+                                                                  o["losses"]["L_photo"][-1]],
+                      "s_per_iter_median": o["s_per_iter_median"], "validity": o["validity"],
+                      "geometry": geometry(run / o["mesh"], truth)} for o in log["outer"]]}
+    rec["after"] = rec["outer"][-1]["geometry"]
+    rec["reduction"] = round(1 - rec["after"]["median_mm"] / rec["before"]["median_mm"], 4)
+    return rec
+
+
+def summarize(runs: list) -> dict:
+    """Per variant: median over subjects of before/after medians and reduction, regions that
+    did not fall, flipped / new self-intersecting counts, s/iteration, peak memory."""
+    out = {}
+    for name in VARIANTS:
+        rs = [r for r in runs if r["variant"] == name and "after" in r]
+        if not rs:
+            continue
+        regions = sorted({k for r in rs for k in r["before"]["regions_median_mm"]})
+        worse = sorted({k for r in rs for k in regions
+                        if r["after"]["regions_median_mm"].get(k, np.inf)
+                        >= r["before"]["regions_median_mm"].get(k, -np.inf)})
+        out[name] = {"subjects": len(rs),
+                     "before_median_mm": round(float(np.median([r["before"]["median_mm"] for r in rs])), 4),
+                     "after_median_mm": round(float(np.median([r["after"]["median_mm"] for r in rs])), 4),
+                     "reduction_median": round(float(np.median([r["reduction"] for r in rs])), 4),
+                     "regions_not_improved_in_some_subject": worse,
+                     "flipped_triangles_max": max(r["validity"]["flipped_triangles"] for r in rs),
+                     "new_self_intersecting_pairs_max": max(r["validity"]["new_self_intersecting_pairs"] for r in rs),
+                     "s_per_iter_median": round(float(np.median([r["s_per_iter_median"] for r in rs])), 3),
+                     "seconds_total_median": round(float(np.median([r["seconds_total"] for r in rs])), 1),
+                     "peak_rss_mib_max": max(r["peak_rss_mib"] for r in rs)}
+    return out
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--seeds", default="21-25")
+    ap.add_argument("--size", type=int, default=512, help="capture size (px) of mitsuface synth")
+    ap.add_argument("--synth-spp", type=int, default=32)
+    ap.add_argument("--refine-size", type=int, default=None, help="[run] size (default: --size)")
+    ap.add_argument("--outer", type=int, default=3)
+    ap.add_argument("--iters", type=int, default=40)
+    ap.add_argument("--texture-size", type=int, default=1024)
+    ap.add_argument("--variants", default=",".join(VARIANTS))
+    ap.add_argument("--smoke", action="store_true", help="mark the results as a smoke run")
+    ap.add_argument("--tag", default=None, help="runs/bench/refine/<tag>/ (default from sizes)")
+    a = ap.parse_args()
+    from mitsuface.cli import _parse_seeds
+    seeds = _parse_seeds(a.seeds)
+    variants = a.variants.split(",")
+    refine_size = a.refine_size or a.size
+    tag = a.tag or f"s{a.size}_r{refine_size}_o{a.outer}_i{a.iters}"
+    run_cfg = {"outer": a.outer, "iters": a.iters, "size": refine_size, "texture_size": a.texture_size}
+    import mitsuba
+    result = {"kind": "SMOKE RUN (small settings, proves the script works; not the benchmark)"
+              if a.smoke else "benchmark", "smoke": a.smoke, "seeds": seeds, "capture_size": a.size,
+              "synth_spp": a.synth_spp, "run": run_cfg, "variants": variants, "tag": tag,
+              "machine": {"cpus": os.cpu_count(), "platform": platform.platform(),
+                          "mitsuba": mitsuba.__version__, "variant": "llvm_ad_rgb"},
+              "timing_note": "one run per subject and variant (no repetitions); full includes the "
+                             "alignment, the ablations reuse it", "runs": []}
+    if OUT.is_file():
+        old = json.loads(OUT.read_text())
+        if old.get("tag") == tag:
+            result["runs"] = old.get("runs", [])
+    for seed in seeds:
+        capture = make_capture(seed, a.size, a.synth_spp)
+        align_run = None
+        for name in variants:
+            run = RUNS / tag / name / f"seed{seed:04d}"
+            cfg = write_config(RUNS / tag / name / "refine.toml", run_cfg, VARIANTS[name])
+            load0 = os.getloadavg()
+            rec = run_variant(capture, run, cfg, align_run)
+            rec.update({"seed": seed, "variant": name, "run": str(run.relative_to(REPO)),
+                        "loadavg_before": [round(x, 2) for x in load0],
+                        "loadavg_after": [round(x, 2) for x in os.getloadavg()]})
+            rec["under_load"] = max(rec["loadavg_before"][0], rec["loadavg_after"][0]) > 2.5
+            if align_run is None and "after" in rec:
+                align_run = run / "align"
+                rec["align_s"] = rec["stage_seconds"].get("align")
+            result["runs"] = [r for r in result["runs"] if not (r["seed"] == seed and r["variant"] == name)]
+            result["runs"].append(rec)
+            result["summary"] = summarize(result["runs"])
+            result["loadavg_end"] = [round(x, 2) for x in os.getloadavg()]
+            OUT.parent.mkdir(parents=True, exist_ok=True)
+            OUT.write_text(json.dumps(result, indent=1))
+            msg = rec.get("error") or (f"median {rec['before']['median_mm']} -> {rec['after']['median_mm']} mm, "
+                                       f"{rec['seconds_total']} s, {rec['s_per_iter_median']} s/iter, "
+                                       f"{rec['peak_rss_mib']} MiB, flipped {rec['validity']['flipped_triangles']}")
+            print(f"seed {seed} {name}: {msg}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
