@@ -313,7 +313,7 @@ def _check(image_rgb8, landmarks, prior):
 
 
 def segment_face(image_rgb8: np.ndarray, landmarks=None, prior: np.ndarray | None = None, *,
-                 register: bool = True) -> np.ndarray:
+                 register: bool = True, refine: bool = True) -> np.ndarray:
     """§4.2 segmentation of a photo or render (see the module docstring for the method).
 
     image_rgb8: (H, W, 3) uint8 sRGB (or (H, W) grey).
@@ -322,6 +322,7 @@ def segment_face(image_rgb8: np.ndarray, landmarks=None, prior: np.ndarray | Non
                 required when ``landmarks`` is None.
     register:   prior path only: first move the prior onto the photo's head outline
                 (:func:`register_prior`; the profile views' pose prior is tens of pixels off).
+    refine:     snap the brows and eyes to the photo's colours (:func:`refine_features`).
     Returns (H, W) uint8 labels, index into :data:`SEG_CLASSES`.
     """
     img, prior = _check(image_rgb8, landmarks, prior)
@@ -345,10 +346,15 @@ def segment_face(image_rgb8: np.ndarray, landmarks=None, prior: np.ndarray | Non
         # neck (same colour as the face) painted with the background so it cannot teach either
         work = img.copy()
         if skin.any():
-            work[mesh & ~skin] = np.median(img[skin], axis=0)
+            # not near the outline: there the far-side brow/eye of the landmark mesh may lie
+            # on the background, which must keep its colour
+            inside = cv2.erode(face_p.astype(np.uint8), _disk(0.05 * scale)).astype(bool)
+            work[mesh & ~skin & inside] = np.median(img[skin], axis=0)
         if (~outer).any():
             work[neck_bg] = np.median(img[~outer], axis=0)
-        fg = _grabcut(work, sure_fg & ~sure_bg, outer & ~sure_fg & ~sure_bg, sure_bg) | mesh
+        # the mesh is not forced into the silhouette: on the far side of a turned face the
+        # landmarker's contour overshoots the face outline into the background
+        fg = _grabcut(work, sure_fg & ~sure_bg, outer & ~sure_fg & ~sure_bg, sure_bg) | sure_fg
         fg = _largest_component(fg & outer & ~neck_bg)
         inner = _fuse_labels(inner, proj)
     else:
@@ -364,97 +370,129 @@ def segment_face(image_rgb8: np.ndarray, landmarks=None, prior: np.ndarray | Non
         inner = np.where(fg, prior, 0).astype(np.uint8)
     out = np.where(fg, np.maximum(inner, 1), 0).astype(np.uint8)
     out[fg & (inner > 1)] = inner[fg & (inner > 1)]
+    if refine:
+        out = refine_features(img, out)
     return out
 
 
-def head_mask(image_rgb8: np.ndarray, face: np.ndarray, margin: float = 0.45) -> np.ndarray:
-    """(H, W) bool head (face, hair, neck) vs background: GrabCut from the face mask's bounding box.
+#: Groups of classes moved together by :func:`refine_features` (brows and eyes differ from
+#: skin in colour — brow hair darker, sclera lighter, iris darker —, the lips redder).
+REFINE_GROUPS = ((6,), (7,))
+#: Classes re-cut by a local GrabCut in :func:`refine_features` (the eyes: sclera and iris
+#: against skin have clear edges; shifting them as a whole measured worse).
+REFINE_GRABCUT = (8, 9)
+#: Largest shift tried, × √(face area) (≈ 6 px for a 250-px face).
+REFINE_SHIFT = 0.025
 
-    face: (H, W) bool rough face region (a prior); the box is grown by ``margin`` × √area.
+
+def refine_features(image_rgb8: np.ndarray, seg: np.ndarray, groups=REFINE_GROUPS,
+                    max_shift: float = REFINE_SHIFT, grabcut_classes=REFINE_GRABCUT) -> np.ndarray:
+    """(H, W) uint8 ``seg`` with each brow, eye and the lips moved onto the photo's features.
+
+    The region shapes come from the template (landmark mesh / aligned render); their position
+    is a few pixels off on a turned face. Per group: the contrast map f = CIELab distance from
+    the local skin colour (median over the skin pixels in a ring around the group); the region
+    is shifted rigidly (integer px within ± ``max_shift`` √area) to maximise mean f inside minus
+    mean f in a 2-px ring around it, staying inside the face. Pixels it leaves become skin;
+    it takes pixels only from skin. Then the classes ``grabcut_classes`` are re-cut by
+    :func:`_refine_grabcut`. (Measured on the synthetic set: brows shifted +0.06 IoU front,
+    +0.17 at 45°; shifting the eyes or the lips lost 0.04 and 0.2.)
     """
     import cv2
-    h, w = face.shape
-    ys, xs = np.nonzero(face)
-    m = margin * np.sqrt(face.sum())
-    x0, x1 = int(max(xs.min() - m, 1)), int(min(xs.max() + m, w - 2))
-    y0, y1 = int(max(ys.min() - m, 1)), int(min(ys.max() + m, h - 2))
-    if x1 - x0 < 4 or y1 - y0 < 4:
-        return face.copy()
-    mask = np.zeros((h, w), np.uint8)
+    out = seg.copy()
+    h, w = seg.shape
+    face = seg > 0
+    k = max(2, int(round(max_shift * np.sqrt(face.sum()))))
+    lab = cv2.cvtColor(cv2.GaussianBlur(image_rgb8, (0, 0), 1.0), cv2.COLOR_RGB2LAB).astype(np.float32)
+    for g in groups:
+        R = np.isin(out, g)
+        n = int(R.sum())
+        if n < 12:
+            continue
+        ys, xs = np.nonzero(R)
+        m = k + 4
+        y0, y1 = max(ys.min() - m, 0), min(ys.max() + m + 1, h)
+        x0, x1 = max(xs.min() - m, 0), min(xs.max() + m + 1, w)
+        Rc, Oc, Fc = R[y0:y1, x0:x1], out[y0:y1, x0:x1], face[y0:y1, x0:x1]
+        ring_ref = cv2.dilate(Rc.astype(np.uint8), _disk(k + 3)).astype(bool) & (Oc == 1)
+        if ring_ref.sum() < 12:
+            continue
+        L = lab[y0:y1, x0:x1]
+        f = np.linalg.norm(L - np.median(L[ring_ref], axis=0), axis=2)
+        f[~Fc] = 0.0
+        ring = cv2.dilate(Rc.astype(np.uint8), _disk(2)).astype(bool) & ~Rc
+        ry, rx = np.nonzero(Rc)
+        qy, qx = np.nonzero(ring)
+        best, bd = -np.inf, (0, 0)
+        hh, ww = Rc.shape
+        for dy in range(-k, k + 1):
+            for dx in range(-k, k + 1):
+                py, px = ry + dy, rx + dx
+                ok = (py >= 0) & (py < hh) & (px >= 0) & (px < ww)
+                if ok.mean() < 0.98 or not Fc[py[ok], px[ok]].all():
+                    continue
+                sy, sx = np.clip(qy + dy, 0, hh - 1), np.clip(qx + dx, 0, ww - 1)
+                sc = f[py[ok], px[ok]].mean() - f[sy, sx].mean() - 0.02 * np.hypot(dx, dy)
+                if sc > best:
+                    best, bd = sc, (dy, dx)
+        if bd == (0, 0):
+            continue
+        moved = np.zeros_like(Oc)
+        dy, dx = bd
+        py, px = ry + dy, rx + dx
+        ok = (py >= 0) & (py < hh) & (px >= 0) & (px < ww)
+        moved[py[ok], px[ok]] = Oc[ry[ok], rx[ok]]
+        Oc[Rc & (moved == 0)] = 1
+        take = (moved > 0) & ((Oc == 1) | np.isin(Oc, g))
+        Oc[take] = moved[take]
+    for c in grabcut_classes:
+        out = _refine_grabcut(image_rgb8, out, c)
+    return out
+
+
+def _refine_grabcut(image_rgb8: np.ndarray, seg: np.ndarray, c: int) -> np.ndarray:
+    """``seg`` with the region of class ``c`` re-cut by a GrabCut in a crop around it.
+
+    The region R is probable foreground, a ring around it (≈ half its size) of skin probable
+    background, the rest of the crop sure background; the result, closed and restricted to
+    the components touching R and to skin ∪ R, replaces R (pixels leaving it become skin);
+    kept as it is when the cut keeps less than 30 % of R.
+    """
+    import cv2
+    R = seg == c
+    n = int(R.sum())
+    if n < 12:
+        return seg
+    h, w = seg.shape
+    r = max(3, int(round(0.5 * np.sqrt(n))))
+    ys, xs = np.nonzero(R)
+    y0, y1 = max(ys.min() - 2 * r, 0), min(ys.max() + 2 * r + 1, h)
+    x0, x1 = max(xs.min() - 2 * r, 0), min(xs.max() + 2 * r + 1, w)
+    Rc, Sc = R[y0:y1, x0:x1], seg[y0:y1, x0:x1]
+    near = cv2.dilate(Rc.astype(np.uint8), _disk(r)).astype(bool)
+    mask = np.full(Rc.shape, cv2.GC_BGD, np.uint8)
+    mask[near & ((Sc == 1) | Rc)] = cv2.GC_PR_BGD
+    mask[Rc] = cv2.GC_PR_FGD
+    if not (mask == cv2.GC_BGD).any():
+        return seg
     bgd, fgd = np.zeros((1, 65)), np.zeros((1, 65))
-    cv2.setRNGSeed(0)   # GrabCut's GMM initialisation (k-means) draws from OpenCV's global RNG
-    cv2.grabCut(np.ascontiguousarray(image_rgb8[..., ::-1]), mask, (x0, y0, x1 - x0, y1 - y0),
-                bgd, fgd, 4, cv2.GC_INIT_WITH_RECT)
-    return _largest_component((mask == cv2.GC_FGD) | (mask == cv2.GC_PR_FGD))
-
-
-#: Search of :func:`register_prior`: shifts within ± REG_SHIFT × √area, scales, aspect ratios
-#: (x scale / y scale: a yaw error of the pose prior mostly narrows or widens the profile).
-REG_SHIFT, REG_SCALES, REG_ASPECTS = 0.4, np.arange(0.85, 1.36, 0.05), (0.9, 0.95, 1.0, 1.05, 1.1)
-
-
-def register_prior(image_rgb8: np.ndarray, prior: np.ndarray) -> np.ndarray:
-    """(H, W) uint8 ``prior`` moved (shift, scale, aspect) onto the photo's head outline.
-
-    The full-profile views have no landmarks; their prior is the fitted template rendered
-    from the front camera turned by the nominal ±90°, off by 20–80 px at 512² on the synthetic
-    set (the head turns about the neck, not about the template origin; distance and yaw
-    differ). The face's outer contour is, where it meets the background, the head's
-    outline: a chamfer match of the prior's contour against the outline of :func:`head_mask`
-    (distance truncated at 0.06 √area) plus a penalty (×2) for prior pixels outside the head,
-    minimised over shifts and scales (coarse grid, then a 2-px refinement with aspect ratios).
-    """
-    import cv2
-    pm = (prior > 0).astype(np.uint8)
-    h, w = pm.shape
-    scale = float(np.sqrt(pm.sum()))
-    if scale < 8:
-        return prior
-    H = head_mask(image_rgb8, pm > 0)
-    edge = cv2.morphologyEx(H.astype(np.uint8), cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 0
-    tau = 0.06 * scale
-    D = np.minimum(cv2.distanceTransform((~edge).astype(np.uint8), cv2.DIST_L2, 3), tau) / tau
-    cnts, _ = cv2.findContours(pm, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-    bpts = np.concatenate([c[:, 0] for c in cnts]).astype(np.float64)
-    # Only the contour on the side the face looks to (towards the nose): it meets the
-    # background; the back of the face region borders hair or ears, inside the head.
-    nose = prior == SEG_CLASSES.index("nose")
-    if nose.sum() > 10:
-        facing = np.sign(np.nonzero(nose)[1].mean() - np.nonzero(pm)[1].mean())
-        g = cv2.GaussianBlur(pm.astype(np.float32), (0, 0), 3.0)
-        gx = cv2.Sobel(g, cv2.CV_32F, 1, 0)[bpts[:, 1].astype(int), bpts[:, 0].astype(int)]
-        gy = cv2.Sobel(g, cv2.CV_32F, 0, 1)[bpts[:, 1].astype(int), bpts[:, 0].astype(int)]
-        front = -gx * facing > 0.3 * np.hypot(gx, gy)
-        if front.sum() > 20:
-            bpts = np.concatenate([bpts, bpts[front]])   # the front counted twice
-    bpts = bpts[:: max(1, len(bpts) // 500)]
-    ys, xs = np.nonzero(pm)
-    ipts = np.stack([xs, ys], 1).astype(np.float64)[:: max(1, len(xs) // 600)]
-    c0 = ipts.mean(0)
-
-    def search(shifts, scales):
-        best = (np.inf, None)
-        for sx, sy in scales:
-            sc = np.array([sx, sy])
-            bp, ip = (bpts - c0) * sc + c0, (ipts - c0) * sc + c0
-            bx = np.clip(np.round(bp[None, :, 0] + shifts[:, None, 0]).astype(int), 0, w - 1)
-            by = np.clip(np.round(bp[None, :, 1] + shifts[:, None, 1]).astype(int), 0, h - 1)
-            ix = np.clip(np.round(ip[None, :, 0] + shifts[:, None, 0]).astype(int), 0, w - 1)
-            iy = np.clip(np.round(ip[None, :, 1] + shifts[:, None, 1]).astype(int), 0, h - 1)
-            cost = D[by, bx].mean(1) + 2.0 * (~H[iy, ix]).mean(1)
-            k = int(np.argmin(cost))
-            if cost[k] < best[0]:
-                best = (float(cost[k]), (sx, sy, shifts[k]))
-        return best[1]
-
-    r = int(REG_SHIFT * scale)
-    g = np.arange(-r, r + 1, 6)
-    sx, sy, d = search(np.stack(np.meshgrid(g, g), -1).reshape(-1, 2), [(s, s) for s in REG_SCALES])
-    g = np.arange(-6, 7, 2)
-    fine = [(sx * a * f, sy * f) for a in REG_ASPECTS for f in (0.975, 1.0, 1.025)]
-    sx, sy, d = search(d + np.stack(np.meshgrid(g, g), -1).reshape(-1, 2), fine)
-    M = np.array([[sx, 0, (1 - sx) * c0[0] + d[0]], [0, sy, (1 - sy) * c0[1] + d[1]]])
-    return cv2.warpAffine(prior, M, (w, h), flags=cv2.INTER_NEAREST)
+    cv2.setRNGSeed(0)
+    try:
+        cv2.grabCut(np.ascontiguousarray(image_rgb8[y0:y1, x0:x1, ::-1]), mask, None, bgd, fgd, 3,
+                    cv2.GC_INIT_WITH_MASK)
+    except cv2.error:
+        return seg
+    F = (mask == cv2.GC_FGD) | (mask == cv2.GC_PR_FGD)
+    F = cv2.morphologyEx(F.astype(np.uint8), cv2.MORPH_CLOSE, _disk(max(1, r // 3))).astype(bool)
+    _, lab = cv2.connectedComponents(F.astype(np.uint8), connectivity=8)
+    F &= np.isin(lab, np.unique(lab[F & Rc])) & ((Sc == 1) | Rc)
+    if F.sum() < 0.3 * n:
+        return seg
+    out = seg.copy()
+    o = out[y0:y1, x0:x1]
+    o[Rc & ~F] = 1
+    o[F] = c
+    return out
 
 
 #: Weight of the template projection / prior against the landmark-mesh labels in
