@@ -375,6 +375,96 @@ def segment_face(image_rgb8: np.ndarray, landmarks=None, prior: np.ndarray | Non
     return out
 
 
+def head_mask(image_rgb8: np.ndarray, face: np.ndarray, margin: float = 0.45) -> np.ndarray:
+    """(H, W) bool head (face, hair, neck) vs background: GrabCut from the face mask's bounding box.
+
+    face: (H, W) bool rough face region (a prior); the box is grown by ``margin`` × √area.
+    """
+    import cv2
+    h, w = face.shape
+    ys, xs = np.nonzero(face)
+    m = margin * np.sqrt(face.sum())
+    x0, x1 = int(max(xs.min() - m, 1)), int(min(xs.max() + m, w - 2))
+    y0, y1 = int(max(ys.min() - m, 1)), int(min(ys.max() + m, h - 2))
+    if x1 - x0 < 4 or y1 - y0 < 4:
+        return face.copy()
+    mask = np.zeros((h, w), np.uint8)
+    bgd, fgd = np.zeros((1, 65)), np.zeros((1, 65))
+    cv2.setRNGSeed(0)   # GrabCut's GMM initialisation (k-means) draws from OpenCV's global RNG
+    cv2.grabCut(np.ascontiguousarray(image_rgb8[..., ::-1]), mask, (x0, y0, x1 - x0, y1 - y0),
+                bgd, fgd, 4, cv2.GC_INIT_WITH_RECT)
+    return _largest_component((mask == cv2.GC_FGD) | (mask == cv2.GC_PR_FGD))
+
+
+#: Search of :func:`register_prior`: shifts within ± REG_SHIFT × √area, scales, aspect ratios
+#: (x scale / y scale: a yaw error of the pose prior mostly narrows or widens the profile).
+REG_SHIFT, REG_SCALES, REG_ASPECTS = 0.4, np.arange(0.85, 1.36, 0.05), (0.9, 0.95, 1.0, 1.05, 1.1)
+
+
+def register_prior(image_rgb8: np.ndarray, prior: np.ndarray) -> np.ndarray:
+    """(H, W) uint8 ``prior`` moved (shift, scale, aspect) onto the photo's head outline.
+
+    The full-profile views have no landmarks; their prior is the fitted template rendered
+    from the front camera turned by the nominal ±90°, off by 20–80 px at 512² on the synthetic
+    set (the head turns about the neck, not about the template origin; distance and yaw
+    differ). The face's outer contour is, where it meets the background, the head's
+    outline: a chamfer match of the prior's contour against the outline of :func:`head_mask`
+    (distance truncated at 0.06 √area) plus a penalty (×2) for prior pixels outside the head,
+    minimised over shifts and scales (coarse grid, then a 2-px refinement with aspect ratios).
+    """
+    import cv2
+    pm = (prior > 0).astype(np.uint8)
+    h, w = pm.shape
+    scale = float(np.sqrt(pm.sum()))
+    if scale < 8:
+        return prior
+    H = head_mask(image_rgb8, pm > 0)
+    edge = cv2.morphologyEx(H.astype(np.uint8), cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 0
+    tau = 0.06 * scale
+    D = np.minimum(cv2.distanceTransform((~edge).astype(np.uint8), cv2.DIST_L2, 3), tau) / tau
+    cnts, _ = cv2.findContours(pm, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    bpts = np.concatenate([c[:, 0] for c in cnts]).astype(np.float64)
+    # Only the contour on the side the face looks to (towards the nose): it meets the
+    # background; the back of the face region borders hair or ears, inside the head.
+    nose = prior == SEG_CLASSES.index("nose")
+    if nose.sum() > 10:
+        facing = np.sign(np.nonzero(nose)[1].mean() - np.nonzero(pm)[1].mean())
+        g = cv2.GaussianBlur(pm.astype(np.float32), (0, 0), 3.0)
+        gx = cv2.Sobel(g, cv2.CV_32F, 1, 0)[bpts[:, 1].astype(int), bpts[:, 0].astype(int)]
+        gy = cv2.Sobel(g, cv2.CV_32F, 0, 1)[bpts[:, 1].astype(int), bpts[:, 0].astype(int)]
+        front = -gx * facing > 0.3 * np.hypot(gx, gy)
+        if front.sum() > 20:
+            bpts = np.concatenate([bpts, bpts[front]])   # the front counted twice
+    bpts = bpts[:: max(1, len(bpts) // 500)]
+    ys, xs = np.nonzero(pm)
+    ipts = np.stack([xs, ys], 1).astype(np.float64)[:: max(1, len(xs) // 600)]
+    c0 = ipts.mean(0)
+
+    def search(shifts, scales):
+        best = (np.inf, None)
+        for sx, sy in scales:
+            sc = np.array([sx, sy])
+            bp, ip = (bpts - c0) * sc + c0, (ipts - c0) * sc + c0
+            bx = np.clip(np.round(bp[None, :, 0] + shifts[:, None, 0]).astype(int), 0, w - 1)
+            by = np.clip(np.round(bp[None, :, 1] + shifts[:, None, 1]).astype(int), 0, h - 1)
+            ix = np.clip(np.round(ip[None, :, 0] + shifts[:, None, 0]).astype(int), 0, w - 1)
+            iy = np.clip(np.round(ip[None, :, 1] + shifts[:, None, 1]).astype(int), 0, h - 1)
+            cost = D[by, bx].mean(1) + 2.0 * (~H[iy, ix]).mean(1)
+            k = int(np.argmin(cost))
+            if cost[k] < best[0]:
+                best = (float(cost[k]), (sx, sy, shifts[k]))
+        return best[1]
+
+    r = int(REG_SHIFT * scale)
+    g = np.arange(-r, r + 1, 6)
+    sx, sy, d = search(np.stack(np.meshgrid(g, g), -1).reshape(-1, 2), [(s, s) for s in REG_SCALES])
+    g = np.arange(-6, 7, 2)
+    fine = [(sx * a * f, sy * f) for a in REG_ASPECTS for f in (0.975, 1.0, 1.025)]
+    sx, sy, d = search(d + np.stack(np.meshgrid(g, g), -1).reshape(-1, 2), fine)
+    M = np.array([[sx, 0, (1 - sx) * c0[0] + d[0]], [0, sy, (1 - sy) * c0[1] + d[1]]])
+    return cv2.warpAffine(prior, M, (w, h), flags=cv2.INTER_NEAREST)
+
+
 #: Groups of classes moved together by :func:`refine_features` (brows and eyes differ from
 #: skin in colour — brow hair darker, sclera lighter, iris darker —, the lips redder).
 REFINE_GROUPS = ((6,), (7,))
