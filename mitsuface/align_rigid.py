@@ -405,3 +405,224 @@ def refine_poses_crossview(views: dict, mesh: Mesh, albedo: np.ndarray, front: s
                                              photo_landmarks=lm)
         diag[front].append(d)
     return cams, diag
+
+
+# ------------------------------------------------------------------ dense region alignment
+#: Region terms of :func:`refine_poses_regions`: name → SEG labels (None: the face silhouette,
+#: every label ≥ 1). Lips are one region (upper/lower lip have the same colour).
+REGION_TERMS = {"face": None, "nose": (2,), "lips": (3, 4), "eye_left": (8,), "eye_right": (9,)}
+#: Regions whose photo outline :func:`colour_regions` re-finds by colour (GrabCut), landmark-free.
+COLOUR_REGIONS = ("lips", "eye_left", "eye_right")
+#: Dense stage: identity targets, prior σ of their weights, Huber scale (px), outer (re-ray-cast)
+#: and Gauss–Newton iterations, rounds of re-segmenting the photo from the refined poses.
+DENSE_N_IDENTITY, DENSE_SIGMA_W, DENSE_HUBER_PX = 30, 0.05, 1.5
+DENSE_OUTER, DENSE_GN, DENSE_ROUNDS = 6, 8, 2
+#: Band (fraction of the face size √area) around a render region that GrabCut may move its edge in.
+COLOUR_BAND = 0.05
+
+
+def _signed_distance(mask: np.ndarray) -> np.ndarray:
+    """(H, W) float64 signed distance (px), zero on the centres of ``mask``'s outline pixels
+    (those with a 4-neighbour outside, as :func:`_inner_boundary`), > 0 outside, < 0 deeper
+    inside: the level the render's outline pixel centres must land on (no ½-px shrink bias)."""
+    from scipy.ndimage import distance_transform_edt
+    return np.where(mask, 1.0 - distance_transform_edt(mask), distance_transform_edt(~mask))
+
+
+def _inner_boundary(m: np.ndarray) -> np.ndarray:
+    """(H, W) bool: pixels of ``m`` with a 4-neighbour outside ``m``."""
+    b = np.zeros_like(m)
+    b[:-1] |= m[:-1] & ~m[1:]
+    b[1:] |= m[1:] & ~m[:-1]
+    b[:, :-1] |= m[:, :-1] & ~m[:, 1:]
+    b[:, 1:] |= m[:, 1:] & ~m[:, :-1]
+    return b & m
+
+
+def region_mask(seg: np.ndarray, name: str) -> np.ndarray:
+    """(H, W) bool region ``name`` of :data:`REGION_TERMS` in a SEG label map."""
+    labels = REGION_TERMS[name]
+    return seg > 0 if labels is None else np.isin(seg, labels)
+
+
+def _grabcut_roi(photo_rgb8, sure_fg, probable_fg, sure_bg, iters: int = 4) -> np.ndarray:
+    import cv2
+    mask = np.full(sure_fg.shape, cv2.GC_PR_BGD, np.uint8)
+    mask[probable_fg] = cv2.GC_PR_FGD
+    mask[sure_bg] = cv2.GC_BGD
+    mask[sure_fg] = cv2.GC_FGD
+    bgd, fgd = np.zeros((1, 65)), np.zeros((1, 65))
+    cv2.setRNGSeed(0)
+    cv2.grabCut(np.ascontiguousarray(photo_rgb8[..., ::-1]), mask, None, bgd, fgd, iters,
+                cv2.GC_INIT_WITH_MASK)
+    return (mask == cv2.GC_FGD) | (mask == cv2.GC_PR_FGD)
+
+
+def colour_regions(photo_rgb8: np.ndarray, render_seg: np.ndarray, silhouette: np.ndarray,
+                   band: float = COLOUR_BAND) -> dict:
+    """Landmark-free photo outlines of the :data:`COLOUR_REGIONS` (lips, eyes), by colour.
+
+    For each region, OpenCV GrabCut (colour GMMs) on a box around it, seeded by the render's
+    region at the current pose: sure foreground = the region eroded by band/2, probable = the
+    region dilated by ``band`` × face size, sure background = outside that. The edge then sits
+    where the photo's colour changes (lip red, sclera/iris against skin), not where the tracker
+    put its landmarks. photo_rgb8: (H, W, 3) uint8 sRGB; render_seg: (H, W) uint8 SEG labels of
+    the render; silhouette: (H, W) bool photo face mask. Returns {name: (H, W) bool} for the
+    regions the render shows.
+    """
+    import cv2
+    scale = np.sqrt(max(int((render_seg > 0).sum()), 1))
+    r = max(2, int(band * scale))
+    disk = lambda k: cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * k + 1, 2 * k + 1))  # noqa: E731
+    out = {}
+    for name in COLOUR_REGIONS:
+        m = region_mask(render_seg, name).astype(np.uint8)
+        if m.sum() < 20:
+            continue
+        outer = cv2.dilate(m, disk(r)).astype(bool)
+        sure = cv2.erode(m, disk(max(1, r // 2))).astype(bool)
+        if sure.sum() < 5:
+            sure = cv2.erode(m, disk(1)).astype(bool)
+        if sure.sum() < 3:
+            continue
+        ys, xs = np.nonzero(cv2.dilate(m, disk(2 * r)))
+        sl = np.s_[max(ys.min() - 2, 0):ys.max() + 3, max(xs.min() - 2, 0):xs.max() + 3]
+        fg = np.zeros(m.shape, bool)
+        fg[sl] = _grabcut_roi(photo_rgb8[sl], sure[sl], outer[sl] & ~sure[sl], ~outer[sl])
+        out[name] = fg & silhouette
+    return out
+
+
+def region_targets(photo_rgb8: np.ndarray, photo_seg: np.ndarray, render_seg: np.ndarray) -> dict:
+    """Photo regions for :func:`refine_poses_regions`: the face silhouette and nose of the photo
+    segmentation (:func:`mitsuface.segment_face.segment_face`: GrabCut silhouette), lips and
+    eyes by :func:`colour_regions` seeded with ``render_seg``. Returns {name: (H, W) bool}."""
+    sil = photo_seg > 0
+    tg = {"face": sil, "nose": region_mask(photo_seg, "nose")}
+    tg.update(colour_regions(photo_rgb8, render_seg, sil))
+    return {k: v for k, v in tg.items() if v.sum() >= 20}
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    z = np.zeros(len(v))
+    return np.stack([np.stack([z, -v[:, 2], v[:, 1]], 1), np.stack([v[:, 2], z, -v[:, 0]], 1),
+                     np.stack([-v[:, 1], v[:, 0], z], 1)], 1)
+
+
+def refine_poses_regions(views, template, identity, n_identity: int = DENSE_N_IDENTITY,
+                         sigma_w: float = DENSE_SIGMA_W, huber_px: float = DENSE_HUBER_PX,
+                         outer: int = DENSE_OUTER, gn_iters: int = DENSE_GN):
+    """Dense, landmark-free region alignment of the shared head and every view's pose.
+
+    ICP on region outlines: for every view i and region c of :data:`REGION_TERMS` present in
+    both, the outline pixels x ∈ ∂_c of the render's segmentation Seg(Ψ_i) are ray-cast to
+    surface points X_x(w) (triangle + barycentrics, so linear in the identity weights w) and
+    pulled onto the photo's outline of c through its signed distance D_i,c (px):
+
+        L_reg(w, {R_i, t_i}) = Σ_i Σ_c 1/|∂_c| Σ_x ρ(D_i,c(π(K_i (R_i X_x(w) + t_i)))) + Σ_k w_k²/σ_w²
+
+    ρ = Huber (``huber_px``). Gauss–Newton (``gn_iters`` steps, analytic Jacobian: the signed
+    distance's image gradient × the projection's) with the points fixed, then re-ray-cast from
+    the new poses and head (``outer`` times, or until no pose moves by 0.02°).
+
+    views:    list of ``(targets, Camera)``: targets {region name: (H, W) bool photo mask}
+              (e.g. :func:`region_targets`), the start camera (e.g. from
+              :func:`fit_identity_and_poses`).
+    template: :class:`~mitsuface.types.Template`; identity: (K,) start weights (the joint fit).
+    Returns ``(w (K,) float32, [Camera], info)`` with ``info["cost"]`` per outer iteration.
+    """
+    from scipy.ndimage import map_coordinates
+    from scipy.spatial.transform import Rotation
+    from mitsuface.render import raycast
+    from mitsuface.segment_face import truth_to_seg
+    if not views:
+        raise ValueError("refine_poses_regions(): no views")
+    B = template.identity_basis.astype(np.float64)
+    w_all = np.asarray(identity, np.float64).copy()
+    if w_all.shape != (len(B),):
+        raise ValueError(f"refine_poses_regions(): expected ({len(B)},) identity, got {w_all.shape}")
+    mag = np.sqrt((B ** 2).sum(2).mean(1))
+    sel = np.sort(np.argsort(-mag)[:max(0, min(int(n_identity), len(mag)))])
+    Bs, nk = B[sel], len(sel)
+    w = w_all[sel].copy()
+    w_rest = w_all.copy()
+    w_rest[sel] = 0.0
+    V0 = template.mesh.vertices.astype(np.float64) + np.tensordot(w_rest, B, 1)
+    F = template.mesh.faces
+    sdf = []
+    for targets, _ in views:
+        per = {}
+        for name, m in targets.items():
+            D = _signed_distance(np.asarray(m, bool))
+            gy, gx = np.gradient(D)
+            per[name] = (D, gx, gy)
+        sdf.append(per)
+    cams = [c for _, c in views]
+    Rs, ts = [c.R.copy() for c in cams], [c.t.copy() for c in cams]
+    n = nk + 6 * len(cams)
+    costs = []
+    for _ in range(max(0, int(outer))):
+        mesh = template.mesh.with_vertices((V0 + np.tensordot(w, Bs, 1)).astype(np.float32))
+        data = []
+        for i, cam in enumerate(cams):
+            rc = raycast(mesh, Camera(cam.K, cam.width, cam.height, Rs[i], ts[i]))
+            fid = rc["face_id"]
+            reg = np.full(fid.shape, 255, np.uint8)
+            reg[fid >= 0] = template.region[fid[fid >= 0]]
+            seg_r = truth_to_seg(reg, template.region_names)
+            groups = []
+            for name, Dg in sdf[i].items():
+                m = region_mask(seg_r, name)
+                if m.sum() < 20:
+                    continue
+                b = _inner_boundary(m)
+                corner, bary = F[fid[b]], rc["bary"][b].astype(np.float64)
+                P0 = np.einsum("nk,nkj->nj", bary, V0[corner])
+                PB = np.einsum("nk,mnkj->mnj", bary, Bs[:, corner])
+                groups.append((P0, PB, Dg, 1.0 / len(P0)))
+            data.append(groups)
+        prev = [(R.copy(), t.copy()) for R, t in zip(Rs, ts)]
+        for _ in range(max(1, int(gn_iters))):
+            H = np.eye(n) * 0.0
+            H[:nk, :nk] += np.eye(nk) / sigma_w ** 2
+            g = np.zeros(n)
+            g[:nk] = w / sigma_w ** 2
+            cost = float((w ** 2).sum() / sigma_w ** 2)
+            for i, groups in enumerate(data):
+                K, R, t, o = cams[i].K, Rs[i], ts[i], nk + 6 * i
+                for P0, PB, (D, gx, gy), lam in groups:
+                    RX = (P0 + np.tensordot(w, PB, 1)) @ R.T
+                    pc = RX + t
+                    z = pc[:, 2]
+                    crd = [pc[:, 1] / z * K[1, 1] + K[1, 2], pc[:, 0] / z * K[0, 0] + K[0, 2]]
+                    r = map_coordinates(D, crd, order=1, mode="nearest")
+                    du = map_coordinates(gx, crd, order=1, mode="nearest") * K[0, 0]
+                    dv = map_coordinates(gy, crd, order=1, mode="nearest") * K[1, 1]
+                    drp = np.stack([du / z, dv / z, -(du * pc[:, 0] + dv * pc[:, 1]) / z ** 2], 1)
+                    J = np.zeros((len(r), n))
+                    J[:, o:o + 3] = -np.einsum("nj,njk->nk", drp, _skew(RX))   # δ: R ← exp(δ) R
+                    J[:, o + 3:o + 6] = drp
+                    J[:, :nk] = np.einsum("nj,mnj->nm", drp, PB @ R.T)
+                    a = np.abs(r)
+                    irls = np.where(a < huber_px, 1.0, huber_px / np.maximum(a, 1e-12)) * lam
+                    cost += float((lam * np.where(a < huber_px, a ** 2,
+                                                  2 * huber_px * a - huber_px ** 2)).sum())
+                    Jw = J * irls[:, None]
+                    H += J.T @ Jw
+                    g += Jw.T @ r
+            step = -np.linalg.solve(H + 1e-6 * np.diag(np.diag(H)) + 1e-12 * np.eye(n), g)
+            w = w + step[:nk]
+            for i in range(len(cams)):
+                o = nk + 6 * i
+                Rs[i] = Rotation.from_rotvec(step[o:o + 3]).as_matrix() @ Rs[i]
+                ts[i] = ts[i] + step[o + 3:o + 6]
+            if np.abs(step[nk:]).max() < 1e-7:
+                break
+        costs.append(round(cost, 5))
+        moved = max(rotation_angle_deg(p[0], R) for p, R in zip(prev, Rs))
+        if moved < 0.02:
+            break
+    w_all = w_rest.copy()
+    w_all[sel] = w
+    out = [Camera(c.K, c.width, c.height, R, t) for c, R, t in zip(cams, Rs, ts)]
+    return w_all.astype(np.float32), out, {"cost": costs, "identity_indices": sel.tolist()}
