@@ -390,6 +390,8 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
     run = _Run(out, capture, cfg, resume)
     t_start = time.perf_counter()
     stages = ["align", "start"] + [s for k in range(cfg.outer) for s in (f"prepare_{k}", f"refine_{k}")] + ["report"]
+    if stop_after is not None and stop_after not in stages:
+        raise ValueError(f"refine_capture(): stop_after {stop_after!r} is not a stage ({', '.join(stages)})")
     bar = tqdm(stages, desc="refine stages", unit="stage", disable=not progress)
     t = load_template(cfg.template)
     photos, used_views = None, None
@@ -572,14 +574,14 @@ def _log(out: Path, cfg: RefineConfig, state: dict) -> dict:
 
 
 # ------------------------------------------------------------------------------ report (synthetic)
-def refine_report(run, truth, out_html, title: str = "mitsuface refine") -> dict:
+def refine_report(run, truth, out_html, title: str = "mitsuface refine", per_outer: bool = False) -> dict:
     """HTML report of a finished refine run on a synthetic subject with truth.
 
     run: the refine run folder; truth: the subject's ``truth/`` folder (or the subject folder);
     out_html: the report path. Scan-to-mesh errors (``evaluate_cli``, face crop, per region) of
-    the start mesh and of each outer iteration's mesh; per-vertex error maps of the start and the
-    final mesh (front and side, on the truth mesh: :func:`~mitsuface.evaluate.error_heatmap`) as
-    PNGs beside the HTML, with the side-by-side renders of the last outer iteration. Returns the
+    the start mesh and the final mesh (``per_outer``: of every outer iteration's mesh);
+    per-vertex error maps of the start and the final mesh (front and side, on the truth mesh:
+    :func:`~mitsuface.evaluate.error_heatmap`) as PNGs beside the HTML, with the side-by-side renders of the last outer iteration. Returns the
     numbers written (also ``<out_html stem>.json``).
     """
     import html
@@ -594,8 +596,9 @@ def refine_report(run, truth, out_html, title: str = "mitsuface refine") -> dict
     folder = out_html.parent
     folder.mkdir(parents=True, exist_ok=True)
     stem = out_html.stem
+    outers = log["outer"] if per_outer else log["outer"][-1:]
     meshes = [("start", run / log["start_mesh"])] + \
-        [(f"outer {o['outer']}", run / o["mesh"]) for o in log["outer"]]
+        [(f"outer {o['outer']}", run / o["mesh"]) for o in outers]
     rows, maps = [], {}
     for i, (name, path) in enumerate(meshes):
         heat = None

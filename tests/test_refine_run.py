@@ -191,3 +191,18 @@ def test_self_intersection_counter():
     rep = validity_report(m, apart)
     assert rep["self_intersecting_pairs"] == 1 and rep["new_self_intersecting_pairs"] == 1
     assert rep["self_intersecting_pairs_start"] == 0
+
+
+def test_report_has_error_maps_and_numbers(run, tmp_path):
+    from mitsuface.refine_run import refine_report
+    subj, out, _ = run
+    n = refine_report(out, subj, tmp_path / "report.html")
+    html = (tmp_path / "report.html").read_text()
+    assert [r["mesh"] for r in n["errors"]] == ["start", "outer 1"]
+    for r in n["errors"]:
+        assert 0 < r["median_mm"] < 20 and str(r["median_mm"]) in html
+    for name in ("report_error_before.png", "report_error_after.png", "report_render_front.png",
+                 "report_render_left45.png"):
+        img = cv2.imread(str(tmp_path / name))
+        assert img is not None and img.std() > 5 and name in html
+    assert json.loads((tmp_path / "report.json").read_text())["validity"] == n["validity"]
