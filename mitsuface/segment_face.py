@@ -270,6 +270,37 @@ def _grabcut(image_rgb8, sure_fg, probable_fg, sure_bg, iters: int = 4) -> np.nd
     return _largest_component(fg)
 
 
+#: :func:`_readd_features`: band (× √area) and CIELab distance from the background colours.
+READD_BAND, READD_DIST = 0.03, 18.0
+
+
+def _readd_features(image_rgb8, fg, labels, scale) -> np.ndarray:
+    """``fg`` plus the feature pixels (labels ≥ 2) just outside it unlike the background.
+
+    GrabCut's face colour model is skin only, so a far-side eye or brow on the outline of a
+    turned face can be cut off; the landmark mesh there may as well overshoot onto the
+    background. A feature pixel within the band outside ``fg`` is put back when its colour is
+    farther than :data:`READD_DIST` from every cluster (k-means, 3) of the background in a
+    ring around ``fg``; only pixels connected to ``fg``.
+    """
+    import cv2
+    band = cv2.dilate(fg.astype(np.uint8), _disk(READD_BAND * scale)).astype(bool) & ~fg
+    cand = band & (labels >= 2)
+    if cand.sum() < 4:
+        return fg
+    ring = cv2.dilate(fg.astype(np.uint8), _disk(2 * READD_BAND * scale)).astype(bool) & ~fg & ~cand
+    if ring.sum() < 20:
+        return fg
+    lab = cv2.cvtColor(image_rgb8, cv2.COLOR_RGB2LAB).astype(np.float32)
+    cv2.setRNGSeed(0)
+    _, _, centres = cv2.kmeans(lab[ring], 3, None, (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER,
+                                                     20, 0.5), 2, cv2.KMEANS_PP_CENTERS)
+    d = np.min(np.linalg.norm(lab[cand][:, None] - centres[None], axis=2), axis=1)
+    add = np.zeros_like(fg)
+    add[cand] = d > READD_DIST
+    return _largest_component(fg | add)
+
+
 def _largest_component(m: np.ndarray) -> np.ndarray:
     import cv2
     n, lab, stats, _ = cv2.connectedComponentsWithStats(m.astype(np.uint8), connectivity=4)
@@ -357,6 +388,7 @@ def segment_face(image_rgb8: np.ndarray, landmarks=None, prior: np.ndarray | Non
         fg = _grabcut(work, sure_fg & ~sure_bg, outer & ~sure_fg & ~sure_bg, sure_bg) | sure_fg
         fg = _largest_component(fg & outer & ~neck_bg)
         inner = _fuse_labels(inner, proj)
+        fg = _readd_features(img, fg, inner, scale)
     else:
         import cv2
         if register:
@@ -467,7 +499,7 @@ def register_prior(image_rgb8: np.ndarray, prior: np.ndarray) -> np.ndarray:
 
 #: Groups of classes moved together by :func:`refine_features` (brows and eyes differ from
 #: skin in colour — brow hair darker, sclera lighter, iris darker —, the lips redder).
-REFINE_GROUPS = ((6,), (7,))
+REFINE_GROUPS = ((6,), (7,), (8,), (9,))
 #: Classes re-cut by a local GrabCut in :func:`refine_features` (the eyes: sclera and iris
 #: against skin have clear edges; shifting them as a whole measured worse).
 REFINE_GRABCUT = (8, 9)
