@@ -74,6 +74,11 @@ class Weights:
     sem weighs L_sem (px², so ~1e-3 puts a 3 px flow on the scale of a 0.01 L_photo);
     views_scale_regularizers multiplies edge and laplace by the number of views (§4.4: balance the
     forces of several views).
+    largesteps: λ of the Large Steps parameterisation (Nicolet et al. 2021, ``mi.ad.LargeSteps``):
+    0 = Adam on the vertex positions v; λ > 0 = uniform Adam on u = (I + λL) v (L the
+    combinatorial Laplacian of the welded mesh), v = (I + λL)⁻¹ u, which diffuses the noisy,
+    sparse per-vertex gradients over the surface. lr is then the step of u (metres for a
+    smooth motion, since L·const = 0).
     """
 
     photo: float = 1.0
@@ -82,6 +87,7 @@ class Weights:
     lr: float = 2e-4
     sem: float = 1e-3
     views_scale_regularizers: bool = False
+    largesteps: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -329,8 +335,9 @@ def refine_views(mesh: Mesh, views, iters: int, weights: Weights = Weights(), sp
         raise ValueError("refine_views(): expected at least one view, got none")
     for k, view in enumerate(views):
         _check_view(view, k)
-    scenes = [build_refine_scene(mesh, vw.texture, vw.camera, spp=spp) for vw in views]
-    params = [mi.traverse(sc) for sc in scenes]
+    scenes = [build_refine_scene(mesh, vw.texture, vw.camera, spp=spp) if weights.photo != 0
+              else None for vw in views]
+    params = [mi.traverse(sc) if sc is not None else None for sc in scenes]
     sem = []
     for vw in views:
         if vw.flow is None:
@@ -344,19 +351,28 @@ def refine_views(mesh: Mesh, views, iters: int, weights: Weights = Weights(), sp
     scale = mean_edge_length(mesh.vertices, edges)
     s_reg = len(views) if weights.views_scale_regularizers else 1.0
     v0 = mi.Float(mesh.vertices.astype(np.float32).ravel())
-    opt = mi.ad.Adam(lr=weights.lr)
-    opt["v"] = mi.Float(mesh.vertices.astype(np.float32).ravel())
+    if weights.largesteps > 0:
+        ls = mi.ad.LargeSteps(v0, mi.UInt32(np.asarray(mesh.faces, np.uint32).ravel()),
+                              weights.largesteps)
+        opt = mi.ad.Adam(lr=weights.lr, uniform=True)
+        opt["u"] = ls.to_differential(v0)
+        positions = lambda: ls.from_differential(opt["u"])  # noqa: E731
+    else:
+        opt = mi.ad.Adam(lr=weights.lr)
+        opt["v"] = mi.Float(mesh.vertices.astype(np.float32).ravel())
+        positions = lambda: opt["v"]  # noqa: E731
     hist = {k: [] for k in ("L_photo", "L_sem", "L_edge", "L_laplace", "E", "seconds")}
     for it in range(iters):
         t0 = time.perf_counter()
-        v = opt["v"]
+        v = positions()
         pos = dr.gather(mi.Float, v, idx)
         photo_sum, sem_sum = mi.Float(0.0), mi.Float(0.0)
         for k, (vw, sc, pr) in enumerate(zip(views, scenes, params)):
-            pr[KEY] = pos
-            pr.update()
-            img = mi.render(sc, pr, seed=seed + it + 1000 * k, spp=spp)
-            photo_sum += L_photo(img, vw.photo, vw.mask)
+            if weights.photo != 0:
+                pr[KEY] = pos
+                pr.update()
+                img = mi.render(sc, pr, seed=seed + it + 1000 * k, spp=spp)
+                photo_sum += L_photo(img, vw.photo, vw.mask)
             if sem[k] is not None:
                 sem_sum += L_sem(v, mesh.faces, sem[k][0], vw.camera, sem[k][1])
         terms = {"L_photo": photo_sum, "L_sem": sem_sum, "L_edge": L_edge(v, v0, edges, scale),
@@ -369,7 +385,7 @@ def refine_views(mesh: Mesh, views, iters: int, weights: Weights = Weights(), sp
             hist[k].append(float(x[0]))
         hist["E"].append(float(E[0]))
         hist["seconds"].append(time.perf_counter() - t0)
-    out = np.array(opt["v"], np.float32).reshape(-1, 3)
+    out = np.array(dr.detach(positions()), np.float32).reshape(-1, 3)
     return RefineResult(mesh.with_vertices(out), hist)
 
 
