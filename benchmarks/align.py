@@ -1,16 +1,27 @@
 """§4.1 rigid alignment over synthetic subjects: median rotation / camera-centre / translation error per view.
 
-    .venv/bin/python benchmarks/align.py --seeds 1-10 --data runs/bench-align [--size 512]
-        [--method joint crossview]
+    .venv/bin/python benchmarks/align.py --seeds 1-12 --held-out 11,12 \\
+        --data runs/bench/segment_captures runs/bench/landmark_captures --pattern 'seed{seed:04d}_512_16' \\
+        --runs runs/align_bench --method joint dense
 
-Subjects come from `mitsuface synth-set` (made if missing; resumable), the alignment from
-`pipeline.align_capture` per method (``joint``: joint identity + pose landmark fit, no refinement;
-``crossview``: then cross-view texture sliding, `align_rigid.refine_poses_crossview`), each in
-its own run folder ``align<seed>-<method>``, errors from `evaluate.evaluate_run`. Writes
-benchmarks/results/align.json: per method medians, per seed errors and seconds per capture
-(the whole `align_capture`, segmentation and lighting included).
+Subjects: for each seed the first ``--data`` root holding ``--pattern`` (made with
+`mitsuface synth` in the first root if none does; resumable). Alignment: `pipeline.align_capture`
+per method, each in its own run folder ``<runs>/align<seed>-<method>``:
+
+* ``joint``: joint identity + pose landmark fit only (``dense=False``), the baseline;
+* ``dense``: then the landmark-free region alignment (`align_rigid.refine_poses_regions`,
+  ``dense=True``, the `align_capture` default);
+* ``crossview``: joint fit + cross-view texture sliding (`align_rigid.refine_poses_crossview`).
+
+Errors from `evaluate.evaluate_run`: ``rotation_error_deg`` (geodesic), ``position_error_mm``
+(camera centre in the head frame, ≈ rotation error × distance) and ``translation_error_mm``
+(|t − t_true|: the head origin in the camera frame). Writes benchmarks/results/align.json:
+per method medians over the non-held-out seeds (``median``) and over the held-out ones
+(``median_held_out``), per seed errors, seconds per capture (the whole `align_capture`,
+segmentation and lighting included) and the load average (timings "under load" when > 2.5).
 """
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -20,51 +31,71 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import machine, write_json  # noqa: E402
 
+METHODS = {"joint": dict(refine="none", dense=False), "dense": dict(refine="none", dense=True),
+           "crossview": dict(refine="crossview", dense=False)}
+ERRORS = ("rotation_error_deg", "position_error_mm", "translation_error_mm")
+VIEWS = ("front", "left45", "right45", "left90", "right90")
+
+
+def medians(per_seed: dict, seeds) -> dict:
+    med = {}
+    for v in VIEWS:
+        rs = [per_seed[s][v] for s in seeds if s in per_seed and v in per_seed[s]]
+        med[v] = {"n_aligned": len(rs), "n_seeds": len(seeds),
+                  **{f"{k}_median": float(np.median([r[k] for r in rs])) if rs else None
+                     for k in ERRORS}}
+    return med
+
 
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--seeds", default="1-10")
-    ap.add_argument("--data", default="runs/bench-align")
+    ap.add_argument("--held-out", default="", help="seeds reported apart (not used for choices)")
+    ap.add_argument("--data", nargs="+", default=["runs/bench-align"])
+    ap.add_argument("--pattern", default="seed{seed:04d}")
+    ap.add_argument("--runs", default=None, help="folder of the align runs (default: first --data)")
     ap.add_argument("--size", type=int, default=512)
     ap.add_argument("--spp", type=int, default=32)
-    ap.add_argument("--method", nargs="+", choices=("joint", "crossview"), default=["joint"])
+    ap.add_argument("--method", nargs="+", choices=tuple(METHODS), default=["joint", "dense"])
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "align.json"))
     a = ap.parse_args()
     from mitsuface.cli import _parse_seeds
     from mitsuface.evaluate import evaluate_run
     from mitsuface.pipeline import align_capture
     from mitsuface.synth import synthesize
-    seeds, root = _parse_seeds(a.seeds), Path(a.data)
-    views = ("front", "left45", "right45", "left90", "right90")
-    per_method = {}
+    seeds = _parse_seeds(a.seeds)
+    held = set(_parse_seeds(a.held_out)) if a.held_out else set()
+    roots = [Path(d) for d in a.data]
+    runs = Path(a.runs) if a.runs else roots[0]
+    per_method, loads = {}, []
     for method in a.method:
-        per_seed, times = {}, []
+        per_seed, times, sources = {}, [], {}
         for seed in seeds:
-            subj = root / f"seed{seed:04d}"
+            name = a.pattern.format(seed=seed)
+            subj = next((r / name for r in roots if (r / name / "truth" / "subject.json").is_file()),
+                        roots[0] / name)
             if not (subj / "truth" / "subject.json").is_file():
                 synthesize(seed, subj, size=a.size, spp=a.spp, progress=False)
-            run = root / f"align{seed:04d}-{method}"
+            sources[seed] = str(subj)
+            run = runs / f"align{seed:04d}-{method}"
             if not (run / "summary.json").is_file():
                 t0 = time.perf_counter()
-                align_capture(subj, run, refine="none" if method == "joint" else method,
-                              progress=False)
+                align_capture(subj, run, progress=False, **METHODS[method])
                 times.append(time.perf_counter() - t0)
+                loads.append(os.getloadavg()[0])
             ev = evaluate_run(run, subj / "truth")
-            per_seed[seed] = {v: {k: r[k] for k in ("rotation_error_deg", "position_error_mm",
-                                                     "translation_error_mm")}
-                              for v, r in ev["views"].items()}
+            per_seed[seed] = {v: {k: r[k] for k in ERRORS} for v, r in ev["views"].items()}
             print(method, seed, per_seed[seed], flush=True)
-        med = {}
-        for v in views:
-            rs = [p[v] for p in per_seed.values() if v in p]
-            med[v] = {"n_aligned": len(rs), "n_seeds": len(seeds),
-                      **{f"{k}_median": float(np.median([r[k] for r in rs])) if rs else None
-                         for k in ("rotation_error_deg", "position_error_mm", "translation_error_mm")}}
-        per_method[method] = {"median": med, "per_seed": per_seed,
+        tune = [s for s in seeds if s not in held]
+        per_method[method] = {"median": medians(per_seed, tune),
+                              "median_held_out": medians(per_seed, sorted(held)) if held else None,
+                              "per_seed": per_seed, "subjects": sources,
                               "seconds_per_capture_median": float(np.median(times)) if times else None}
-        print(method, med, flush=True)
+        print(method, per_method[method]["median"], flush=True)
+    la = float(np.median(loads)) if loads else os.getloadavg()[0]
     write_json(a.out, {"machine": machine(), "size": a.size, "spp": a.spp, "seeds": seeds,
-                       "methods": per_method})
+                       "held_out": sorted(held), "loadavg_1min_median": la,
+                       "under_load": bool(la > 2.5), "methods": per_method})
 
 
 if __name__ == "__main__":

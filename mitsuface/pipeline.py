@@ -248,13 +248,45 @@ def _overlay(photo, lm, mask):
     return out
 
 
-def align_capture(capture, out, template="makehuman", iters=0, refine="none", progress=True) -> dict:
+def _dense_targets(seg, t, mesh, photo, lm, cam, regions=None):
+    """Photo region masks for :func:`~mitsuface.align_rigid.refine_poses_regions` at pose ``cam``:
+    the photo segmented with the render's segmentation as prior (``segment_face``), lips and
+    eyes re-found by colour (:func:`~mitsuface.align_rigid.region_targets`); ``regions`` keeps
+    only those names. Used by :func:`align_capture` only."""
+    from mitsuface.align_rigid import region_targets
+    from mitsuface.synth import label_map
+    render_seg = seg.truth_to_seg(label_map(t, mesh, cam), t.region_names)
+    tg = region_targets(photo, seg.segment_face(photo, lm, prior=render_seg), render_seg)
+    return {k: v for k, v in tg.items() if regions is None or k in regions}
+
+
+def _align_dense(seg, t, w, views, rounds):
+    """The dense stage of :func:`align_capture`: ``rounds`` × (photo regions at the current
+    poses → :func:`~mitsuface.align_rigid.refine_poses_regions` of identity + all poses).
+    views: {name: (photo, Landmarks, Camera)}. Returns (w, {name: Camera}, info)."""
+    from mitsuface.align_rigid import refine_poses_regions
+    names, cams, info = list(views), [views[v][2] for v in views], {"cost": []}
+    for _ in range(rounds):
+        mesh = t.mesh.with_vertices(t.shape(identity=w).astype(np.float32))
+        tg = [_dense_targets(seg, t, mesh, views[v][0], views[v][1], c) for v, c in zip(names, cams)]
+        w, cams, inf = refine_poses_regions(list(zip(tg, cams)), t, w)
+        info["cost"].append(inf["cost"])
+    return w, dict(zip(names, cams)), info
+
+
+def align_capture(capture, out, template="makehuman", iters=0, refine="none", progress=True,
+                  dense=True) -> dict:
     """§4.1 rigid alignment of every photo of a capture, then SH lighting over all views.
 
     Per view: MediaPipe landmarks and :func:`~mitsuface.align_rigid.initial_pose` (PnP on the
     template's stored landmark points); then one joint fit over all views with landmarks,
     :func:`~mitsuface.align_rigid.fit_identity_and_poses` (identity weights of the shared head +
-    every pose, written to ``identity.json``); with ``iters > 0`` the sliding refinement
+    every pose); with ``dense`` (default) the landmark-free region alignment
+    :func:`~mitsuface.align_rigid.refine_poses_regions` of that head and those poses to the
+    photos' silhouette, nose, lips and eyes (:data:`~mitsuface.align_rigid.DENSE_ROUNDS` rounds of
+    re-segmenting, :func:`_align_dense`; identity written to ``identity.json``), and of each
+    profile view's prior pose to its silhouette and colour regions (head fixed); README for the
+    numbers; with ``iters > 0`` the sliding refinement
     :func:`~mitsuface.align_rigid.refine_pose_sliding` on the fitted head (default off: on the
     benchmark it did not help); with ``refine="crossview"`` the cross-view texture sliding
     :func:`~mitsuface.align_rigid.refine_poses_crossview` of the fitted poses (the front photo's
@@ -278,8 +310,9 @@ def align_capture(capture, out, template="makehuman", iters=0, refine="none", pr
     """
     import cv2
     from tqdm import tqdm
-    from mitsuface.align_rigid import (fit_identity_and_poses, head_yaw_from_camera, initial_pose,
-                                       refine_pose_sliding, yawed_camera)
+    from mitsuface.align_rigid import (DENSE_ROUNDS, fit_identity_and_poses, head_yaw_from_camera,
+                                       initial_pose, refine_pose_sliding, refine_poses_regions,
+                                       yawed_camera)
     from mitsuface.camera import Camera
     from mitsuface.detect_landmarks import detect_landmarks, load_rgb8
     from mitsuface.imageio import save_png_srgb8, srgb_decode
@@ -332,20 +365,34 @@ def align_capture(capture, out, template="makehuman", iters=0, refine="none", pr
     if lm_views and ident is None:
         wid, cams, binfo = fit_identity_and_poses([(v[3], v[4]) for v in lm_views], t)
         fitted = {v[0].stem: c for v, c in zip(lm_views, cams)}
-        ident = {"identity_names": list(t.identity_names),
+        joint = {"identity_names": list(t.identity_names),
                  "identity": np.round(wid.astype(np.float64), 7).tolist(),
                  "views": [v[0].stem for v in lm_views], "method": "fit_identity_and_poses", **binfo}
+        ident = dict(joint)
+        if dense and seg is not None:
+            # 2b. Dense, landmark-free: region outlines of that head onto the photos (L_reg).
+            wid, fitted_dense, dinfo = _align_dense(
+                seg, t, wid, {v[0].stem: (v[1], v[3], fitted[v[0].stem]) for v in lm_views},
+                DENSE_ROUNDS)
+            ident = {**joint, "identity": np.round(wid.astype(np.float64), 7).tolist(),
+                     "method": "fit_identity_and_poses + refine_poses_regions",
+                     "joint_identity": joint["identity"], "dense_cost": dinfo["cost"]}
+        else:
+            fitted_dense = {}
         _write_json_atomic(out / "identity.json", ident)
+    else:
+        fitted_dense = {}
     wid = np.asarray(ident["identity"], np.float32) if ident is not None else None
     mesh = t.mesh if wid is None else t.mesh.with_vertices(t.shape(identity=wid).astype(np.float32))
     crossview = {}
     if refine == "crossview" and fitted:
         from mitsuface.align_rigid import refine_poses_crossview
-        xv = {v[0].stem: (v[1], v[3], fitted[v[0].stem]) for v in lm_views if v[0].stem in fitted}
+        start = dict(fitted, **fitted_dense)
+        xv = {v[0].stem: (v[1], v[3], start[v[0].stem]) for v in lm_views if v[0].stem in fitted}
         cams_xv, crossview = refine_poses_crossview(xv, mesh, t.albedo)
         fitted_xv = dict(fitted, **cams_xv)
     else:
-        fitted_xv = fitted
+        fitted_xv = dict(fitted, **fitted_dense)
     if "front" in fitted_xv:
         front_cam = fitted_xv["front"]
     # 3. Per view: optional sliding refinement on the fitted head, segmentation, overlay.
@@ -362,6 +409,13 @@ def align_capture(capture, out, template="makehuman", iters=0, refine="none", pr
             print(f"mitsuface: align: {msg}", file=sys.stderr)
             if prior is None:
                 continue
+            if dense and seg is not None:
+                # profile: the yawed prior aligned to the photo's silhouette and colour regions
+                tg = _dense_targets(seg, t, mesh, photo, None, prior,
+                                    ("face", "lips", "eye_left", "eye_right"))
+                if "face" in tg:
+                    w0 = wid if wid is not None else np.zeros(len(t.identity_names), np.float32)
+                    _, (prior,), _ = refine_poses_regions([(tg, prior)], t, w0, n_identity=0)
         start_cam = prior if prior is not None else fitted_xv.get(view, cam0)
         if lm is not None and iters > 0:
             cam, sliding = refine_pose_sliding(photo, mesh, t.albedo, start_cam, iters=iters,

@@ -148,3 +148,32 @@ def test_crossview_without_a_front_view_keeps_the_poses(template):
     cams, diag = refine_poses_crossview({"left45": (np.zeros((64, 64, 3), np.uint8), None, cam)},
                                         template.mesh, template.albedo)
     assert cams == {"left45": cam} and diag == {"left45": []}
+
+
+def test_region_alignment_recovers_pose_and_head(template):
+    """Dense stage (refine_poses_regions) on exact region masks of a head with identity weights
+    seen from two views, started from the neutral head and poses 3° / 8 mm off: the poses come
+    back within a fraction of the start error."""
+    from mitsuface.align_rigid import REGION_TERMS, refine_poses_regions, region_mask
+    from mitsuface.project_photons import render_segmentation
+    B = template.identity_basis
+    sel = np.argsort(-np.sqrt((B ** 2).sum(2).mean(1)))[:8]
+    w = np.zeros(len(template.identity_names), np.float32)
+    w[sel] = np.random.default_rng(2).normal(0.0, 0.05, 8)
+    head = template.mesh.with_vertices(template.shape(identity=w).astype(np.float32))
+    views, truth = [], []
+    for yaw, pitch, dyaw, dpitch in ((0.0, 2.0, 2.5, -2.0), (40.0, -2.0, -2.0, 2.5)):
+        cam = Camera.orbit(yaw, pitch, 0.55, target=(0.0, 0.0, 0.03), fov_deg=30.0,
+                           width=192, height=192)
+        start = Camera.orbit(yaw + dyaw, pitch + dpitch, 0.558, target=(0.0, 0.0, 0.03),
+                             fov_deg=30.0, width=192, height=192)
+        seg = render_segmentation(template, head, cam)
+        views.append(({k: region_mask(seg, k) for k in REGION_TERMS}, start))
+        truth.append(cam)
+    w_fit, cams, info = refine_poses_regions(views, template, np.zeros_like(w), n_identity=8,
+                                             sigma_w=0.2)
+    for (_, start), cam, tc in zip(views, cams, truth):
+        d0, d1 = pose_change(start, tc), pose_change(cam, tc)
+        assert d0[0] > 2.5 and d1[0] < 0.3 * d0[0], (d0, d1)
+        assert np.linalg.norm(cam.t - tc.t) < 0.5 * np.linalg.norm(start.t - tc.t)
+    assert info["cost"][-1] < info["cost"][0]
