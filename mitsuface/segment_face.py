@@ -270,6 +270,8 @@ def _grabcut(image_rgb8, sure_fg, probable_fg, sure_bg, iters: int = 4) -> np.nd
     return _largest_component(fg)
 
 
+#: Landmark path: width of the probable-foreground band around mesh ∪ prior, × √(mesh area).
+OUTER_BAND = 0.06
 #: :func:`_readd_features`: band (× √area) and CIELab distance from the background colours.
 READD_BAND, READD_DIST = 0.03, 18.0
 
@@ -370,7 +372,7 @@ def segment_face(image_rgb8: np.ndarray, landmarks=None, prior: np.ndarray | Non
         face_p = (proj > 0) | mesh
         skin = cv2.erode((inner == 1).astype(np.uint8), _disk(0.04 * scale)).astype(bool)
         sure_fg = skin | cv2.erode(face_p.astype(np.uint8), _disk(0.08 * scale)).astype(bool)
-        outer = cv2.dilate(face_p.astype(np.uint8), _disk(0.06 * scale)).astype(bool)
+        outer = cv2.dilate(face_p.astype(np.uint8), _disk(OUTER_BAND * scale)).astype(bool)
         neck_bg = cv2.erode(neck.astype(np.uint8), _disk(0.02 * scale)).astype(bool) & ~mesh
         sure_bg = ~outer | neck_bg
         # colour models: skin only for the face (features painted with the skin median), the
@@ -387,7 +389,7 @@ def segment_face(image_rgb8: np.ndarray, landmarks=None, prior: np.ndarray | Non
         # landmarker's contour overshoots the face outline into the background
         fg = _grabcut(work, sure_fg & ~sure_bg, outer & ~sure_fg & ~sure_bg, sure_bg) | sure_fg
         fg = _largest_component(fg & outer & ~neck_bg)
-        inner = _fuse_labels(inner, proj)
+        inner = _fuse_labels(inner, proj, FUSE_WEIGHT if prior is None else PRIOR_FUSE_WEIGHT)
         fg = _readd_features(img, fg, inner, scale)
     else:
         import cv2
@@ -540,7 +542,11 @@ def refine_features(image_rgb8: np.ndarray, seg: np.ndarray, groups=REFINE_GROUP
         if ring_ref.sum() < 12:
             continue
         L = lab[y0:y1, x0:x1]
-        f = np.linalg.norm(L - np.median(L[ring_ref], axis=0), axis=2)
+        ref = np.median(L[ring_ref], axis=0)
+        if set(g) & {3, 4}:     # lips: redder than skin (a* up), not merely darker
+            f = np.maximum(L[..., 1] - ref[1], 0.0)
+        else:
+            f = np.linalg.norm(L - ref, axis=2)
         f[~Fc] = 0.0
         ring = cv2.dilate(Rc.astype(np.uint8), _disk(2)).astype(bool) & ~Rc
         ry, rx = np.nonzero(Rc)
@@ -620,9 +626,12 @@ def _refine_grabcut(image_rgb8: np.ndarray, seg: np.ndarray, c: int) -> np.ndarr
 #: Weight of the template projection / prior against the landmark-mesh labels in
 #: :func:`_fuse_labels`, and the blur (px) of each class indicator.
 FUSE_WEIGHT, FUSE_SIGMA = 1.5, 1.5
+#: The weight when the caller's ``prior`` (the align stage's fitted head at the fitted pose)
+#: replaces the template projection: measured better than the landmark mesh for every class.
+PRIOR_FUSE_WEIGHT = 10.0
 
 
-def _fuse_labels(mesh_labels: np.ndarray, proj_labels: np.ndarray) -> np.ndarray:
+def _fuse_labels(mesh_labels: np.ndarray, proj_labels: np.ndarray, weight: float = FUSE_WEIGHT) -> np.ndarray:
     """(H, W) uint8: per pixel the class c ≥ 1 maximising G_σ * [mesh = c] + w · G_σ * [proj = c].
 
     Two independent estimates of the same regions (the template's boundaries carried by the
@@ -632,7 +641,7 @@ def _fuse_labels(mesh_labels: np.ndarray, proj_labels: np.ndarray) -> np.ndarray
     """
     import cv2
     score = np.stack([cv2.GaussianBlur((mesh_labels == c).astype(np.float32), (0, 0), FUSE_SIGMA)
-                      + FUSE_WEIGHT * cv2.GaussianBlur((proj_labels == c).astype(np.float32),
+                      + weight * cv2.GaussianBlur((proj_labels == c).astype(np.float32),
                                                        (0, 0), FUSE_SIGMA)
                       for c in range(1, len(SEG_CLASSES))])
     out = (1 + np.argmax(score, axis=0)).astype(np.uint8)
