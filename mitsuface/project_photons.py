@@ -58,6 +58,8 @@ VISIBILITY_TOL_M = 1e-3
 PRIOR_WEIGHT = 0.001
 #: Default gather radius in pixel footprints σ_t.
 MAX_DIST_PX = 3.0
+#: surrogate_view(): the flow is computed with the long side at most this (pixels), then upsampled.
+FLOW_MAX_SIDE = 512
 
 
 @dataclass(frozen=True)
@@ -115,6 +117,32 @@ def uv_rasterize(mesh: Mesh, size: int, gutter: float = GUTTER_TEXELS):
         face[lin] = fid[better]
         bary[lin] = (w / w.sum(1, keepdims=True)).astype(np.float32)
     return face.reshape(size, size), bary.reshape(size, size, 3)
+
+
+#: uv_raster_cached(): (uv hash, face_uv hash, size, gutter) → (face, bary), read-only arrays.
+_UV_RASTER_CACHE: dict = {}
+_UV_RASTER_CACHE_SIZE = 2
+
+
+def uv_raster_cached(mesh: Mesh, size: int, gutter: float = GUTTER_TEXELS):
+    """:func:`uv_rasterize` memoised on the UV layout (``mesh.uv``, ``mesh.face_uv``), ``size``
+    and ``gutter``: the texel → (face, barycentrics) map depends on nothing else, so every view
+    and every refinement step of one head reuses it (2048²: about 4 s on 2 cores, 64 MB). The
+    returned arrays are read-only; the 2 most recent layouts are kept.
+    """
+    import hashlib
+    key = (hashlib.sha1(np.ascontiguousarray(mesh.uv).tobytes()).hexdigest(),
+           hashlib.sha1(np.ascontiguousarray(mesh.face_uv).tobytes()).hexdigest(),
+           int(size), float(gutter))
+    hit = _UV_RASTER_CACHE.pop(key, None)
+    if hit is None:
+        hit = uv_rasterize(mesh, size, gutter)
+        for a in hit:
+            a.setflags(write=False)
+    _UV_RASTER_CACHE[key] = hit            # most recent last
+    while len(_UV_RASTER_CACHE) > _UV_RASTER_CACHE_SIZE:
+        _UV_RASTER_CACHE.pop(next(iter(_UV_RASTER_CACHE)))
+    return hit
 
 
 def _vertex_normals(mesh: Mesh) -> np.ndarray:
@@ -243,7 +271,7 @@ def project_photons(image: np.ndarray, mesh: Mesh, camera: Camera, texture_size:
         raise ValueError(f"project_photons(): need p >= 0, k >= 1, prior_weight >= 0, max_dist_px > 0; "
                          f"got p={p}, k={k}, prior_weight={prior_weight}, max_dist_px={max_dist_px}")
     photons = emit_photons(img, mesh, camera, p)
-    face, bary = uv_rasterize(mesh, T)
+    face, bary = uv_raster_cached(mesh, T)
     face, bary = face.reshape(-1), bary.reshape(-1, 3)
     texel = np.nonzero(face >= 0)[0]
     vis = visible_texels(mesh, camera, face[texel], bary[texel])
@@ -355,19 +383,53 @@ def class_iou(seg: np.ndarray, ref: np.ndarray) -> dict:
     return out
 
 
+def scored_classes(seg_photo: np.ndarray, seg_render: np.ndarray) -> list:
+    """Names of the classes the flow's mean IoU is taken over (§4.2 acceptance, one rule for all).
+
+    A non-background class counts if it is present in **both** Seg(I^R) and Seg(I^S) (a class one
+    map lacks scores 0 whatever f does: a segmentation miss, not a flow error) and its render
+    region Seg(I^S) is at least 3 px thick somewhere, i.e. survives a 3×3 erosion. A region
+    thinner than that (the neutral template's parted-lips ``inner_mouth`` sliver: 4–15 px in one
+    row at 512²) is below the resolution of a flow specified to ±0.5 px: a one-pixel shift of
+    either border changes its IoU by ≥ 50 %. The excluded classes are still reported per class.
+    """
+    import cv2
+    from mitsuface.segment_face import SEG_CLASSES
+    out = []
+    for c, name in enumerate(SEG_CLASSES):
+        r = seg_render == c
+        if c == 0 or not r.any() or not (seg_photo == c).any():
+            continue
+        if cv2.erode(r.astype(np.uint8), np.ones((3, 3), np.uint8),
+                     borderType=cv2.BORDER_CONSTANT, borderValue=0).any():
+            out.append(name)
+    return out
+
+
+def mean_class_iou(seg: np.ndarray, ref: np.ndarray, classes) -> float | None:
+    """Mean of :func:`class_iou` (seg vs ref) over ``classes`` (names); None if there are none."""
+    ious = class_iou(seg, ref)
+    vals = [ious.get(n, 0.0) for n in classes]
+    return round(float(np.mean(vals)), 4) if vals else None
+
+
 def surrogate_view(photo8: np.ndarray, seg_photo, t, mesh: Mesh, camera: Camera, view: str,
                    texture_size: int = 1024, p: float = 4.0, k: int = 8, warp: bool = True,
-                   laplace: bool = True):
+                   laplace: bool = True, flow_side: int = FLOW_MAX_SIDE):
     """§4.2 for one view: flow f from Seg(I^R) to Seg(I^S), I^W = η(I^R, f), photon projection.
 
     photo8:    (H, W, 3) uint8 sRGB photo I^R (camera.height × camera.width).
     seg_photo: (H, W) uint8 Seg(I^R) or None (then :func:`~mitsuface.segment_face.segment_face`
-               with the render's ray-cast labels as prior).
+               with the render's ray-cast labels as prior; the pipeline passes the align
+               stage's ``RUN/segmentation/<view>_photo.png``).
+    flow_side: f is computed on label maps whose long side is at most this (pixels) and
+               bilinearly upsampled (:func:`~mitsuface.warp_flow.compute_flow_at`).
     Seg(I^S) is the ray-cast labels (:func:`render_segmentation`). :func:`segment_render` (the
     same segment_face as the photo) helps only when the photo is segmented without the ray-cast
     prior, not with it (the align stage's ``RUN/segmentation``): benchmarks/warp_flow.py.
     Returns ``(SurrogateTexture, warped (H, W, 3) float32 linear I^W, info dict)`` (timings in
-    seconds, per-class IoU of Seg(I^R) vs Seg(I^S) before and after warping).
+    seconds; per-class IoU of Seg(I^R) vs Seg(I^S) before and after warping, and their mean over
+    :func:`scored_classes`).
     """
     import time
     import cv2
@@ -383,24 +445,31 @@ def surrogate_view(photo8: np.ndarray, seg_photo, t, mesh: Mesh, camera: Camera,
     times["segmentation_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     if warp:
-        f = wf.compute_flow(seg_photo, seg_render, wf.FlowParams(no_laplace=not laplace))
+        f = wf.compute_flow_at(seg_photo, seg_render, flow_side, wf.FlowParams(no_laplace=not laplace))
     else:
         f = np.zeros(seg_render.shape + (2,), np.float32)
     times["flow_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
     photo = srgb_decode(photo8.astype(np.float32) / 255.0).astype(np.float32)
     warped = wf.warp_image(photo, f)
+    times["warp_s"] = time.perf_counter() - t0
     prev = cv2.resize(t.albedo.astype(np.float32), (texture_size, texture_size),
                       interpolation=cv2.INTER_AREA)
     t0 = time.perf_counter()
     tex, cov = project_photons(warped, mesh, camera, texture_size, prev, p=p, k=k)
     times["projection_s"] = time.perf_counter() - t0
-    before, after = class_iou(seg_photo, seg_render), class_iou(wf.warp_labels(seg_photo, f), seg_render)
+    times["total_s"] = sum(times.values())
+    warped_seg = wf.warp_labels(seg_photo, f)
+    before, after = class_iou(seg_photo, seg_render), class_iou(warped_seg, seg_render)
+    scored = scored_classes(seg_photo, seg_render)
     info = {"view": view, "p": p, "k": k, "texture_size": texture_size,
             "render_segmentation": render_source,
             "flow": "none (f = 0)" if not warp else ("segmentation flow" + ("" if laplace else ", no Laplace")),
-            "iou_before": before, "iou_after": after,
-            "mean_iou_before": round(float(np.mean(list(before.values()))), 4) if before else None,
-            "mean_iou_after": round(float(np.mean(list(after.values()))), 4) if after else None,
+            "flow_px": flow_side,
+            "iou_before": before, "iou_after": after, "scored_classes": scored,
+            "mean_iou_before": mean_class_iou(seg_photo, seg_render, scored),
+            "mean_iou_after": mean_class_iou(warped_seg, seg_render, scored),
+            "mean_iou_after_all_classes": round(float(np.mean(list(after.values()))), 4) if after else None,
             "max_flow_px": round(float(np.linalg.norm(f, axis=2).max()), 3),
             "covered_texels": int((cov > 0.5).sum()),
             **{k_: round(v, 3) for k_, v in times.items()}}

@@ -27,7 +27,8 @@ Conventions
 Method (:func:`compute_flow`): coarse-to-fine over an image pyramid (halving until the short side
 would drop below ``min_size``); at each level the one-hot maps are area-downsampled and
 Gaussian-blurred (σ = ``blur_coarse`` px at coarse levels, ``blur_fine`` at the finest) so that
-gradients reach across offsets of several pixels; f is optimised with Adam (Dr.Jit AD through
+gradients reach across offsets of several pixels; λ_Δ is ``lambda_lap`` at the coarse levels and
+``lambda_lap_fine`` at the finest; f is optimised with Adam (Dr.Jit AD through
 explicit bilinear gathers, :func:`loss_seg_dr`), then upsampled ×2 (values ×2) to the next level.
 The optimisation state lives in the :class:`MfSegFlow` adapter (``plugins/mf_seg_flow.py``).
 """
@@ -55,24 +56,41 @@ LAPLACE_5X5[:, 2] += LAPLACE_TAPS
 class FlowParams:
     """Settings of :func:`compute_flow` (defaults used by the benchmarks and the pipeline).
 
-    lambda_n:    weight of Σ|f|² (level pixels²), per pixel.
-    lambda_lap:  weight of Σ|Δ₅ₓ₅ f|² (level px / px²)², per pixel.
-    min_size:    coarsest pyramid level has its short side ≥ this (pixels).
-    iters:       Adam iterations per level, coarsest first (the last entry repeats).
-    lr:          Adam learning rate per level, coarsest first (level pixels per step).
-    blur_coarse: Gaussian σ (level pixels) applied to both one-hot maps at coarse levels.
-    blur_fine:   Gaussian σ at the finest level (0 = none).
-    no_laplace:  ablation: skip the Laplace post-process.
+    lambda_n:        weight of Σ|f|² (level pixels²), per pixel.
+    lambda_lap:      weight of Σ|Δ₅ₓ₅ f|² (level px / px²)², per pixel, at the coarse levels.
+    lambda_lap_fine: λ_Δ at the finest levels, **finest first** (default: 0.03 at the finest
+                     level; coarser levels use ``lambda_lap``, so large offsets still converge
+                     under the stiffer prior). At the finest level a softer prior lets thin
+                     regions (lips, a foreshortened brow) be compressed or stretched as far as
+                     the labels ask: photo→render mean IoU 0.975 → 0.980 on 6 views, while the
+                     bump-field boundary EPE at 128² stays ≤ 0.45 px (0.01 and no blur: 0.985,
+                     but 0.55 px); benchmarks/results/warp_flow.json: "previous" vs "default".
+    min_size:        coarsest pyramid level has its short side ≥ this (pixels).
+    iters:           Adam iterations per level, coarsest first (the last entry repeats).
+    lr:              Adam learning rate per level, coarsest first (level pixels per step).
+    blur_coarse:     Gaussian σ (level pixels) applied to both one-hot maps at coarse levels.
+    blur_fine:       Gaussian σ at the finest level (0 = none).
+    dirichlet_band:  the post-process keeps f on the label-boundary pixels and on pixels within
+                     this many pixels (Chebyshev) of them; 0 = exactly the paper's set
+                     (default). 1 gains +0.003 mean IoU but costs 0.04 px of boundary EPE.
+    no_laplace:      ablation: skip the Laplace post-process.
     """
 
     lambda_n: float = 1e-6
     lambda_lap: float = 0.1
+    lambda_lap_fine: tuple = (0.03,)
     min_size: int = 16
     iters: tuple = (400, 200, 100, 60, 100)
     lr: tuple = (0.02, 0.02, 0.03, 0.03, 0.03)
     blur_coarse: float = 1.5
     blur_fine: float = 0.7
+    dirichlet_band: int = 0
     no_laplace: bool = False
+
+    def lambda_lap_at(self, level: int, n_levels: int) -> float:
+        """λ_Δ of pyramid level ``level`` (0 = coarsest) of ``n_levels``."""
+        k = n_levels - 1 - level                      # 0 = finest
+        return float(self.lambda_lap_fine[k]) if k < len(self.lambda_lap_fine) else float(self.lambda_lap)
 
 
 # ---------------------------------------------------------------------------- checks / helpers
@@ -216,12 +234,44 @@ def laplace_taps_dr(h: int, w: int) -> list:
     return [(c, mi.UInt32(i)) for c, i in laplace_taps(h, w)]
 
 
+def _laplacian_adjoint_dr(lap, h: int, w: int):
+    """(Δ₅ₓ₅)ᵀ of an interior field: ``lap`` ``mi.Float`` ((H − 4)·(W − 4)), zero-extended to the
+    grid, correlated with the (symmetric) stencil. Returns ``mi.Float`` (H·W). No AD."""
+    wi = w - 4
+    pix = dr.arange(mi.UInt32, h * w)
+    row, col = mi.Int32(pix // w), mi.Int32(pix % w)
+    out = dr.zeros(mi.Float, h * w)
+    for k, c in zip(range(-2, 3), LAPLACE_TAPS):
+        for r, q in ((row, col - k), (row - k, col)):           # centre = p − offset
+            ok = (r >= 2) & (r < h - 2) & (q >= 2) & (q < w - 2)
+            idx = mi.UInt32(dr.select(ok, (r - 2) * wi + (q - 2), 0))
+            out += float(c) * dr.gather(mi.Float, lap, idx, ok)
+    return out
+
+
+def _laplace_reg_dr(fx, fy, h: int, w: int, taps):
+    """Σ_x |Δ₅ₓ₅ f(x)|² over the interior as an ``mi.Float`` scalar whose gradient is the exact
+    2 (Δ₅ₓ₅)ᵀ Δ₅ₓ₅ f, attached elementwise: the value is computed without AD, the gradient
+    enters through ``Σ ĝ·f − detach(Σ ĝ·f)`` (ĝ detached). Reverse-mode AD through the 10 tap
+    gathers would instead scatter-add (atomics) onto f: ~half the time of an Adam step at 512².
+    """
+    with dr.suspend_grad():
+        lx, ly = laplacian5x5_dr(dr.detach(fx), taps), laplacian5x5_dr(dr.detach(fy), taps)
+        value = dr.sum(dr.square(lx) + dr.square(ly))
+        gx, gy = 2.0 * _laplacian_adjoint_dr(lx, h, w), 2.0 * _laplacian_adjoint_dr(ly, h, w)
+        dr.eval(value, gx, gy)
+    lin = dr.sum(gx * fx + gy * fy)
+    return value + lin - dr.detach(lin)
+
+
 def loss_seg_dr(f, a_flat, b_flat, n_ch: int, lambda_n: float, lambda_lap: float, taps=None):
     """§4.2 L_seg(f) (module docstring formula) as a differentiable ``mi.Float`` scalar.
 
     f: ``mi.TensorXf`` (H, W, 2) px (gradients enabled by the caller); a_flat / b_flat:
     ``mi.Float`` (H·W·C) one-hot maps 1(Seg(I^R)) (warped) and 1(Seg(I^S)) (target);
-    taps: :func:`laplace_taps_dr` of (H, W) (built here if None).
+    taps: :func:`laplace_taps_dr` of (H, W) (built here if None). The data and |f|² terms are
+    summed per pixel in one expression (one kernel, one reduction); the Δ₅ₓ₅ term by
+    :func:`_laplace_reg_dr` (same value, exact gradient, no atomics).
     """
     h, w = int(f.shape[0]), int(f.shape[1])
     n = h * w
@@ -229,15 +279,14 @@ def loss_seg_dr(f, a_flat, b_flat, n_ch: int, lambda_n: float, lambda_lap: float
     fx = dr.gather(mi.Float, f.array, 2 * pix)
     fy = dr.gather(mi.Float, f.array, 2 * pix + 1)
     warped = warp_dr(a_flat, n_ch, h, w, fx, fy)
-    data = mi.Float(0.0)
+    per_pixel = lambda_n * (dr.square(fx) + dr.square(fy))
     for c in range(n_ch):
-        data += dr.sum(dr.square(dr.gather(mi.Float, b_flat, pix * n_ch + c) - warped[c]))
-    reg = lambda_n * dr.sum(dr.square(fx) + dr.square(fy))
+        per_pixel += dr.square(dr.gather(mi.Float, b_flat, pix * n_ch + c) - warped[c])
+    loss = dr.sum(per_pixel)
     if lambda_lap > 0 and h > 4 and w > 4:
         taps = laplace_taps_dr(h, w) if taps is None else taps
-        reg += lambda_lap * dr.sum(dr.square(laplacian5x5_dr(fx, taps))
-                                   + dr.square(laplacian5x5_dr(fy, taps)))
-    return (data + reg) / n
+        loss += lambda_lap * _laplace_reg_dr(fx, fy, h, w, taps)
+    return loss / n
 
 
 # ---------------------------------------------------------------------------- Laplace post-process
@@ -268,13 +317,14 @@ def grid_laplacian(h: int, w: int):
     return (sp.diags(np.asarray(adj.sum(axis=1)).ravel()) - adj).tocsr()
 
 
-def laplace_postprocess(f: np.ndarray, seg_photo: np.ndarray) -> np.ndarray:
+def laplace_postprocess(f: np.ndarray, seg_photo: np.ndarray, band: int = 0) -> np.ndarray:
     """§4.2 post-process: f kept on label boundaries of Seg(I^R), harmonic elsewhere.
 
     Solves Δ u = 0 (5-point stencil, :func:`grid_laplacian`) with u = f on the Dirichlet set
     D = :func:`dirichlet_mask` of Seg(I^R) carried onto f's grid (``warp_labels(seg_photo, f)``,
     i.e. the pixels where the warped photo segmentation changes label) and Neumann conditions on
-    the image border. A 1e-9 tie to the input keeps the system regular: a pixel set not connected
+    the image border; ``band`` > 0 grows D by that many pixels (Chebyshev dilation,
+    :attr:`FlowParams.dirichlet_band`). A 1e-9 tie to the input keeps the system regular: a pixel set not connected
     to D (e.g. a label map with one label) becomes the constant mean of f over it. Sparse direct
     solve of the symmetric system (SuperLU in symmetric mode, minimum-degree ordering on AᵀA + A:
     half the fill of COLAMD), both components at once. (Warm-started Jacobi-preconditioned CG
@@ -286,7 +336,11 @@ def laplace_postprocess(f: np.ndarray, seg_photo: np.ndarray) -> np.ndarray:
     seg_photo = check_labels(seg_photo, "laplace_postprocess(): seg_photo")
     f = check_flow(f, seg_photo.shape, "laplace_postprocess()")
     h, w = seg_photo.shape
-    d = dirichlet_mask(warp_labels(seg_photo, f)).ravel()
+    d = dirichlet_mask(warp_labels(seg_photo, f))
+    if band > 0:
+        import cv2
+        d = cv2.dilate(d.astype(np.uint8), np.ones((2 * band + 1, 2 * band + 1), np.uint8)) > 0
+    d = d.ravel()
     if d.all():
         return f.copy()
     lap = grid_laplacian(h, w)
@@ -354,7 +408,8 @@ def optimise_flow(seg_photo: np.ndarray, seg_render: np.ndarray,
         sigma = params.blur_fine if lvl == len(shapes) - 1 else params.blur_coarse
         k = min(lvl, len(params.iters) - 1)
         flow = MfSegFlow(_level_maps(a_full, shape, sigma), _level_maps(b_full, shape, sigma), f,
-                         lambda_n=params.lambda_n, lambda_lap=params.lambda_lap)
+                         lambda_n=params.lambda_n,
+                         lambda_lap=params.lambda_lap_at(lvl, len(shapes)))
         opt = mi.ad.Adam(lr=params.lr[min(lvl, len(params.lr) - 1)])
         opt["f"] = flow.f
         for _ in range(params.iters[k]):
@@ -381,7 +436,7 @@ def compute_flow(seg_photo: np.ndarray, seg_render: np.ndarray,
         raise ValueError(f"compute_flow(): seg_photo {seg_photo.shape} and seg_render "
                          f"{seg_render.shape} must have the same size")
     f = optimise_flow(seg_photo, seg_render, params)
-    return f if params.no_laplace else laplace_postprocess(f, seg_photo)
+    return f if params.no_laplace else laplace_postprocess(f, seg_photo, params.dirichlet_band)
 
 
 def compute_flow_at(seg_photo: np.ndarray, seg_render: np.ndarray, max_side: int,

@@ -147,3 +147,37 @@ def test_bad_input_names_what_was_expected(scene):
         project_photons(scene["img"], s.mesh, cam, 64, np.zeros((32, 32, 3), np.float32))
     with pytest.raises(TypeError):
         save_surrogate("/tmp", "front", np.zeros((4, 4, 3)))
+
+
+def test_uv_raster_cache_matches_and_is_keyed_on_the_uv_layout(scene):
+    from mitsuface.project_photons import uv_raster_cached
+    mesh = scene["s"].mesh
+    face, bary = uv_raster_cached(mesh, 64)
+    ref_face, ref_bary = uv_rasterize(mesh, 64)
+    assert np.array_equal(face, ref_face) and np.array_equal(bary, ref_bary)
+    again = uv_raster_cached(mesh.with_vertices(mesh.vertices * 1.1), 64)   # same UVs: reused
+    assert again[0] is face and not face.flags.writeable
+    uv2 = mesh.uv.copy()
+    uv2[:, 0] = 1.0 - uv2[:, 0]                                              # mirrored layout
+    from dataclasses import replace
+    other = uv_raster_cached(replace(mesh, uv=uv2), 64)[0]
+    assert other is not face and np.array_equal(other, uv_rasterize(replace(mesh, uv=uv2), 64)[0])
+
+
+def test_scored_classes_rule():
+    """Classes in both maps and ≥ 3 px thick in the render count; a 1-px sliver or a class the
+    photo lacks does not (it is still in class_iou)."""
+    from mitsuface.project_photons import class_iou, mean_class_iou, scored_classes
+    ref = np.zeros((40, 40), np.uint8)
+    ref[5:35, 5:35] = 1                    # skin, thick
+    ref[10:20, 10:20] = 2                  # nose, thick
+    ref[25, 10:30] = 5                     # inner_mouth, 1 px sliver
+    ref[30:33, 10:13] = 8                  # eye_left, exactly 3 px: survives a 3x3 erosion
+    seg = ref.copy()
+    seg[30:33, 10:13] = 1                  # the photo lacks eye_left
+    seg[24:27, 10:30] = 5                  # and has a thicker mouth
+    assert scored_classes(seg, ref) == ["skin", "nose"]
+    assert set(class_iou(seg, ref)) == {"skin", "nose", "inner_mouth", "eye_left"}
+    seg[30:33, 10:13] = 8
+    assert scored_classes(seg, ref) == ["skin", "nose", "eye_left"]
+    assert mean_class_iou(ref, ref, scored_classes(seg, ref)) == 1.0

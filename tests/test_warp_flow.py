@@ -146,3 +146,27 @@ def test_compute_flow_at_lower_resolution_recovers_warp():
     assert np.median(np.linalg.norm(g, axis=2)[face]) > 2.0
     assert np.median(np.linalg.norm(f - g, axis=2)[face]) <= 1.0
     assert (wf.warp_labels(photo, f) == render).mean() > 0.99
+
+
+def test_laplace_reg_gradient_equals_plain_ad():
+    """_laplace_reg_dr (value without AD, gradient 2ΔᵀΔf attached elementwise) matches the
+    value and the full gradient of reverse-mode AD through the Δ₅ₓ₅ tap gathers."""
+    h, w = 13, 17
+    rng = np.random.default_rng(5)
+    vals = rng.normal(size=(2, h * w)).astype(np.float32)
+    taps = wf.laplace_taps_dr(h, w)
+    out = []
+    for fast in (True, False):
+        fx, fy = mi.Float(vals[0]), mi.Float(vals[1])
+        dr.enable_grad(fx, fy)
+        if fast:
+            r = wf._laplace_reg_dr(fx, fy, h, w, taps)
+        else:
+            r = dr.sum(dr.square(wf.laplacian5x5_dr(fx, taps)) + dr.square(wf.laplacian5x5_dr(fy, taps)))
+        dr.backward(r)
+        out.append((float(r[0]), np.array(dr.grad(fx)), np.array(dr.grad(fy))))
+    ref = np.sum(wf.laplacian5x5(vals.T.reshape(h, w, 2)) ** 2)
+    assert abs(out[0][0] - ref) < 1e-4 * ref and abs(out[1][0] - ref) < 1e-4 * ref
+    scale = np.abs(out[1][1]).max()
+    assert np.abs(out[0][1] - out[1][1]).max() < 1e-5 * scale
+    assert np.abs(out[0][2] - out[1][2]).max() < 1e-5 * scale
