@@ -33,6 +33,15 @@ subject's head is assumed to sit where the template sits, so a camera pose is a
 
   (scipy ``least_squares``, started from per-view :func:`initial_pose`).
 
+* :func:`refine_poses_regions` — dense, landmark-free alignment of that head and every pose to
+  the photos' *regions*: ICP of the render's region outlines (face silhouette, nose, lips, eyes;
+  :data:`REGION_TERMS`) onto the photo's, through signed distance maps, identity and poses
+  jointly by Gauss–Newton (L_reg in its docstring). The photo's regions must not come from the
+  landmarks (they would carry the tracker's bias back in): the silhouette is the GrabCut one of
+  :func:`mitsuface.segment_face.segment_face`, lips and eyes are re-found by colour
+  (:func:`colour_regions`, GrabCut seeded by the render at the current pose); only the nose (no
+  colour edge) is the landmark-built one. ``align_capture`` runs it after the joint fit.
+
 Measured on seeds 1–10 at 512 px (cached landmarks, front/±45°): the rotation error is dominated
 by the tracker, not the template's shape — PnP on the subject's *true* surface points still has a
 median of 2.3–3.5° (front pitch up to 13°), the same MediaPipe indices sit 3–7 px RMS away from

@@ -177,3 +177,19 @@ def test_region_alignment_recovers_pose_and_head(template):
         assert d0[0] > 2.5 and d1[0] < 0.3 * d0[0], (d0, d1)
         assert np.linalg.norm(cam.t - tc.t) < 0.5 * np.linalg.norm(start.t - tc.t)
     assert info["cost"][-1] < info["cost"][0]
+
+
+def test_colour_regions_find_the_photo_outline_not_the_seed(template):
+    """Lips and eyes re-found by colour in a textured render, seeded by the segmentation of a
+    pose 2.5° off: the result overlaps the true regions better than the seed does."""
+    from mitsuface.align_rigid import colour_regions, region_mask, render_for_tracker, yawed_camera
+    from mitsuface.project_photons import render_segmentation
+    truth = Camera.orbit(0.0, 0.0, 0.5, target=(0.0, 0.0, 0.03), fov_deg=30.0, width=256, height=256)
+    photo, _ = render_for_tracker(template.mesh, template.albedo, truth)
+    seg_true = render_segmentation(template, template.mesh, truth)
+    seed = render_segmentation(template, template.mesh, yawed_camera(truth, 2.5))
+    found = colour_regions(photo, seed, seg_true > 0)
+    iou = lambda a, b: (a & b).sum() / max((a | b).sum(), 1)  # noqa: E731
+    for name in ("lips", "eye_left", "eye_right"):
+        t_m, s_m = region_mask(seg_true, name), region_mask(seed, name)
+        assert iou(found[name], t_m) > iou(s_m, t_m) + 0.1, (name, iou(found[name], t_m), iou(s_m, t_m))
