@@ -37,7 +37,7 @@ from mitsuface.camera import Camera
 from mitsuface.evaluate import evaluate_cli
 from mitsuface.imageio import load_image
 from mitsuface.project_photons import project_photons, render_segmentation
-from mitsuface.refine_geometry import RefineView, Weights, refine_views
+from mitsuface.refine_geometry import RefineView, Weights, boundary_band, refine_views
 from mitsuface.segment_face import truth_to_seg
 from mitsuface.synth import DEFAULT_VIEWS, synthesize, write_mesh_files
 from mitsuface.template import load_template
@@ -46,15 +46,33 @@ from mitsuface.warp_flow import compute_flow, warp_image
 OUT = Path(os.environ.get("REFINE_MULTIVIEW_OUT", "benchmarks/results/refine_multiview.json"))
 TEX = 512
 REG = Weights(edge=10.0, laplace=100.0, lr=1e-4)
-VARIANTS = {  # name: (views, warp, sem, outer, weights)
-    "front": (("front",), False, False, 1, Weights()),
-    "all5": (DEFAULT_VIEWS, False, False, 1, Weights()),
-    "all5_warp": (DEFAULT_VIEWS, True, False, 1, Weights()),
-    "all5_warp_sem": (DEFAULT_VIEWS, True, True, 1, Weights()),
-    "all5_warp_sem_o2": (DEFAULT_VIEWS, True, True, 2, Weights()),
-    "all5_reg": (DEFAULT_VIEWS, False, False, 1, REG),
-    "all5_warp_sem_reg": (DEFAULT_VIEWS, True, True, 1, REG),
-    "front_reg": (("front",), False, False, 1, REG),
+#: Large Steps (λ 30, uniform Adam, lr 3e-3) with L_sem only: the best measured configuration.
+LS = Weights(photo=0.0, sem=1e-3, edge=1.0, laplace=10.0, lr=3e-3, largesteps=30.0)
+LS_PHOTO = Weights(photo=1.0, sem=1e-3, edge=1.0, laplace=10.0, lr=3e-3, largesteps=30.0)
+A5 = DEFAULT_VIEWS
+# name: views, warp, sem, outer, weights, iters (None = --iters), band (L_sem boundary band px,
+# 0 = all covered pixels), front_first (outer iteration 0 with the front view only, §4.4)
+VARIANTS = {
+    "front": dict(views=("front",), warp=False, sem=False, outer=1, weights=Weights()),
+    "all5": dict(views=A5, warp=False, sem=False, outer=1, weights=Weights()),
+    "all5_warp": dict(views=A5, warp=True, sem=False, outer=1, weights=Weights()),
+    "all5_warp_sem": dict(views=A5, warp=True, sem=True, outer=1, weights=Weights()),
+    "all5_warp_sem_o2": dict(views=A5, warp=True, sem=True, outer=2, weights=Weights()),
+    "all5_reg": dict(views=A5, warp=False, sem=False, outer=1, weights=REG),
+    "all5_warp_sem_reg": dict(views=A5, warp=True, sem=True, outer=1, weights=REG),
+    "front_reg": dict(views=("front",), warp=False, sem=False, outer=1, weights=REG),
+    # Large Steps variants (iterations fixed: L_sem-only iterations cost ~0.1 s, not ~4 s)
+    "ls_sem": dict(views=A5, warp=False, sem=True, outer=1, weights=LS, iters=300, band=0),
+    "ls_sem_band": dict(views=A5, warp=False, sem=True, outer=1, weights=LS, iters=300, band=4),
+    "ls_sem_band_o2": dict(views=A5, warp=False, sem=True, outer=2, weights=LS, iters=300, band=4),
+    "ls_sem_band_o3": dict(views=A5, warp=False, sem=True, outer=3, weights=LS, iters=300, band=4),
+    "ls_front_sem_band": dict(views=("front",), warp=False, sem=True, outer=1, weights=LS, iters=300,
+                              band=4),
+    "ls_sem_band_o2_ff": dict(views=A5, warp=False, sem=True, outer=2, weights=LS, iters=300, band=4,
+                              front_first=True),
+    "ls_sem_band_o2_photo": dict(views=A5, warp=True, sem=True, outer=2, weights=[LS, LS_PHOTO],
+                                 iters=[300, 20], band=4),
+    "ls_photo_warp": dict(views=A5, warp=True, sem=False, outer=1, weights=LS_PHOTO, iters=30),
 }
 
 
@@ -79,46 +97,64 @@ def load_views(folder: Path, t):
     return out
 
 
-def make_view(t, mesh, d, warp: bool, sem: bool, prev):
+def make_view(t, mesh, d, warp: bool, sem: bool, prev, band: float = 0.0, texture: bool = True):
     cam, photo = d["camera"], d["photo"]
     info = {}
     f = None
+    seg_render = None
     if warp or sem:
         seg_render = render_segmentation(t, mesh, cam)
         t0 = time.perf_counter()
         f = compute_flow(d["seg_photo"], seg_render)
         info["flow_s"] = round(time.perf_counter() - t0, 2)
         info["max_flow_px"] = round(float(np.linalg.norm(f, axis=2).max()), 2)
-    img = warp_image(photo, f) if warp else photo
-    t0 = time.perf_counter()
-    tex, _ = project_photons(img, mesh, cam, TEX, prev)
-    info["projection_s"] = round(time.perf_counter() - t0, 2)
+    if texture:
+        img = warp_image(photo, f) if warp else photo
+        t0 = time.perf_counter()
+        tex, _ = project_photons(img, mesh, cam, TEX, prev)
+        info["projection_s"] = round(time.perf_counter() - t0, 2)
+    else:  # weights.photo == 0: no render, the texture is never looked at
+        tex = np.zeros((8, 8, 3), np.float32)
+    sem_mask = None
+    if sem:
+        sem_mask = seg_render > 0
+        if band > 0:
+            sem_mask &= boundary_band(seg_render, band)
     rv = RefineView(tex, cam, photo, np.ones(photo.shape[:2], bool),
-                    flow=f if sem else None,
-                    sem_mask=(seg_render > 0) if sem else None)
+                    flow=f if sem else None, sem_mask=sem_mask)
     return rv, info
 
 
+def _per_outer(x, outer):
+    return list(x) if isinstance(x, (list, tuple)) else [x] * outer
+
+
 def run_variant(t, vdata, truth_dir, name, iters, seed):
-    names, warp, sem, outer, w = VARIANTS[name]
+    cfg = VARIANTS[name]
+    outer, warp, sem, band = cfg["outer"], cfg["warp"], cfg["sem"], cfg.get("band", 0)
+    ws = _per_outer(cfg["weights"], outer)
+    its = _per_outer(cfg.get("iters") or iters, outer)
     prev = cv2.resize(t.albedo.astype(np.float32), (TEX, TEX), interpolation=cv2.INTER_AREA)
     mesh = t.mesh
-    rec = {"variant": name, "seed": seed, "views": list(names), "warp": warp, "sem": sem,
-           "outer": outer, "iters": iters, "weights": w.__dict__, "outer_runs": []}
+    rec = {"variant": name, "seed": seed, "views": list(cfg["views"]), "warp": warp, "sem": sem,
+           "outer": outer, "iters": its, "band_px": band,
+           "front_first": cfg.get("front_first", False),
+           "weights": [w.__dict__ for w in ws], "outer_runs": []}
     t_all = time.perf_counter()
     for k in range(outer):
+        names = ("front",) if (k == 0 and cfg.get("front_first")) else cfg["views"]
         infos, rvs = {}, []
         for v in names:
-            rv, info = make_view(t, mesh, vdata[v], warp, sem, prev)
+            rv, info = make_view(t, mesh, vdata[v], warp, sem, prev, band, ws[k].photo != 0)
             rvs.append(rv)
             infos[v] = info
         t0 = time.perf_counter()
-        res = refine_views(mesh, rvs, iters, w, spp=8, seed=seed * 7 + 100000 * k)
+        res = refine_views(mesh, rvs, its[k], ws[k], spp=8, seed=seed * 7 + 100000 * k)
         wall = time.perf_counter() - t0
         h = res.history
         mesh = res.mesh
         rec["outer_runs"].append({
-            "prep": infos, "refine_s": round(wall, 1),
+            "views": list(names), "prep": infos, "refine_s": round(wall, 1),
             "s_per_iter_median": round(float(np.median(h["seconds"][1:] or h["seconds"])), 3),
             "L_photo_first_last": [round(h["L_photo"][0], 6), round(h["L_photo"][-1], 6)],
             "L_sem_first_last": [round(h["L_sem"][0], 4), round(h["L_sem"][-1], 4)],
@@ -127,15 +163,36 @@ def run_variant(t, vdata, truth_dir, name, iters, seed):
     rec["total_s"] = round(time.perf_counter() - t_all, 1)
     rec["max_vertex_move_mm"] = round(float(1e3 * np.linalg.norm(mesh.vertices - t.mesh.vertices,
                                                                   axis=1).max()), 3)
+    rec["flipped_faces"] = flipped_faces(t.mesh, mesh)
     rec["after"] = rec["outer_runs"][-1]["geometry"]
     return rec
 
 
+def flipped_faces(before, after) -> int:
+    """Faces whose normal turned by more than 90° from ``before`` to ``after`` (same topology)."""
+    def normals(m):
+        v = m.vertices.astype(np.float64)
+        f = m.faces
+        return np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    return int(((normals(before) * normals(after)).sum(1) <= 0).sum())
+
+
 def main():
-    size = int(sys.argv[1]) if len(sys.argv) > 1 else 256
-    iters = int(sys.argv[2]) if len(sys.argv) > 2 else 30
-    seeds = [int(s) for s in sys.argv[3].split(",")] if len(sys.argv) > 3 else [1, 2]
-    variants = sys.argv[4].split(",") if len(sys.argv) > 4 else list(VARIANTS)
+    import argparse
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("size", nargs="?", type=int, default=256, help="image size, px (default 256)")
+    ap.add_argument("iters", nargs="?", type=int, default=30,
+                    help="Adam iterations of variants without their own (default 30)")
+    ap.add_argument("seeds", nargs="?", default="1,2", help="comma-separated seeds (default 1,2)")
+    ap.add_argument("variants", nargs="?", default=",".join(VARIANTS),
+                    help="comma-separated variants: " + ", ".join(VARIANTS))
+    a = ap.parse_args()
+    size, iters = a.size, a.iters
+    seeds = [int(s) for s in a.seeds.split(",")]
+    variants = a.variants.split(",")
+    bad = [v for v in variants if v not in VARIANTS]
+    if bad:
+        ap.error(f"unknown variant(s) {bad}")
     root = Path(tempfile.gettempdir()) / "mitsuface_refine_multiview"
     t = load_template("makehuman")
     result = json.loads(OUT.read_text()) if OUT.is_file() else {"runs": [], "template": {}}
@@ -152,8 +209,10 @@ def main():
         for name in variants:
             rec = run_variant(t, vdata, truth_dir, name, iters, seed)
             rec["before"] = result["template"][str(seed)]
+            rec["loadavg"] = [round(x, 2) for x in os.getloadavg()]
             result["runs"] = [r for r in result["runs"]
-                              if not (r["seed"] == seed and r["variant"] == name and r["iters"] == iters)]
+                              if not (r["seed"] == seed and r["variant"] == name
+                                      and r["iters"] in (iters, rec["iters"]))]
             result["runs"].append(rec)
             OUT.write_text(json.dumps(result, indent=1))
             print(f"seed {seed} {name}: median {rec['before']['median_mm']} -> {rec['after']['median_mm']} mm "

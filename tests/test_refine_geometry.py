@@ -307,3 +307,59 @@ def test_refine_schedule_front_first_then_all_views_with_updates():
     assert h[0]["L_sem"][0] == 0.0 and h[1]["L_sem"][0] < 1e-6  # zero flow: samples at their pixels
     with pytest.raises(ValueError, match="outer must be >= 1"):
         refine_schedule(mesh, views, 0, 1)
+
+
+# ------------------------------------------------------------------------------ Large Steps
+def _sem_only_toy():
+    """A sphere deformed by a smooth field (stretch + bump), seen by four cameras around it; each
+    view's flow is the true screen motion of its sample points (an oracle L_sem, no rendering),
+    so the optimum of Σ_k L_sem^k is the deformed sphere."""
+    from mitsuface.refine_geometry import RefineView, sample_points
+    mesh = uv_sphere(16, 20, 0.1)
+    V = mesh.vertices.astype(np.float64)
+    bump = 0.012 * np.exp(-np.sum((V - [0.0, 0.05, 0.085]) ** 2, axis=1) / (2 * 0.04 ** 2))
+    truth = V * [1.05, 0.96, 1.0] + bump[:, None] * V / 0.1
+    views = []
+    for yaw in (0, 90, 180, 270):
+        cam = Camera.orbit(yaw, 15, 0.45, fov_deg=35, width=64, height=64)
+        smp = sample_points(mesh, cam)
+        flow = np.zeros((64, 64, 2), np.float32)
+        flow[smp.pixel[:, 1].astype(int), smp.pixel[:, 0].astype(int)] = \
+            _projections(truth, mesh.faces, smp, cam) - smp.pixel
+        views.append(RefineView(np.zeros((4, 4, 3), np.float32), cam, np.zeros((64, 64, 3), np.float32),
+                                np.ones((64, 64), bool), flow=flow))
+    err = lambda m: float(np.linalg.norm(m.vertices - truth, axis=1).mean())  # noqa: E731
+    return mesh, views, err
+
+
+def test_largesteps_recovers_smooth_deformation_better_than_plain_adam():
+    """Same oracle L_sem, same iterations: uniform Adam on the Large Steps variable u = (I+λL)v
+    gets much closer to the truth than Adam on v (whose per-vertex steps leave unseen or sparsely
+    sampled vertices behind and roughen the surface)."""
+    from mitsuface.refine_geometry import Weights, refine_views
+    mesh, views, err = _sem_only_toy()
+    plain = refine_views(mesh, views, 60, Weights(photo=0.0, sem=1.0, edge=0, laplace=0, lr=2e-4))
+    ls = refine_views(mesh, views, 60, Weights(photo=0.0, sem=1.0, edge=0, laplace=0, lr=3e-3,
+                                               largesteps=10.0))
+    before = err(mesh)
+    assert before > 5e-3, before
+    assert err(ls.mesh) < 0.25 * before, (before, err(ls.mesh))
+    assert err(ls.mesh) < 0.7 * err(plain.mesh), (err(plain.mesh), err(ls.mesh))
+    assert ls.history["L_photo"] == [0.0] * 60  # photo weight 0: nothing rendered
+    assert ls.history["L_sem"][-1] < 0.05 * ls.history["L_sem"][0]
+    # (plain Adam reaches a *lower* L_sem, 0.003 vs 0.06 px², at a 2× larger vertex error: each
+    # sample only pins its own view's 2D projection, so per-vertex steps fit them with a rough,
+    # wrong surface; measured before 3.96 mm, plain 1.36 mm, Large Steps 0.63 mm)
+
+
+def test_boundary_band():
+    from mitsuface.refine_geometry import boundary_band
+    seg = np.zeros((20, 20), np.int32)
+    seg[5:15, 5:15] = 1
+    seg[5:15, 10:15] = 2
+    b = boundary_band(seg, 2.0)
+    assert b[5, 7] and b[4, 7] and b[10, 9] and b[10, 10]  # outer boundary and the 1|2 edge
+    assert not b[0, 0] and not b[10, 7] and not b[19, 19]  # ≥ 2 px from every edge
+    assert not boundary_band(np.ones((6, 6), np.int32), 3.0).any()
+    with pytest.raises(ValueError, match=r"\(H, W\) labels"):
+        boundary_band(np.zeros((4, 4, 2)), 1.0)
