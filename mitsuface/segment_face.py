@@ -270,6 +270,8 @@ def _grabcut(image_rgb8, sure_fg, probable_fg, sure_bg, iters: int = 4) -> np.nd
     return _largest_component(fg)
 
 
+#: Prior path: the prior eroded by this × √area is sure foreground.
+PRIOR_CORE = 0.04
 #: Landmark path: width of the probable-foreground band around mesh ∪ prior, × √(mesh area).
 OUTER_BAND = 0.06
 #: :func:`_readd_features`: band (× √area) and CIELab distance from the background colours.
@@ -397,7 +399,7 @@ def segment_face(image_rgb8: np.ndarray, landmarks=None, prior: np.ndarray | Non
             prior = register_prior(img, prior)
         pm = (prior > 0).astype(np.uint8)
         scale = np.sqrt(max(pm.sum(), 1))
-        sure_fg = cv2.erode(pm, _disk(0.08 * scale)).astype(bool)
+        sure_fg = cv2.erode(pm, _disk(PRIOR_CORE * scale)).astype(bool)
         outer = cv2.dilate(pm, _disk(0.06 * scale)).astype(bool)
         probable = outer & ~sure_fg
         fg = _grabcut(img, sure_fg, probable, ~outer)
