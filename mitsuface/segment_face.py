@@ -181,17 +181,12 @@ def _template_data(template_name: str = "makehuman"):
     return t, idx, X, lut, neck
 
 
-def template_projection(shape, lm, template_name: str = "makehuman"):
-    """The neutral template posed by PnP on the landmarks and ray-cast (the landmark prior).
+def _landmark_pnp(shape, lm, template_name: str = "makehuman"):
+    """``(K, R, t)`` of the neutral template posed by PnP on the landmarks (None if it fails).
 
-    shape: (H, W) of the photo; lm: its :class:`~mitsuface.types.Landmarks`.
-    The camera is unknown: the focal length is the best of :data:`PNP_FOCALS` by reprojection
-    error. Returns ``(seg (H, W) uint8 SEG labels, neck (H, W) bool)`` — the template's face
-    classes (incl. ears as skin) and its neck region as seen from the fitted camera.
+    The focal length is the best of :data:`PNP_FOCALS` by mean reprojection error.
     """
     import cv2
-    from mitsuface.camera import Camera
-    from mitsuface.render import raycast
     t, idx, X, lut, neck = _template_data(template_name)
     h, w = shape
     x = np.ascontiguousarray(lm.xy[idx], np.float64).reshape(-1, 1, 2)
@@ -210,9 +205,37 @@ def template_projection(shape, lm, template_name: str = "makehuman"):
         err = np.linalg.norm(cv2.projectPoints(Xc, rvec, tvec, K, np.zeros(4))[0] - x, axis=2).mean()
         if best is None or err < best[0]:
             best = (err, K, cv2.Rodrigues(rvec)[0], tvec.reshape(3))
+    return None if best is None else best[1:]
+
+
+def landmark_yaw_deg(shape, lm) -> float | None:
+    """Head yaw (degrees, 0 = frontal) implied by the landmarks (PnP of the template points).
+
+    Same convention as :func:`mitsuface.align_rigid.head_yaw_from_camera`.
+    """
+    pose = _landmark_pnp(shape, lm)
+    if pose is None:
+        return None
+    f = pose[1][2]
+    return float(np.degrees(np.arctan2(-f[0], -f[2])))
+
+
+def template_projection(shape, lm, template_name: str = "makehuman"):
+    """The neutral template posed by PnP on the landmarks and ray-cast (the landmark prior).
+
+    shape: (H, W) of the photo; lm: its :class:`~mitsuface.types.Landmarks`.
+    The camera is unknown: the focal length is the best of :data:`PNP_FOCALS` by reprojection
+    error. Returns ``(seg (H, W) uint8 SEG labels, neck (H, W) bool)`` — the template's face
+    classes (incl. ears as skin) and its neck region as seen from the fitted camera.
+    """
+    from mitsuface.camera import Camera
+    from mitsuface.render import raycast
+    t, idx, X, lut, neck = _template_data(template_name)
+    h, w = shape
+    best = _landmark_pnp(shape, lm, template_name)
     if best is None:
         return np.zeros(shape, np.uint8), np.zeros(shape, bool)
-    _, K, R, tv = best
+    K, R, tv = best
     cam = Camera(K=K, width=w, height=h, R=R, t=tv)
     fid = raycast(t.mesh, cam)["face_id"]
     reg = np.full(fid.shape, 255, np.uint8)
@@ -270,6 +293,10 @@ def _grabcut(image_rgb8, sure_fg, probable_fg, sure_bg, iters: int = 4) -> np.nd
     return _largest_component(fg)
 
 
+#: With a prior, landmarks implying a head yaw beyond this (degrees) are not used (the prior
+#: path is taken): MediaPipe, not made for profiles, can return a wrong face there (one of the
+#: ten synthetic left90 views: 77° for a true 90°, with its face 75 px off).
+PROFILE_YAW_DEG = 65.0
 #: Prior path: the prior eroded by this × √area is sure foreground.
 PRIOR_CORE = 0.04
 #: Landmark path: width of the probable-foreground band around mesh ∪ prior, × √(mesh area).
@@ -362,6 +389,10 @@ def segment_face(image_rgb8: np.ndarray, landmarks=None, prior: np.ndarray | Non
     """
     img, prior = _check(image_rgb8, landmarks, prior)
     h, w = img.shape[:2]
+    if landmarks is not None and prior is not None:
+        yaw = landmark_yaw_deg((h, w), landmarks)
+        if yaw is None or abs(yaw) > PROFILE_YAW_DEG:
+            landmarks = None   # a near-profile: the landmarker's points are unreliable there
     if landmarks is not None:
         import cv2
         inner = _landmark_labels((h, w), landmarks)
@@ -507,6 +538,8 @@ REFINE_GROUPS = ((6,), (7,), (8,), (9,))
 #: Classes re-cut by a local GrabCut in :func:`refine_features` (the eyes: sclera and iris
 #: against skin have clear edges; shifting them as a whole measured worse).
 REFINE_GRABCUT = (8, 9)
+#: :func:`_refine_grabcut` keeps the region as it was when the cut keeps less than this of it.
+REFINE_KEEP = 0.6
 #: Largest shift tried, × √(face area) (≈ 6 px for a 250-px face).
 REFINE_SHIFT = 0.025
 
@@ -586,7 +619,7 @@ def _refine_grabcut(image_rgb8: np.ndarray, seg: np.ndarray, c: int) -> np.ndarr
     The region R is probable foreground, a ring around it (≈ half its size) of skin probable
     background, the rest of the crop sure background; the result, closed and restricted to
     the components touching R and to skin ∪ R, replaces R (pixels leaving it become skin);
-    kept as it is when the cut keeps less than 30 % of R.
+    kept as it is when the cut keeps less than :data:`REFINE_KEEP` of R.
     """
     import cv2
     R = seg == c
@@ -616,7 +649,7 @@ def _refine_grabcut(image_rgb8: np.ndarray, seg: np.ndarray, c: int) -> np.ndarr
     F = cv2.morphologyEx(F.astype(np.uint8), cv2.MORPH_CLOSE, _disk(max(1, r // 3))).astype(bool)
     _, lab = cv2.connectedComponents(F.astype(np.uint8), connectivity=8)
     F &= np.isin(lab, np.unique(lab[F & Rc])) & ((Sc == 1) | Rc)
-    if F.sum() < 0.3 * n:
+    if F.sum() < REFINE_KEEP * n:
         return seg
     out = seg.copy()
     o = out[y0:y1, x0:x1]

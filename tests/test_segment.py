@@ -24,7 +24,7 @@ def _iou(a, b):
 def capture(tmp_path_factory):
     from mitsuface.synth import synthesize
     out = tmp_path_factory.mktemp("seg") / "subject"
-    synthesize(SEED, out, views=("front", "left90"), size=320, spp=8, progress=False)
+    synthesize(SEED, out, views=("front", "left45", "left90"), size=320, spp=8, progress=False)
     return out
 
 
@@ -48,6 +48,57 @@ def test_front_view_against_truth(capture):
     assert _iou(seg > 0, truth > 0) > 0.9
     for c in (2, 3, 4):  # nose, upper lip, lower lip found where the truth has them
         assert _iou(seg == c, truth == c) > 0.5, SEG_CLASSES[c]
+
+
+def test_iou_floors_front_and_45(capture):
+    """Standalone path (landmarks, template projection) against the truth of one subject.
+
+    Floors sit ~0.05 under the values measured when they were set (front: silhouette 0.949,
+    brows 0.75/0.85, eyes 0.90/0.66, lips 0.69/0.61; left45: silhouette 0.976, nose 0.88,
+    near brow/eye 0.62/0.91): a regression in the mesh labels, fusion, GrabCut or refinement
+    fails them.
+    """
+    from mitsuface.detect_landmarks import detect_landmarks
+    floors = {"front": {"silhouette": 0.90, 2: 0.88, 6: 0.70, 7: 0.80, 8: 0.85, 3: 0.64},
+              "left45": {"silhouette": 0.92, 2: 0.83, 6: 0.57, 8: 0.86, 3: 0.70}}
+    for view, fl in floors.items():
+        img, truth = _load(capture, view)
+        seg = segment_face(img, detect_landmarks(img))
+        for c, lo in fl.items():
+            got = _iou(seg > 0, truth > 0) if c == "silhouette" else _iou(seg == c, truth == c)
+            assert got >= lo, (view, c if c == "silhouette" else SEG_CLASSES[c], round(got, 3))
+
+
+def _template_prior(capture, view):
+    from mitsuface.camera import Camera
+    from mitsuface.render import raycast
+    from mitsuface.template import load_template
+    t = load_template("makehuman")
+    cam = Camera.from_json(json.loads((capture / "truth" / "views.json").read_text())[view]["camera"])
+    fid = raycast(t.mesh, cam)["face_id"]
+    reg = np.full(fid.shape, 255, np.uint8)
+    reg[fid >= 0] = t.region[fid[fid >= 0]]
+    return truth_to_seg(reg, t.region_names)
+
+
+def test_register_prior_recovers_offset_profile(capture):
+    """A pose prior 12 % of the image off and 10 % too small (like the yawed front camera of
+    the align stage) is moved back onto the head: registration gains ≥ 0.1 silhouette IoU."""
+    from mitsuface.segment_face import register_prior
+    img, truth = _load(capture, "left90")
+    prior = _template_prior(capture, "left90")
+    h, w = prior.shape
+    c = np.array(np.nonzero(prior)).mean(axis=1)[::-1]
+    M = np.array([[0.9, 0, 0.1 * c[0] + 0.12 * w], [0, 0.9, 0.1 * c[1] - 0.04 * h]])
+    bad = cv2.warpAffine(prior, M, (w, h), flags=cv2.INTER_NEAREST)
+    before = _iou(bad > 0, truth > 0)
+    moved = register_prior(img, bad)
+    assert moved.shape == bad.shape and moved.dtype == np.uint8
+    assert _iou(moved > 0, truth > 0) >= before + 0.1
+    seg = segment_face(img, None, bad)
+    assert _iou(seg > 0, truth > 0) >= 0.85
+    assert _iou(seg > 0, truth > 0) >= _iou(segment_face(img, None, bad, register=False) > 0,
+                                            truth > 0) + 0.1
 
 
 def test_prior_only_profile(capture):
