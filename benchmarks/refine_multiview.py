@@ -37,7 +37,8 @@ from mitsuface.camera import Camera
 from mitsuface.evaluate import evaluate_cli
 from mitsuface.imageio import load_image
 from mitsuface.project_photons import project_photons, render_segmentation
-from mitsuface.refine_geometry import RefineView, Weights, boundary_band, refine_views
+from mitsuface.refine_geometry import (SEM_LARGESTEPS, RefineView, Weights, boundary_band,
+                                       refine_views)
 from mitsuface.segment_face import truth_to_seg
 from mitsuface.synth import DEFAULT_VIEWS, synthesize, write_mesh_files
 from mitsuface.template import load_template
@@ -46,9 +47,10 @@ from mitsuface.warp_flow import compute_flow, warp_image
 OUT = Path(os.environ.get("REFINE_MULTIVIEW_OUT", "benchmarks/results/refine_multiview.json"))
 TEX = 512
 REG = Weights(edge=10.0, laplace=100.0, lr=1e-4)
-#: Large Steps (λ 30, uniform Adam, lr 3e-3) with L_sem only: the best measured configuration.
-LS = Weights(photo=0.0, sem=1e-3, edge=1.0, laplace=10.0, lr=3e-3, largesteps=30.0)
-LS_PHOTO = Weights(photo=1.0, sem=1e-3, edge=1.0, laplace=10.0, lr=3e-3, largesteps=30.0)
+#: Large Steps (λ 100, uniform Adam, lr 3e-3) with L_sem only (refine_geometry.SEM_LARGESTEPS).
+LS = SEM_LARGESTEPS
+LS30 = replace(LS, largesteps=30.0, lr=1e-2)
+LS_PHOTO = replace(LS, photo=1.0)
 A5 = DEFAULT_VIEWS
 # name: views, warp, sem, outer, weights, iters (None = --iters), band (L_sem boundary band px,
 # 0 = all covered pixels), front_first (outer iteration 0 with the front view only, §4.4)
@@ -68,6 +70,9 @@ VARIANTS = {
     "ls_sem_band_o3": dict(views=A5, warp=False, sem=True, outer=3, weights=LS, iters=300, band=4),
     "ls_front_sem_band": dict(views=("front",), warp=False, sem=True, outer=1, weights=LS, iters=300,
                               band=4),
+    "ls30_sem_band_o2": dict(views=A5, warp=False, sem=True, outer=2, weights=LS30, iters=300,
+                             band=4),
+    "ls_sem_o2": dict(views=A5, warp=False, sem=True, outer=2, weights=LS, iters=300, band=0),
     "ls_sem_band_o2_ff": dict(views=A5, warp=False, sem=True, outer=2, weights=LS, iters=300, band=4,
                               front_first=True),
     "ls_sem_band_o2_photo": dict(views=A5, warp=True, sem=True, outer=2, weights=[LS, LS_PHOTO],

@@ -90,6 +90,15 @@ class Weights:
     largesteps: float = 0.0
 
 
+#: The best configuration measured by benchmarks/refine_multiview.py (truth cameras, template
+#: start, seeds 1–3 at 256 px; README / benchmarks/results/refine_multiview.json): L_sem only
+#: (L_photo adds Monte-Carlo noise and no information the flow does not carry, see
+#: docs/gradients.md "What moves the geometry"), Large Steps λ = 100, uniform Adam lr 3e-3,
+#: 300 iterations per outer iteration, L_sem samples within 4 px of a segmentation boundary
+#: (:func:`boundary_band`), two outer iterations.
+SEM_LARGESTEPS = Weights(photo=0.0, sem=1e-3, edge=1.0, laplace=10.0, lr=3e-3, largesteps=100.0)
+
+
 @dataclass(frozen=True)
 class RefineView:
     """One view of the multi-view objective (§4.4).
@@ -415,15 +424,19 @@ def refine_views(mesh: Mesh, views, iters: int, weights: Weights = Weights(), sp
 
 def refine_schedule(mesh: Mesh, views, outer: int, iters: int, weights: Weights = Weights(),
                     front: int = 0, realign=None, reflow=None, reproject=None, spp: int = 8,
-                    seed: int = 0):
+                    seed: int = 0, remask=None, front_first: bool = True):
     """§4.4 outer schedule: outer iteration 0 refines with the front view only, later ones with
     all views; before every outer iteration but the first, each view used is updated by
 
         camera  = realign(mesh, view)     (rigid re-alignment, :class:`Camera`)
         flow    = reflow(mesh, view)      (f^k of the render of v^k, (H, W, 2) px or None)
+        sem_mask = remask(mesh, view)     (L_sem sample pixels, (H, W) bool or None, e.g.
+                                           boundary_band of the new render segmentation)
         texture = reproject(mesh, view)   (warp + project the photo, (T, T, 3) float32)
 
     in that order, each called with the current mesh and the view updated so far (None = keep).
+    front_first=False uses all views from outer iteration 0 on (measured better with the
+    truth-camera study, benchmarks/refine_multiview.py ``ls_sem_band_o2`` vs ``_ff``).
     views: list of :class:`RefineView`, ``views[front]`` the front view; outer ≥ 1 outer
     iterations of ``iters`` Adam steps (:func:`refine_views`). Returns ``(RefineResult, views)``,
     the result's history a list of the inner histories, views as last updated.
@@ -436,13 +449,15 @@ def refine_schedule(mesh: Mesh, views, outer: int, iters: int, weights: Weights 
         raise ValueError(f"refine_schedule(): front {front} is not a view index (0..{len(views) - 1})")
     history = []
     for k in range(outer):
-        used = [front] if k == 0 else list(range(len(views)))
+        used = [front] if (k == 0 and front_first) else list(range(len(views)))
         if k > 0:
             for i in used:
                 if realign is not None:
                     views[i] = replace(views[i], camera=realign(mesh, views[i]))
                 if reflow is not None:
                     views[i] = replace(views[i], flow=reflow(mesh, views[i]))
+                if remask is not None:
+                    views[i] = replace(views[i], sem_mask=remask(mesh, views[i]))
                 if reproject is not None:
                     views[i] = replace(views[i], texture=reproject(mesh, views[i]))
         res = refine_views(mesh, [views[i] for i in used], iters, weights, spp, seed + 100000 * k)

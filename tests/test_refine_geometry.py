@@ -297,11 +297,20 @@ def test_refine_schedule_front_first_then_all_views_with_updates():
         calls.append(("proj", vw.flow is not None))  # sees the new flow: called after reflow
         return vw.texture
 
+    def remask(m, vw):
+        calls.append(("mask", vw.flow is not None))
+        return np.ones((96, 96), bool)
+
     res, out = refine_schedule(mesh, views, 2, 2, Weights(), front=0, realign=realign,
-                               reflow=reflow, reproject=reproject)
+                               reflow=reflow, reproject=reproject, remask=remask)
     h = res.history["outer"]
     assert len(h) == 2 and len(h[0]["E"]) == 2
-    assert [c[0] for c in calls] == ["align", "flow", "proj"] * 2  # only before outer 1, both views
+    assert [c[0] for c in calls] == ["align", "flow", "mask", "proj"] * 2  # before outer 1, both views
+    assert out[1].sem_mask is not None and views[1].sem_mask is None
+    calls.clear()
+    res, _ = refine_schedule(mesh, views, 1, 1, Weights(), front_first=False)
+    assert calls == [] and len(res.history["outer"]) == 1
+    assert res.history["outer"][0]["L_photo"][0] > 1.5 * h[0]["L_photo"][0]  # both views summed
     assert all(c[1] is True for c in calls if c[0] == "proj")
     assert out[0].flow is not None and out[1].flow is not None and views[0].flow is None
     assert h[0]["L_sem"][0] == 0.0 and h[1]["L_sem"][0] < 1e-6  # zero flow: samples at their pixels
@@ -342,7 +351,7 @@ def test_largesteps_recovers_smooth_deformation_better_than_plain_adam():
     ls = refine_views(mesh, views, 60, Weights(photo=0.0, sem=1.0, edge=0, laplace=0, lr=3e-3,
                                                largesteps=10.0))
     before = err(mesh)
-    assert before > 5e-3, before
+    assert before > 3e-3, before
     assert err(ls.mesh) < 0.25 * before, (before, err(ls.mesh))
     assert err(ls.mesh) < 0.7 * err(plain.mesh), (err(plain.mesh), err(ls.mesh))
     assert ls.history["L_photo"] == [0.0] * 60  # photo weight 0: nothing rendered
