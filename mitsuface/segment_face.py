@@ -538,6 +538,7 @@ REFINE_GROUPS = ((6,), (7,), (8,), (9,))
 #: Classes re-cut by a local GrabCut in :func:`refine_features` (the eyes: sclera and iris
 #: against skin have clear edges; shifting them as a whole measured worse).
 REFINE_GRABCUT = (8, 9)
+#: (The lips as one group, ``(3, 4, 5)``, measured worse: upper lip −0.02 to −0.03 at 0°/45°.)
 #: :func:`_refine_grabcut` keeps the region as it was when the cut keeps less than this of it.
 REFINE_KEEP = 0.6
 #: Largest shift tried, × √(face area) (≈ 6 px for a 250-px face).
@@ -613,7 +614,7 @@ def refine_features(image_rgb8: np.ndarray, seg: np.ndarray, groups=REFINE_GROUP
     return out
 
 
-def _refine_grabcut(image_rgb8: np.ndarray, seg: np.ndarray, c: int) -> np.ndarray:
+def _refine_grabcut(image_rgb8: np.ndarray, seg: np.ndarray, c) -> np.ndarray:
     """``seg`` with the region of class ``c`` re-cut by a GrabCut in a crop around it.
 
     The region R is probable foreground, a ring around it (≈ half its size) of skin probable
@@ -622,7 +623,8 @@ def _refine_grabcut(image_rgb8: np.ndarray, seg: np.ndarray, c: int) -> np.ndarr
     kept as it is when the cut keeps less than :data:`REFINE_KEEP` of R.
     """
     import cv2
-    R = seg == c
+    group = tuple(np.atleast_1d(c))
+    R = np.isin(seg, group)
     n = int(R.sum())
     if n < 12:
         return seg
@@ -653,8 +655,14 @@ def _refine_grabcut(image_rgb8: np.ndarray, seg: np.ndarray, c: int) -> np.ndarr
         return seg
     out = seg.copy()
     o = out[y0:y1, x0:x1]
+    if len(group) > 1:   # a group (the lips): new pixels take the class of the nearest old one
+        from scipy.ndimage import distance_transform_edt
+        _, (iy, ix) = distance_transform_edt(~Rc, return_indices=True)
+        lab_new = Sc[iy, ix]
+    else:
+        lab_new = np.full(Rc.shape, group[0], np.uint8)
     o[Rc & ~F] = 1
-    o[F] = c
+    o[F] = lab_new[F]
     return out
 
 
