@@ -62,6 +62,14 @@ def write_config(path: Path, run: dict, ablation: dict) -> Path:
     return path
 
 
+def _code_state() -> dict:
+    """git HEAD and the uncommitted files of mitsuface/ (the shared tree changes under us)."""
+    def git(*a):
+        return subprocess.run(["git", *a], cwd=REPO, capture_output=True, text=True).stdout.strip()
+    return {"head": git("rev-parse", "HEAD"),
+            "uncommitted": git("status", "--porcelain", "--", "mitsuface", "scenes").splitlines()}
+
+
 def make_capture(seed: int, size: int, spp: int) -> Path:
     folder = CAPTURES / f"seed{seed:04d}_{size}"
     if not (folder / "truth" / "subject.json").is_file():
@@ -156,6 +164,7 @@ def main():
               "synth_spp": a.synth_spp, "run": run_cfg, "variants": variants, "tag": tag,
               "machine": {"cpus": os.cpu_count(), "platform": platform.platform(),
                           "mitsuba": mitsuba.__version__, "variant": "llvm_ad_rgb"},
+              "code": _code_state(),
               "timing_note": "one run per subject and variant (no repetitions); full includes the "
                              "alignment, the ablations reuse it", "runs": []}
     if OUT.is_file():
