@@ -58,7 +58,10 @@ class RefineConfig:
     texture_size: T of the surrogate textures (T × T); views: names of the capture's views to use
     (those the alignment could not place are dropped with a message); front: the front view;
     realign_iters: sliding re-alignment steps per view between outer iterations (0 = keep the
-    cameras); weights: {Weights field: value} (from the paper names L_photo, L_sem, L_edge,
+    cameras); sem_band_px: L_sem samples only the pixels within this distance of a boundary of
+    Seg(I^{S,k}) (:func:`~mitsuface.refine_geometry.boundary_band`; 0 = every covered face pixel);
+    front_first: outer iteration 0 with the front view only (§4.4; False = all views from the
+    start); weights: {Weights field: value} (from the paper names L_photo, L_sem, L_edge,
     L_laplace, plus lr and the other :class:`~mitsuface.refine_geometry.Weights` fields);
     warp / sem / front_only: ablation switches (no warp: textures from the unwarped photos;
     no L_sem; every outer iteration with the front view only).
@@ -75,6 +78,8 @@ class RefineConfig:
     template: str = "makehuman"
     render_spp: int = 16
     realign_iters: int = 2
+    sem_band_px: float = 0.0
+    front_first: bool = True
     weights: dict = field(default_factory=dict)
     warp: bool = True
     sem: bool = True
@@ -88,7 +93,8 @@ class RefineConfig:
 
 _TABLES = {
     "run": {"outer": int, "iters": int, "size": int, "spp": int, "texture_size": int,
-            "views": list, "front": str, "seed": int, "template": str, "render_spp": int},
+            "views": list, "front": str, "seed": int, "template": str, "render_spp": int,
+            "sem_band_px": float, "front_first": bool},
     "align": {"realign_iters": int},
     "ablation": {"warp": bool, "sem": bool, "front_only": bool},
 }
@@ -138,6 +144,8 @@ def load_config(path=None, **overrides) -> RefineConfig:
             if typ is None:
                 raise InputError(f"--config '{path}': unknown key '{table}.{k}' (known: "
                                  f"{', '.join(_TABLES[table])})")
+            if typ is float and type(v) is int:
+                v = float(v)
             if type(v) is not typ:
                 raise InputError(f"--config '{path}': '{table}.{k}' must be {typ.__name__}, got {v!r}")
             kw[k] = tuple(v) if typ is list else v
@@ -150,7 +158,7 @@ def load_config(path=None, **overrides) -> RefineConfig:
 def _check_config(c: RefineConfig, path) -> None:
     where = f"--config '{path}'"
     for name, lo in (("outer", 1), ("iters", 0), ("size", 32), ("spp", 1), ("texture_size", 16),
-                     ("render_spp", 1), ("realign_iters", 0)):
+                     ("render_spp", 1), ("realign_iters", 0), ("sem_band_px", 0)):
         if getattr(c, name) < lo:
             raise InputError(f"{where}: {name} must be >= {lo}, got {getattr(c, name)}")
     if c.size > 8192 or c.texture_size > 8192:
@@ -159,6 +167,15 @@ def _check_config(c: RefineConfig, path) -> None:
         raise InputError(f"{where}: views must be a non-empty list of view names")
     if c.front not in c.views:
         raise InputError(f"{where}: front view '{c.front}' is not in views {list(c.views)}")
+
+
+def _same_weights(a, b) -> bool:
+    """Two [weights] dicts mean the same :class:`~mitsuface.refine_geometry.Weights`."""
+    from mitsuface.refine_geometry import Weights
+    try:
+        return Weights(**(a or {})) == Weights(**(b or {}))
+    except TypeError:
+        return False
 
 
 def weights_of(c: RefineConfig):
@@ -225,9 +242,11 @@ class _Run:
                 old = self.state["config"]
             except (ValueError, KeyError) as exc:
                 raise InputError(f"'{self.marker}': corrupt ({exc})") from None
-            diff = sorted(k for k in set(old) | set(meta["config"])
-                          if old.get(k) != meta["config"].get(k))
             new = meta["config"]
+            default = RefineConfig().to_json()  # keys added since the run: their defaults match
+            diff = sorted(k for k in set(old) | set(meta["config"])
+                          if old.get(k, default.get(k)) != meta["config"].get(k)
+                          and not (k == "weights" and _same_weights(old.get(k), new.get(k))))
             if diff:
                 raise InputError(f"--out '{out}': the run was made with another config "
                                  f"({', '.join(f'{k}: {old.get(k)} vs {new.get(k)}' for k in diff)}); "
@@ -380,7 +399,7 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
     from tqdm import tqdm
     from mitsuface.mesh_validity import self_intersecting_pairs, validity_report
     from mitsuface.pipeline import align_capture
-    from mitsuface.refine_geometry import RefineView, refine_views
+    from mitsuface.refine_geometry import RefineView, boundary_band, refine_views
     from mitsuface.template import load_template
     from mitsuface.imageio import load_image, save_exr
     cfg = config if isinstance(config, RefineConfig) else load_config(config)
@@ -444,7 +463,7 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
         cams[v] = Camera.from_json((align_dir / "poses" / f"{v}.json").read_text())
 
     for k in range(cfg.outer):
-        used = [cfg.front] if (k == 0 or cfg.front_only) else views_all
+        used = [cfg.front] if ((k == 0 and cfg.front_first) or cfg.front_only) else views_all
         # ---- prepare_k: cameras, flows, surrogate textures on v^k
         stage = f"prepare_{k}"
         if not run.done(stage):
@@ -497,7 +516,10 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
                 seg_r = None
                 if flow is not None:
                     import cv2
-                    seg_r = cv2.imread(str(prep / f"{v}_seg_render.png"), cv2.IMREAD_UNCHANGED) > 0
+                    seg_k = cv2.imread(str(prep / f"{v}_seg_render.png"), cv2.IMREAD_UNCHANGED)
+                    seg_r = seg_k > 0
+                    if cfg.sem_band_px > 0:
+                        seg_r &= boundary_band(seg_k, cfg.sem_band_px)
                 rviews.append(RefineView(textures[v], cam, img, seg > 0, flow=flow, sem_mask=seg_r))
                 small[v] = (img, cam)
             t1 = time.perf_counter()

@@ -206,3 +206,16 @@ def test_report_has_error_maps_and_numbers(run, tmp_path):
         img = cv2.imread(str(tmp_path / name))
         assert img is not None and img.std() > 5 and name in html
     assert json.loads((tmp_path / "report.json").read_text())["validity"] == n["validity"]
+
+
+def test_shipped_configs_parse_and_the_default_is_the_builtin():
+    from pathlib import Path
+    from mitsuface.refine_run import weights_of
+    scenes = Path(__file__).resolve().parents[1] / "scenes"
+    c = load_config(scenes / "refine.toml")
+    d = RefineConfig()
+    assert weights_of(c) == weights_of(d)
+    assert {**c.to_json(), "weights": None} == {**d.to_json(), "weights": None}
+    ls = load_config(scenes / "refine_sem_largesteps.toml", outer=1)
+    assert ls.outer == 1 and ls.sem_band_px == 4.0 and not ls.front_first
+    assert weights_of(ls).largesteps == 100.0 and weights_of(ls).photo == 0.0
