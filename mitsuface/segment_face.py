@@ -27,16 +27,27 @@ Method (:func:`segment_face`), the same for photos and renders so that the two a
    the far-side brow and eye at 45°. The inner classes are a blur-weighted vote of the mesh
    labels and the projection (:func:`_fuse_labels`; the mouth opening from the lips' contour).
    When a ``prior`` is given it replaces the projection.
-3. **Silhouette by GrabCut** (OpenCV, colour GMMs) seeded by mesh ∪ projection: sure foreground =
-   the eroded mesh skin and eroded projection, probable foreground = a band around them, sure
-   background = outside the dilated band and the projection's (eroded) neck. GrabCut stops at
-   hair and background by colour; the neck (face-coloured) is cut by the template's neck.
-4. **Prior path** (``landmarks is None``, e.g. full profiles where the landmarker fails): the
-   ``prior`` label map (the aligned template render's segmentation from the align stage) seeds
-   GrabCut (eroded prior = sure fg, dilated-prior band = probable, rest = sure bg); the result is
-   clipped to the dilated prior (no neck growth) and the prior's inner regions are kept as they
-   are inside the new silhouette. When both landmarks and a prior are given, the landmark path is
-   used with the prior in place of the template projection.
+3. **Silhouette by GrabCut** (OpenCV, colour GMMs, deterministic seed) seeded by mesh ∪
+   projection: sure foreground = the eroded mesh skin and eroded projection, probable
+   foreground = a band around them, sure background = outside the dilated band and the
+   projection's (eroded) neck. GrabCut stops at hair and background by colour; the neck
+   (face-coloured) is cut by the template's neck. The mesh is *not* forced into the result: on
+   the far side of a turned face MediaPipe's contour overshoots onto the background. Feature
+   pixels just outside the cut that are unlike every background colour are put back
+   (:func:`_readd_features`: a dark far-side eye on the outline).
+4. **Prior path** (``landmarks is None``, e.g. full profiles where the landmarker fails; also
+   when a prior is given and the landmarks imply |yaw| > :data:`PROFILE_YAW_DEG`): the
+   ``prior`` label map (the align stage's fitted head rendered from the view's pose prior) is
+   first moved onto the photo (:func:`register_prior`: chamfer match of its contour against the
+   outline of a GrabCut head mask, shift/scale/aspect; the profile pose prior is 20–80 px off),
+   then seeds GrabCut (eroded prior = sure fg, dilated-prior band = probable, rest = sure bg);
+   the result is clipped to the dilated prior (no neck growth) and the prior's inner regions
+   are kept inside the new silhouette. When both landmarks and a prior are given, the landmark
+   path is used with the prior in place of the template projection (weight
+   :data:`PRIOR_FUSE_WEIGHT` in the fusion).
+5. **Feature refinement** (:func:`refine_features`): each brow and eye region is shifted
+   rigidly (a few px) onto the photo's local contrast against skin, then the eyes are re-cut by
+   a local GrabCut (sclera/iris against skin).
 
 Measured by ``benchmarks/segmentation.py`` (IoU per class vs truth, 0/±45/±90°).
 """
