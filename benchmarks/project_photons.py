@@ -1,7 +1,8 @@
 """Benchmark of §4.2 photon projection (mitsuface.project_photons).
 
 * time (median / min / max of REPS after one warm-up) and peak RSS of one projection of a
-  1024 px photo into a 2048² texture (and 4096² once, if --big);
+  1024 px photo into a 2048² texture (and 4096² once, if --big), with the UV raster cached
+  (every view after a head's first), and the first view (raster computed) once;
 * round trip on 3 synthetic subjects at 512 px (exact ambient image → texture 1024² → ambient
   render, PSNR over face pixels against the ambient render of the truth albedo), p = 4;
 * silhouette band (skin texels seen at > 72.5°) RMSE of the texture, photo 1 px misaligned,
@@ -22,7 +23,8 @@ from test_project_photons import FACE_REGIONS, albedo_image, psnr  # noqa: E402
 
 from mitsuface.camera import Camera  # noqa: E402
 from mitsuface.imageio import srgb_encode  # noqa: E402
-from mitsuface.project_photons import project_photons, uv_rasterize, visible_texels  # noqa: E402
+from mitsuface.project_photons import (_UV_RASTER_CACHE, project_photons, uv_rasterize,  # noqa: E402
+                                       visible_texels)
 from mitsuface.render import render  # noqa: E402
 from mitsuface.scene import vertex_normals  # noqa: E402
 from mitsuface.synth import make_subject, view_camera  # noqa: E402
@@ -68,7 +70,8 @@ def main():
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "project_photons.json"))
     a = ap.parse_args()
     t = load_template("makehuman")
-    res = {"machine": machine(), "method": "3-D kNN gather (k=8), Gaussian σ = pixel footprint, "
+    import os
+    res = {"machine": machine(), "load_average_start": os.getloadavg(), "method": "3-D kNN gather (k=8), Gaussian σ = pixel footprint, "
            "falloff p=4 with prior ε0=0.001 on the previous texture"}
     s = make_subject(t, 1, albedo_size=1024)
     _, cam = view_camera("front", 1, 1024)
@@ -76,7 +79,14 @@ def main():
     timing = {"photo_px": 1024}
     for T in (2048,) + ((4096,) if a.big else ()):
         reps = a.reps if T == 2048 else 1
+        project_photons(img, s.mesh, cam, 64, p=4.0)            # JIT / scene warm-up
+        _UV_RASTER_CACHE.clear()           # first view of a head: the UV raster is computed
+        t0 = time.perf_counter()
+        project_photons(img, s.mesh, cam, T, p=4.0)
+        cold = time.perf_counter() - t0
+        # every later view / refinement step of the same head reuses it (uv_raster_cached)
         timing[f"texture_{T}"] = timed(lambda: project_photons(img, s.mesh, cam, T, p=4.0), reps)
+        timing[f"texture_{T}"]["first_view_s"] = cold
         timing[f"texture_{T}"]["peak_rss_mib_so_far"] = peak_rss_mib()
         print(T, timing[f"texture_{T}"], flush=True)
     res["timing"] = timing
@@ -99,6 +109,7 @@ def main():
         rt.append(row)
     res["round_trip"] = rt
     res["peak_rss_mib"] = peak_rss_mib()
+    res["load_average_end"] = os.getloadavg()
     write_json(a.out, res)
     print("wrote", a.out)
 

@@ -9,10 +9,14 @@
     render), in the variants of VARIANTS: render segmentation = ray-cast template labels
     (truth_to_seg) or segment_face of the template's RGB render (project_photons.segment_render,
     the same function as for the photo); photo prior = PnP template projection or the ray-cast
-    labels. Per-class IoU of warp_labels(seg_photo, f) vs seg_render before/after and the time
-    per flow. Captures are shared with benchmarks/segmentation.py (--work).
+    labels (default: only the pipeline's variant, PIPELINE). Per-class IoU of
+    warp_labels(seg_photo, f) vs seg_render before/after, the mean over
+    project_photons.scored_classes and over all classes, and the time per flow.
+    Captures are shared with benchmarks/segmentation.py (--work).
+Both parts run every FlowParams set of param_sets(): "previous" (before the λ_Δ schedule) and
+"default". segment_face is developed concurrently: the "before" IoU depends on its version.
 
-    .venv/bin/python benchmarks/warp_flow.py --seeds 1-5 --fields 4
+    .venv/bin/python benchmarks/warp_flow.py --seeds 1-5 --fields 3
 """
 from __future__ import annotations
 
@@ -26,7 +30,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import machine, peak_rss_mib, write_json  # noqa: E402
-from segmentation import iou, template_prior  # noqa: E402
+
 
 VIEWS = ("front", "left45", "right45")
 
@@ -62,7 +66,7 @@ def known_warps(size: int, n: int, max_px: float, params) -> dict:
             t0 = time.perf_counter()
             f0 = wf.optimise_flow(photo, render, params)
             t1 = time.perf_counter()
-            f = wf.laplace_postprocess(f0, photo)
+            f = wf.laplace_postprocess(f0, photo, params.dirichlet_band)
             times.append([t1 - t0, time.perf_counter() - t1])
             face = render > 0
             bnd = face & boundary_band(render, BAND_PX)
@@ -103,22 +107,34 @@ VARIANTS = {"photo_template__render_raycast": ("template", "raycast"),
             "photo_template__render_segment_face": ("template", "segment_face"),
             "photo_raycast__render_raycast": ("raycast", "raycast"),
             "photo_raycast__render_segment_face": ("raycast", "segment_face")}
+#: The pipeline's variant (align writes Seg(I^R) with the ray-cast prior; surrogate_view uses the
+#: ray-cast render labels).
+PIPELINE = "photo_raycast__render_raycast"
 
 
-def photo_vs_render(seeds, size: int, spp: int, work: str, params, variants=tuple(VARIANTS)) -> dict:
+def param_sets() -> dict:
+    """{name: FlowParams}: "previous" = the settings before the λ_Δ schedule / Dirichlet band
+    (λ_Δ 0.1 at every level, blur 0.7 px at the finest level, the paper's Dirichlet set)."""
+    from mitsuface.warp_flow import FlowParams
+    return {"previous": FlowParams(lambda_lap_fine=(), blur_fine=0.7, dirichlet_band=0),
+            "default": FlowParams()}
+
+
+def photo_vs_render(seeds, size: int, spp: int, work: str, params: dict,
+                    variants=(PIPELINE,)) -> dict:
+    """Per view and flow setting: per-class IoU of warp_labels(seg_photo, f) vs seg_render, the
+    mean over project_photons.scored_classes (the acceptance definition) and over every class
+    present in either map ("all classes"), before and after warping."""
     from mitsuface.camera import Camera
     from mitsuface.detect_landmarks import detect_landmarks, load_rgb8
-    from mitsuface.project_photons import segment_render
+    from mitsuface.project_photons import (class_iou, mean_class_iou, render_segmentation,
+                                           scored_classes, segment_render)
     from mitsuface.segment_face import SEG_CLASSES, segment_face
     from mitsuface.synth import synthesize
     from mitsuface.template import load_template
     from mitsuface import warp_flow as wf
     t = load_template("makehuman")
-    res = {}
-    acc = {k: {"per": {v: {"before": [], "after": [], "after_shared": []} for v in VIEWS},
-               "cls": {n: {"before": [], "after": []} for n in SEG_CLASSES[1:]},
-               "only_render": {n: 0 for n in SEG_CLASSES[1:]}, "times": [], "render_source": {}}
-           for k in variants}
+    rows = []
     warm = False
     for s in seeds:
         cap = Path(work) / f"seed{s:04d}_{size}_{spp}"
@@ -129,12 +145,10 @@ def photo_vs_render(seeds, size: int, spp: int, work: str, params, variants=tupl
             img = load_rgb8(cap / "capture" / f"{v}.jpg")
             cam = Camera.from_json(views[v]["camera"])
             lm = detect_landmarks(img)
-            raycast = template_prior(t, cam)
+            raycast = render_segmentation(t, t.mesh, cam)
             renders = {"raycast": (raycast, "raycast")}
-            t0 = time.perf_counter()
             if any(VARIANTS[k][1] == "segment_face" for k in variants):
                 renders["segment_face"] = segment_render(t, t.mesh, cam, "ambient", spp=spp)
-            t_render_seg = time.perf_counter() - t0
             photos = {"template": lambda: segment_face(img, lm, None),
                       "raycast": lambda: segment_face(img, lm, raycast)}
             photo_cache = {}
@@ -144,56 +158,59 @@ def photo_vs_render(seeds, size: int, spp: int, work: str, params, variants=tupl
                     photo_cache[pk] = photos[pk]()
                 seg_photo = photo_cache[pk]
                 seg_render, source = renders[rk]
-                a = acc[key]
-                a["render_source"][f"{s}/{v}"] = source
-                if not warm:  # JIT warm-up
-                    wf.compute_flow(seg_photo[:64, :64], seg_render[:64, :64], params)
-                    warm = True
-                t0 = time.perf_counter()
-                f = wf.compute_flow(seg_photo, seg_render, params)
-                a["times"].append(time.perf_counter() - t0)
-                warped = wf.warp_labels(seg_photo, f)
-                present = [c for c in range(1, len(SEG_CLASSES)) if (seg_render == c).any()]
-                shared = [c for c in present if (seg_photo == c).any()]
-                for c in present:
-                    if c not in shared:
-                        a["only_render"][SEG_CLASSES[c]] += 1
-                for kk, sp in (("before", seg_photo), ("after", warped)):
-                    ious = {c: iou(sp == c, seg_render == c) for c in present}
-                    a["per"][v][kk].append(float(np.mean(list(ious.values()))))
-                    for c, x in ious.items():
-                        a["cls"][SEG_CLASSES[c]][kk].append(x)
-                a["per"][v]["after_shared"].append(
-                    float(np.mean([iou(warped == c, seg_render == c) for c in shared])))
-                print(f"seed {s} {v} {key} ({source}): mean IoU before {a['per'][v]['before'][-1]:.3f} "
-                      f"after {a['per'][v]['after'][-1]:.3f} (shared {a['per'][v]['after_shared'][-1]:.3f}) "
-                      f"{a['times'][-1]:.1f} s (render seg {t_render_seg:.1f} s)", flush=True)
-    for key, a in acc.items():
-        per = a["per"]
-        res[key] = {
-            "photo_prior": VARIANTS[key][0], "render_segmentation": VARIANTS[key][1],
-            "views": {v: {k: stats(x) for k, x in d.items()} for v, d in per.items()},
-            "per_class": {n: {k: stats(x) for k, x in d.items() if x}
-                          for n, d in a["cls"].items() if d["after"]},
-            "class_in_render_only_count": {n: k for n, k in a["only_render"].items() if k},
-            "render_segmentation_source_counts": {src: list(a["render_source"].values()).count(src)
-                                                  for src in set(a["render_source"].values())},
-            "mean_iou_after": float(np.mean([x for d in per.values() for x in d["after"]])),
-            "mean_iou_after_shared": float(np.mean([x for d in per.values() for x in d["after_shared"]])),
-            "mean_iou_before": float(np.mean([x for d in per.values() for x in d["before"]])),
-            "time_per_flow_s": stats(a["times"])}
-    res["note"] = ("mean IoU is over the classes present in the render's segmentation; a class the "
-                   "photo's segmentation lacks scores 0 whatever the flow (after_shared leaves those "
-                   "out). Render = neutral template from the truth camera (the aligned pose), "
-                   "template albedo, ambient light. The pipeline (align → surrogate) segments the "
-                   "photo with prior = raycast labels and, since this change, the render with "
-                   "segment_face (photo_raycast__render_segment_face)")
+                scored = scored_classes(seg_photo, seg_render)
+                row = {"seed": s, "view": v, "variant": key, "render_source": source,
+                       "scored_classes": scored,
+                       "before": {"per_class": class_iou(seg_photo, seg_render),
+                                  "mean": mean_class_iou(seg_photo, seg_render, scored)}}
+                row["before"]["mean_all_classes"] = float(np.mean(list(row["before"]["per_class"].values())))
+                for name, prm in params.items():
+                    if not warm:  # JIT warm-up
+                        wf.compute_flow(seg_photo[:64, :64], seg_render[:64, :64], prm)
+                        warm = True
+                    t0 = time.perf_counter()
+                    f = wf.compute_flow(seg_photo, seg_render, prm)
+                    dt = time.perf_counter() - t0
+                    warped = wf.warp_labels(seg_photo, f)
+                    pc = class_iou(warped, seg_render)
+                    row[name] = {"per_class": pc, "mean": mean_class_iou(warped, seg_render, scored),
+                                 "mean_all_classes": float(np.mean(list(pc.values()))),
+                                 "time_s": dt}
+                rows.append(row)
+                print(f"seed {s} {v} {key}: mean IoU before {row['before']['mean']:.3f} after "
+                      + " ".join(f"{n} {row[n]['mean']:.3f} (all {row[n]['mean_all_classes']:.3f}, "
+                                 f"{row[n]['time_s']:.1f} s)" for n in params), flush=True)
+    res = {"rows": rows}
+    for key in variants:
+        rk = [r for r in rows if r["variant"] == key]
+        summ = {}
+        for name in ("before", *params):
+            summ[name] = {"mean_iou": stats([r[name]["mean"] for r in rk]),
+                          "mean_iou_all_classes": stats([r[name]["mean_all_classes"] for r in rk]),
+                          "per_view_kind": {v: stats([r[name]["mean"] for r in rk if r["view"] == v])
+                                            for v in VIEWS},
+                          "per_class_median": {c: float(np.median([r[name]["per_class"][c] for r in rk
+                                                                   if c in r[name]["per_class"]]))
+                                               for c in SEG_CLASSES[1:]
+                                               if any(c in r[name]["per_class"] for r in rk)}}
+            if name != "before":
+                summ[name]["time_s"] = stats([r[name]["time_s"] for r in rk])
+        summ["excluded_class_counts"] = {
+            c: sum(1 for r in rk if c in r["before"]["per_class"] and c not in r["scored_classes"])
+            for c in SEG_CLASSES[1:]}
+        res[key] = summ
+    res["note"] = ("mean IoU = mean over project_photons.scored_classes: classes present in both "
+                   "Seg(I^R) and Seg(I^S) whose render region survives a 3×3 erosion (≥ 3 px thick "
+                   "somewhere); thinner regions (the template's inner_mouth sliver) are below the "
+                   "flow's resolution and are listed per class but not averaged. mean_iou_all_classes "
+                   "= over every class present in either map (the previous definition). Render = "
+                   "neutral template from the truth camera (the aligned pose). Pipeline variant: "
+                   f"{PIPELINE}")
     return res
 
 
 def main(argv=None) -> int:
     from mitsuface.cli import _parse_seeds
-    from mitsuface.warp_flow import FlowParams
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", default="1-5")
     ap.add_argument("--size", type=int, default=512)
@@ -203,19 +220,26 @@ def main(argv=None) -> int:
     ap.add_argument("--skip", choices=("known", "photo"), default=None,
                     help="skip one part; the other part's results already in --out are kept")
     ap.add_argument("--work", default="runs/bench/segment_captures")
+    ap.add_argument("--variants", default=PIPELINE, help=f"comma list of {sorted(VARIANTS)}")
     ap.add_argument("--out", default="benchmarks/results/warp_flow.json")
     args = ap.parse_args(argv)
-    params = FlowParams()
+    import os
+    sets = param_sets()
     out = Path(args.out)
     res = json.loads(out.read_text()) if args.skip and out.is_file() else {}
-    res.update({"machine": machine(), "size": args.size, "params": params.__dict__})
+    res.update({"machine": machine(), "size": args.size,
+                "params": {n: {k: v for k, v in p.__dict__.items()} for n, p in sets.items()},
+                "load_average_start": os.getloadavg()})
     if args.skip != "known":
         res["known_warps"] = {"max_px": args.max_px,
-                              **known_warps(args.size, args.fields, args.max_px, params)}
+                              **{n: known_warps(args.size, args.fields, args.max_px, p)
+                                 for n, p in sets.items()}}
     if args.skip != "photo":
         res["photo_vs_template_render"] = {"seeds": args.seeds, "spp": args.spp,
                                            **photo_vs_render(_parse_seeds(args.seeds), args.size,
-                                                             args.spp, args.work, params)}
+                                                             args.spp, args.work, sets,
+                                                             tuple(args.variants.split(",")))}
+    res["load_average_end"] = os.getloadavg()
     res["peak_rss_mib"] = peak_rss_mib()
     print(f"wrote {write_json(args.out, res)}")
     return 0
