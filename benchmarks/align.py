@@ -21,6 +21,7 @@ per method medians over the non-held-out seeds (``median``) and over the held-ou
 segmentation and lighting included) and the load average (timings "under load" when > 2.5).
 """
 import argparse
+import json
 import os
 import sys
 import time
@@ -79,10 +80,10 @@ def main():
             sources[seed] = str(subj)
             run = runs / f"align{seed:04d}-{method}"
             if not (run / "summary.json").is_file():
-                t0 = time.perf_counter()
                 align_capture(subj, run, progress=False, **METHODS[method])
-                times.append(time.perf_counter() - t0)
                 loads.append(os.getloadavg()[0])
+            # align_capture's own wall time (also for runs made by an earlier invocation)
+            times.append(json.loads((run / "summary.json").read_text())["seconds"])
             ev = evaluate_run(run, subj / "truth")
             per_seed[seed] = {v: {k: r[k] for k in ERRORS} for v, r in ev["views"].items()}
             print(method, seed, per_seed[seed], flush=True)
@@ -92,6 +93,7 @@ def main():
                               "per_seed": per_seed, "subjects": sources,
                               "seconds_per_capture_median": float(np.median(times)) if times else None}
         print(method, per_method[method]["median"], flush=True)
+    # load average after each new run (the current one when every run was already there)
     la = float(np.median(loads)) if loads else os.getloadavg()[0]
     write_json(a.out, {"machine": machine(), "size": a.size, "spp": a.spp, "seeds": seeds,
                        "held_out": sorted(held), "loadavg_1min_median": la,

@@ -530,15 +530,18 @@ def refine_poses_regions(views, template, identity, n_identity: int = DENSE_N_ID
 
         L_reg(w, {R_i, t_i}) = Σ_i Σ_c 1/|∂_c| Σ_x ρ(D_i,c(π(K_i (R_i X_x(w) + t_i)))) + Σ_k w_k²/σ_w²
 
-    ρ = Huber (``huber_px``). Gauss–Newton (``gn_iters`` steps, analytic Jacobian: the signed
-    distance's image gradient × the projection's) with the points fixed, then re-ray-cast from
-    the new poses and head (``outer`` times, or until no pose moves by 0.02°).
+    ρ = Huber (``huber_px``). Levenberg–Marquardt (``gn_iters`` accepted steps, IRLS weights,
+    analytic Jacobian: the signed distance's image gradient × the projection's) with the points
+    fixed, then re-ray-cast from the new poses and head (``outer`` times, or until no pose moves
+    by 0.02°); the state with the lowest L_reg on freshly ray-cast points is returned (the start
+    included), so the stage never ends worse than it began by its own measure.
 
     views:    list of ``(targets, Camera)``: targets {region name: (H, W) bool photo mask}
               (e.g. :func:`region_targets`), the start camera (e.g. from
               :func:`fit_identity_and_poses`).
     template: :class:`~mitsuface.types.Template`; identity: (K,) start weights (the joint fit).
-    Returns ``(w (K,) float32, [Camera], info)`` with ``info["cost"]`` per outer iteration.
+    Returns ``(w (K,) float32, [Camera], info)`` with ``info["cost"]``: L_reg at the start of
+    each outer iteration (fresh points; the first is the start's).
     """
     from scipy.ndimage import map_coordinates
     from scipy.spatial.transform import Rotation
@@ -569,8 +572,8 @@ def refine_poses_regions(views, template, identity, n_identity: int = DENSE_N_ID
     cams = [c for _, c in views]
     Rs, ts = [c.R.copy() for c in cams], [c.t.copy() for c in cams]
     n = nk + 6 * len(cams)
-    costs = []
-    for _ in range(max(0, int(outer))):
+    costs, best = [], (np.inf, w, Rs, ts)
+    for it in range(max(0, int(outer)) + 1):   # the last pass only evaluates
         mesh = template.mesh.with_vertices((V0 + np.tensordot(w, Bs, 1)).astype(np.float32))
         data = []
         for i, cam in enumerate(cams):
@@ -590,11 +593,10 @@ def refine_poses_regions(views, template, identity, n_identity: int = DENSE_N_ID
                 PB = np.einsum("nk,mnkj->mnj", bary, Bs[:, corner])
                 groups.append((P0, PB, Dg, 1.0 / len(P0)))
             data.append(groups)
-        prev = [(R.copy(), t.copy()) for R, t in zip(Rs, ts)]
-        for _ in range(max(1, int(gn_iters))):
-            H = np.eye(n) * 0.0
+        def system(w, Rs, ts, need_jac=True):
+            """(cost, H, g) of L_reg at (w, Rs, ts) with this outer iteration's points."""
+            H, g = np.zeros((n, n)), np.zeros(n)
             H[:nk, :nk] += np.eye(nk) / sigma_w ** 2
-            g = np.zeros(n)
             g[:nk] = w / sigma_w ** 2
             cost = float((w ** 2).sum() / sigma_w ** 2)
             for i, groups in enumerate(data):
@@ -605,6 +607,11 @@ def refine_poses_regions(views, template, identity, n_identity: int = DENSE_N_ID
                     z = pc[:, 2]
                     crd = [pc[:, 1] / z * K[1, 1] + K[1, 2], pc[:, 0] / z * K[0, 0] + K[0, 2]]
                     r = map_coordinates(D, crd, order=1, mode="nearest")
+                    a = np.abs(r)
+                    cost += float((lam * np.where(a < huber_px, a ** 2,
+                                                  2 * huber_px * a - huber_px ** 2)).sum())
+                    if not need_jac:
+                        continue
                     du = map_coordinates(gx, crd, order=1, mode="nearest") * K[0, 0]
                     dv = map_coordinates(gy, crd, order=1, mode="nearest") * K[1, 1]
                     drp = np.stack([du / z, dv / z, -(du * pc[:, 0] + dv * pc[:, 1]) / z ** 2], 1)
@@ -612,25 +619,45 @@ def refine_poses_regions(views, template, identity, n_identity: int = DENSE_N_ID
                     J[:, o:o + 3] = -np.einsum("nj,njk->nk", drp, _skew(RX))   # δ: R ← exp(δ) R
                     J[:, o + 3:o + 6] = drp
                     J[:, :nk] = np.einsum("nj,mnj->nm", drp, PB @ R.T)
-                    a = np.abs(r)
                     irls = np.where(a < huber_px, 1.0, huber_px / np.maximum(a, 1e-12)) * lam
-                    cost += float((lam * np.where(a < huber_px, a ** 2,
-                                                  2 * huber_px * a - huber_px ** 2)).sum())
                     Jw = J * irls[:, None]
                     H += J.T @ Jw
                     g += Jw.T @ r
-            step = -np.linalg.solve(H + 1e-6 * np.diag(np.diag(H)) + 1e-12 * np.eye(n), g)
-            w = w + step[:nk]
-            for i in range(len(cams)):
-                o = nk + 6 * i
-                Rs[i] = Rotation.from_rotvec(step[o:o + 3]).as_matrix() @ Rs[i]
-                ts[i] = ts[i] + step[o + 3:o + 6]
+            return cost, H, g
+
+        def apply(step, w, Rs, ts):
+            return (w + step[:nk],
+                    [Rotation.from_rotvec(step[nk + 6 * i: nk + 6 * i + 3]).as_matrix() @ R
+                     for i, R in enumerate(Rs)],
+                    [t + step[nk + 6 * i + 3: nk + 6 * i + 6] for i, t in enumerate(ts)])
+
+        prev = [R.copy() for R in Rs]
+        cost, H, g = system(w, Rs, ts)
+        costs.append(round(cost, 5))
+        if cost < best[0]:
+            best = (cost, w.copy(), [R.copy() for R in Rs], [t.copy() for t in ts])
+        if it == outer:
+            break
+        mu = 1e-3
+        for _ in range(max(1, int(gn_iters))):          # Levenberg–Marquardt, IRLS Huber
+            for _ in range(8):
+                step = -np.linalg.solve(H + mu * np.diag(np.diag(H)) + 1e-12 * np.eye(n), g)
+                cand = apply(step, w, Rs, ts)
+                c_new = system(*cand, need_jac=False)[0]
+                if c_new < cost:
+                    mu = max(mu / 3.0, 1e-6)
+                    break
+                mu *= 4.0
+            else:
+                break
+            w, Rs, ts = cand
+            cost, H, g = system(w, Rs, ts)
             if np.abs(step[nk:]).max() < 1e-7:
                 break
-        costs.append(round(cost, 5))
-        moved = max(rotation_angle_deg(p[0], R) for p, R in zip(prev, Rs))
+        moved = max(rotation_angle_deg(p, R) for p, R in zip(prev, Rs))
         if moved < 0.02:
             break
+    _, w, Rs, ts = best
     w_all = w_rest.copy()
     w_all[sel] = w
     out = [Camera(c.K, c.width, c.height, R, t) for c, R, t in zip(cams, Rs, ts)]
