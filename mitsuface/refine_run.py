@@ -376,10 +376,14 @@ def render_view(mesh: Mesh, texture: np.ndarray, cam: Camera, spp: int, seed: in
     return np.asarray(img, np.float32)[..., :3]
 
 
-def side_by_side(photo: np.ndarray, before: np.ndarray, after: np.ndarray, out: Path) -> None:
-    """PNG (sRGB) of photo | render of v^k | render of v^{k+1} | |after − photo| ×4, labelled."""
+def side_by_side(photo: np.ndarray, before: np.ndarray, after: np.ndarray, out: Path,
+                 mask: np.ndarray | None = None) -> None:
+    """PNG (sRGB) of photo | render of v^k | render of v^{k+1} | |after − photo| ×4 (inside
+    ``mask`` (h, w) bool, the pixels L_photo compares; black outside), labelled."""
     from mitsuface.pipeline import contact_sheet
     diff = np.clip(4 * np.abs(after - photo), 0, 1).astype(np.float32)
+    if mask is not None:
+        diff = diff * np.asarray(mask, np.float32)[..., None]
     contact_sheet([photo, before, after, diff], ["photo", "before", "after", "|diff| x4"], out)
 
 
@@ -521,7 +525,7 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
                     if cfg.sem_band_px > 0:
                         seg_r &= boundary_band(seg_k, cfg.sem_band_px)
                 rviews.append(RefineView(textures[v], cam, img, seg > 0, flow=flow, sem_mask=seg_r))
-                small[v] = (img, cam)
+                small[v] = (img, cam, seg > 0)
             t1 = time.perf_counter()
             res = refine_views(mesh, rviews, cfg.iters, weights_of(cfg), spp=cfg.spp,
                                seed=cfg.seed + 100000 * k)
@@ -530,10 +534,10 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
             (part / "renders").mkdir()
             for v in tqdm(used, desc=f"outer {k}: renders", unit="view", leave=False,
                           disable=not progress):
-                img, cam = small[v]
+                img, cam, face = small[v]
                 side_by_side(img, render_view(mesh, textures[v], cam, cfg.render_spp),
                              render_view(res.mesh, textures[v], cam, cfg.render_spp),
-                             part / "renders" / f"{v}.png")
+                             part / "renders" / f"{v}.png", face)
             validity = validity_report(res.mesh, mesh0, pairs0)
             sec = res.history.get("seconds", [])
             _json_atomic(part / "history.json", {
@@ -568,11 +572,12 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
 
 def _log(out: Path, cfg: RefineConfig, state: dict) -> dict:
     """log.json: per outer iteration the views, losses and seconds per iteration, validity."""
-    outer, secs = [], []
+    outer, secs, first = [], [], []
     for k in range(cfg.outer):
         h = json.loads((out / f"refine_{k}" / "history.json").read_text())
         p = json.loads((out / f"prepare_{k}" / "prepare.json").read_text())
-        secs += h["history"].get("seconds", [])[1:]
+        secs += h["history"].get("seconds", [])[1:]   # the first iteration includes the JIT
+        first += h["history"].get("seconds", [])[:1]
         outer.append({"outer": k, "views": h["views"], "iters": h["iters"],
                       "losses": {n: h["history"][n] for n in h["history"] if n != "seconds"},
                       "seconds_per_iter": h["history"].get("seconds", []),
@@ -589,7 +594,7 @@ def _log(out: Path, cfg: RefineConfig, state: dict) -> dict:
             "start_mesh": "start/mesh.ply", "final_mesh": last["mesh"],
             "validity": last["validity"],
             "stage_seconds": state["seconds"], "seconds_total": round(sum(state["seconds"].values()), 2),
-            "s_per_iter_median": round(float(np.median(secs)), 4) if secs else None,
+            "s_per_iter_median": round(float(np.median(secs or first)), 4) if (secs or first) else None,
             "peak_rss_mib": max(list(state["peak_rss_mib"].values()) + [peak_rss_mib()]),
             "note": "seconds_total sums the stages' wall time (over resumed sessions); peak_rss_mib "
                     "is the largest ru_maxrss of the processes that ran the stages"}
@@ -665,7 +670,7 @@ Scan-to-mesh error (mm, face crop, truth points to the mesh; <code>mitsuface eva
 <h2>Error maps (per truth vertex, 0–3 mm)</h2>
 <p>Before (start: template fitted to the landmarks)</p><img src="{maps.get('before', '')}">
 <p>After (final mesh)</p><img src="{maps.get('after', '')}">
-<h2>Last outer iteration: photo | before | after | |after − photo| ×4</h2>
+<h2>Last outer iteration: photo | before | after | |after − photo| ×4 (face pixels)</h2>
 {''.join(f'<p><img src="{r}"></p>' for r in renders)}
 </body></html>
 """
