@@ -552,6 +552,10 @@ REFINE_GRABCUT = (8, 9)
 #: (The lips as one group, ``(3, 4, 5)``, measured worse: upper lip −0.02 to −0.03 at 0°/45°.)
 #: :func:`_refine_grabcut` keeps the region as it was when the cut keeps less than this of it.
 REFINE_KEEP = 0.6
+#: Least fraction of a shifted region that must stay inside the face, per group (a far-side
+#: brow lies on the outline and may move partly over it, the part outside being dropped:
+#: far brows +0.06 IoU at 45°; for the eyes it lost 0.02). Default 1.
+REFINE_INSIDE = {(6,): 0.8, (7,): 0.8}
 #: Largest shift tried, × √(face area) (≈ 6 px for a 250-px face).
 REFINE_SHIFT = 0.025
 
@@ -598,13 +602,14 @@ def refine_features(image_rgb8: np.ndarray, seg: np.ndarray, groups=REFINE_GROUP
         ring = cv2.dilate(Rc.astype(np.uint8), _disk(2)).astype(bool) & ~Rc
         ry, rx = np.nonzero(Rc)
         qy, qx = np.nonzero(ring)
+        min_inside = REFINE_INSIDE.get(g, 1.0)
         best, bd = -np.inf, (0, 0)
         hh, ww = Rc.shape
         for dy in range(-k, k + 1):
             for dx in range(-k, k + 1):
                 py, px = ry + dy, rx + dx
                 ok = (py >= 0) & (py < hh) & (px >= 0) & (px < ww)
-                if ok.mean() < 0.98 or not Fc[py[ok], px[ok]].all():
+                if ok.mean() < 0.98 or Fc[py[ok], px[ok]].mean() < min_inside:
                     continue
                 sy, sx = np.clip(qy + dy, 0, hh - 1), np.clip(qx + dx, 0, ww - 1)
                 sc = f[py[ok], px[ok]].mean() - f[sy, sx].mean() - 0.02 * np.hypot(dx, dy)
