@@ -161,15 +161,17 @@ def _unit(a: np.ndarray) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------ photons
-def emit_photons(image: np.ndarray, mesh: Mesh, camera: Camera, p: float = 4.0) -> dict:
+def emit_photons(image: np.ndarray, mesh: Mesh, camera: Camera, p: float = 4.0,
+                 hit: dict | None = None) -> dict:
     """One photon per pixel of ``image`` whose ray hits ``mesh``.
 
     image: (H, W, 3) float32 linear RGB (camera.height × camera.width).
+    hit:   :func:`mitsuface.render.raycast` of (mesh, camera) if the caller already has it.
     Returns {``position`` (N, 3) float64 world metres, ``colour`` (N, 3) float64 linear,
     ``weight`` (N,) float64 = max(0, -n·r)^p, ``cos`` (N,) -n·r, ``pixel`` (N,) flat index}.
     """
     from mitsuface.render import raycast
-    hit = raycast(mesh, camera)
+    hit = raycast(mesh, camera) if hit is None else hit
     m = hit["mask"].reshape(-1)
     idx = np.nonzero(m)[0]
     fid = hit["face_id"].reshape(-1)[idx]
@@ -238,7 +240,8 @@ def gather(photons: dict, texel_pos: np.ndarray, sigma: np.ndarray, k: int = 8,
 
 def project_photons(image: np.ndarray, mesh: Mesh, camera: Camera, texture_size: int,
                     prev_texture: np.ndarray | None = None, p: float = 4.0, k: int = 8,
-                    prior_weight: float = PRIOR_WEIGHT, max_dist_px: float = MAX_DIST_PX):
+                    prior_weight: float = PRIOR_WEIGHT, max_dist_px: float = MAX_DIST_PX,
+                    hit: dict | None = None):
     """Project ``image`` seen by ``camera`` into the texture of ``mesh`` (§4.2, photon mapping).
 
     image:        (H, W, 3) float32 linear RGB, H × W = camera.height × camera.width (I^W).
@@ -250,6 +253,7 @@ def project_photons(image: np.ndarray, mesh: Mesh, camera: Camera, texture_size:
     k:            number of nearest photons gathered per texel.
     prior_weight: ε₀, weight of ``prev_texture`` per unit kernel weight (module docstring).
     max_dist_px:  gather radius in pixel footprints (σ_t = z_t / f).
+    hit:          :func:`mitsuface.render.raycast` of (mesh, camera), if already computed.
     Returns ``(texture (T, T, 3) float32, coverage (T, T) float32 in [0, 1])``.
     """
     img = np.asarray(image)
@@ -270,7 +274,7 @@ def project_photons(image: np.ndarray, mesh: Mesh, camera: Camera, texture_size:
     if p < 0 or k < 1 or prior_weight < 0 or max_dist_px <= 0:
         raise ValueError(f"project_photons(): need p >= 0, k >= 1, prior_weight >= 0, max_dist_px > 0; "
                          f"got p={p}, k={k}, prior_weight={prior_weight}, max_dist_px={max_dist_px}")
-    photons = emit_photons(img, mesh, camera, p)
+    photons = emit_photons(img, mesh, camera, p, hit)
     face, bary = uv_raster_cached(mesh, T)
     face, bary = face.reshape(-1), bary.reshape(-1, 3)
     texel = np.nonzero(face >= 0)[0]
@@ -336,14 +340,15 @@ def _run_mesh(run: Path, t) -> Mesh:
     return t.mesh.with_vertices(t.shape(identity=wid).astype(np.float32))
 
 
-def render_segmentation(t, mesh: Mesh, camera: Camera) -> np.ndarray:
+def render_segmentation(t, mesh: Mesh, camera: Camera, hit: dict | None = None) -> np.ndarray:
     """Seg(I^S): ray-cast face id → template region → :func:`~mitsuface.segment_face.truth_to_seg`.
 
+    hit: :func:`mitsuface.render.raycast` of (mesh, camera), if already computed.
     Returns (H, W) uint8 labels (:data:`~mitsuface.segment_face.SEG_CLASSES`) on the camera grid.
     """
     from mitsuface.render import raycast
     from mitsuface.segment_face import truth_to_seg
-    fid = raycast(mesh, camera)["face_id"]
+    fid = (raycast(mesh, camera) if hit is None else hit)["face_id"]
     reg = np.full(fid.shape, 255, np.uint8)
     reg[fid >= 0] = t.region[fid[fid >= 0]]
     return truth_to_seg(reg, t.region_names)
@@ -435,9 +440,11 @@ def surrogate_view(photo8: np.ndarray, seg_photo, t, mesh: Mesh, camera: Camera,
     import cv2
     from mitsuface.imageio import srgb_decode
     from mitsuface import warp_flow as wf
+    from mitsuface.render import raycast
     times = {}
     t0 = time.perf_counter()
-    seg_render, render_source = render_segmentation(t, mesh, camera), "raycast"
+    hit = raycast(mesh, camera)          # shared by Seg(I^S) and the photons
+    seg_render, render_source = render_segmentation(t, mesh, camera, hit), "raycast"
     if seg_photo is None:
         from mitsuface.detect_landmarks import detect_landmarks
         from mitsuface.segment_face import segment_face
@@ -456,7 +463,7 @@ def surrogate_view(photo8: np.ndarray, seg_photo, t, mesh: Mesh, camera: Camera,
     prev = cv2.resize(t.albedo.astype(np.float32), (texture_size, texture_size),
                       interpolation=cv2.INTER_AREA)
     t0 = time.perf_counter()
-    tex, cov = project_photons(warped, mesh, camera, texture_size, prev, p=p, k=k)
+    tex, cov = project_photons(warped, mesh, camera, texture_size, prev, p=p, k=k, hit=hit)
     times["projection_s"] = time.perf_counter() - t0
     times["total_s"] = sum(times.values())
     warped_seg = wf.warp_labels(seg_photo, f)
