@@ -30,7 +30,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import machine, peak_rss_mib, write_json  # noqa: E402
 
-STAGES = ("segmentation_s", "flow_s", "warp_s", "projection_s", "total_s", "cpu_s")
+STAGES = ("segmentation_s", "flow_s", "warp_s", "projection_s", "total_s", "cpu_s",
+          "segmentation_cpu_s", "flow_cpu_s", "warp_cpu_s", "projection_cpu_s")
 
 
 def main(argv=None) -> int:

@@ -432,8 +432,8 @@ def surrogate_view(photo8: np.ndarray, seg_photo, t, mesh: Mesh, camera: Camera,
     Seg(I^S) is the ray-cast labels (:func:`render_segmentation`). :func:`segment_render` (the
     same segment_face as the photo) helps only when the photo is segmented without the ray-cast
     prior, not with it (the align stage's ``RUN/segmentation``): benchmarks/warp_flow.py.
-    Returns ``(SurrogateTexture, warped (H, W, 3) float32 linear I^W, info dict)`` (timings in
-    seconds; per-class IoU of Seg(I^R) vs Seg(I^S) before and after warping, and their mean over
+    Returns ``(SurrogateTexture, warped (H, W, 3) float32 linear I^W, info dict)`` (wall times
+    ``<stage>_s`` and process CPU times ``<stage>_cpu_s`` in seconds; per-class IoU of Seg(I^R) vs Seg(I^S) before and after warping, and their mean over
     :func:`scored_classes`).
     """
     import time
@@ -441,8 +441,8 @@ def surrogate_view(photo8: np.ndarray, seg_photo, t, mesh: Mesh, camera: Camera,
     from mitsuface.imageio import srgb_decode
     from mitsuface import warp_flow as wf
     from mitsuface.render import raycast
-    times = {}
-    t0 = time.perf_counter()
+    times, cpu = {}, {}
+    t0, c0 = time.perf_counter(), time.process_time()
     hit = raycast(mesh, camera)          # shared by Seg(I^S) and the photons
     seg_render, render_source = render_segmentation(t, mesh, camera, hit), "raycast"
     if seg_photo is None:
@@ -450,22 +450,27 @@ def surrogate_view(photo8: np.ndarray, seg_photo, t, mesh: Mesh, camera: Camera,
         from mitsuface.segment_face import segment_face
         seg_photo = segment_face(photo8, detect_landmarks(photo8), prior=seg_render)
     times["segmentation_s"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
+    cpu["segmentation_cpu_s"] = time.process_time() - c0
+    t0, c0 = time.perf_counter(), time.process_time()
     if warp:
         f = wf.compute_flow_at(seg_photo, seg_render, flow_side, wf.FlowParams(no_laplace=not laplace))
     else:
         f = np.zeros(seg_render.shape + (2,), np.float32)
     times["flow_s"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
+    cpu["flow_cpu_s"] = time.process_time() - c0
+    t0, c0 = time.perf_counter(), time.process_time()
     photo = srgb_decode(photo8.astype(np.float32) / 255.0).astype(np.float32)
     warped = wf.warp_image(photo, f)
     times["warp_s"] = time.perf_counter() - t0
+    cpu["warp_cpu_s"] = time.process_time() - c0
     prev = cv2.resize(t.albedo.astype(np.float32), (texture_size, texture_size),
                       interpolation=cv2.INTER_AREA)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     tex, cov = project_photons(warped, mesh, camera, texture_size, prev, p=p, k=k, hit=hit)
     times["projection_s"] = time.perf_counter() - t0
+    cpu["projection_cpu_s"] = time.process_time() - c0
     times["total_s"] = sum(times.values())
+    times.update(cpu)
     warped_seg = wf.warp_labels(seg_photo, f)
     before, after = class_iou(seg_photo, seg_render), class_iou(warped_seg, seg_render)
     scored = scored_classes(seg_photo, seg_render)

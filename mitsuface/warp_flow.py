@@ -253,7 +253,8 @@ def _laplace_reg_dr(fx, fy, h: int, w: int, taps):
     """Σ_x |Δ₅ₓ₅ f(x)|² over the interior as an ``mi.Float`` scalar whose gradient is the exact
     2 (Δ₅ₓ₅)ᵀ Δ₅ₓ₅ f, attached elementwise: the value is computed without AD, the gradient
     enters through ``Σ ĝ·f − detach(Σ ĝ·f)`` (ĝ detached). Reverse-mode AD through the 10 tap
-    gathers would instead scatter-add (atomics) onto f: ~half the time of an Adam step at 512².
+    gathers would instead scatter-add (atomics) onto f. With the single reduction of
+    :func:`loss_seg_dr`: 1.5–2× faster per Adam step at 512² (measured under load, noisy).
     """
     with dr.suspend_grad():
         lx, ly = laplacian5x5_dr(dr.detach(fx), taps), laplacian5x5_dr(dr.detach(fy), taps)
@@ -324,8 +325,8 @@ def laplace_postprocess(f: np.ndarray, seg_photo: np.ndarray, band: int = 0) -> 
     D = :func:`dirichlet_mask` of Seg(I^R) carried onto f's grid (``warp_labels(seg_photo, f)``,
     i.e. the pixels where the warped photo segmentation changes label) and Neumann conditions on
     the image border; ``band`` > 0 grows D by that many pixels (Chebyshev dilation,
-    :attr:`FlowParams.dirichlet_band`). A 1e-9 tie to the input keeps the system regular: a pixel set not connected
-    to D (e.g. a label map with one label) becomes the constant mean of f over it. Sparse direct
+    :attr:`FlowParams.dirichlet_band`). A 1e-9 tie to the input keeps the system regular: a
+    pixel set not connected to D (e.g. a label map with one label) becomes the constant mean of f over it. Sparse direct
     solve of the symmetric system (SuperLU in symmetric mode, minimum-degree ordering on AᵀA + A:
     half the fill of COLAMD), both components at once. (Warm-started Jacobi-preconditioned CG
     needed ~2000 iterations at 512², 30× slower than this factorisation.)
