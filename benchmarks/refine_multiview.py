@@ -68,6 +68,9 @@ VARIANTS = {
     "ls_sem_band": dict(views=A5, warp=False, sem=True, outer=1, weights=LS, iters=300, band=4),
     "ls_sem_band_o2": dict(views=A5, warp=False, sem=True, outer=2, weights=LS, iters=300, band=4),
     "ls_sem_band_o3": dict(views=A5, warp=False, sem=True, outer=3, weights=LS, iters=300, band=4),
+    "ls_sem_band2_o3": dict(views=A5, warp=False, sem=True, outer=3, weights=LS, iters=300, band=2),
+    "ls_sem_band_o3_cos": dict(views=A5, warp=False, sem=True, outer=3,
+                               weights=replace(LS, sem_min_cos=0.3), iters=300, band=4),
     "ls_front_sem_band": dict(views=("front",), warp=False, sem=True, outer=1, weights=LS, iters=300,
                               band=4),
     "ls30_sem_band_o2": dict(views=A5, warp=False, sem=True, outer=2, weights=LS30, iters=300,
@@ -169,6 +172,10 @@ def run_variant(t, vdata, truth_dir, name, iters, seed):
     rec["max_vertex_move_mm"] = round(float(1e3 * np.linalg.norm(mesh.vertices - t.mesh.vertices,
                                                                   axis=1).max()), 3)
     rec["flipped_faces"] = flipped_faces(t.mesh, mesh)
+    if os.environ.get("REFINE_MULTIVIEW_MESHES"):  # keep the refined vertices for later checks
+        keep = Path(os.environ["REFINE_MULTIVIEW_MESHES"])
+        keep.mkdir(parents=True, exist_ok=True)
+        np.save(keep / f"{name}_seed{seed}.npy", mesh.vertices)
     rec["after"] = rec["outer_runs"][-1]["geometry"]
     return rec
 

@@ -20,6 +20,13 @@ not a BSDF: docs/gradients.md, "Surrogate-texture scene"). The objective of one 
 inside an outer schedule (:func:`refine_schedule`: front view first, then all views, re-align /
 re-flow / re-project between outer iterations). Camera refinement is not here yet.
 
+What moves the geometry (measured, docs/gradients.md): each view renders only its own
+surrogate texture, so L_photo carries the silhouette and the warp (the same segmentation flow
+as L_sem) and no cross-view information; its per-vertex gradient is Monte-Carlo noise with a
+smooth useful component. The working configuration is :data:`SEM_LARGESTEPS`: L_sem only, the
+Large Steps parameterisation (``Weights.largesteps``), samples near segmentation boundaries
+(:func:`boundary_band`), a few hundred cheap iterations per outer iteration.
+
 L_sem sign convention
 ---------------------
 :func:`mitsuface.warp_flow.compute_flow` ``(seg_photo, seg_render_k)`` returns f on the render
@@ -79,6 +86,9 @@ class Weights:
     combinatorial Laplacian of the welded mesh), v = (I + λL)⁻¹ u, which diffuses the noisy,
     sparse per-vertex gradients over the surface. lr is then the step of u (metres for a
     smooth motion, since L·const = 0).
+    sem_min_cos: L_sem keeps only sample points whose surface faces the camera with
+    −n·r ≥ sem_min_cos (r the unit ray; 0 = every front-facing point): at grazing angles the flow
+    is least reliable and a small screen motion asks for a large 3D one (ear folds flipped).
     """
 
     photo: float = 1.0
@@ -88,6 +98,7 @@ class Weights:
     sem: float = 1e-3
     views_scale_regularizers: bool = False
     largesteps: float = 0.0
+    sem_min_cos: float = 0.0
 
 
 #: The best configuration measured by benchmarks/refine_multiview.py (truth cameras, template
@@ -222,12 +233,14 @@ def L_laplace(v, v0, ring: OneRing, scale: float):
 
 
 # ------------------------------------------------------------------------------ L_sem (§4.3)
-def sample_points(mesh: Mesh, camera: Camera, mask: np.ndarray | None = None) -> SemSamples:
+def sample_points(mesh: Mesh, camera: Camera, mask: np.ndarray | None = None,
+                  min_cos: float = -1.0) -> SemSamples:
     """§4.3 sample points v^k_j: the surface points that ray-cast to non-background pixel centres.
 
     mesh: :class:`Mesh` v^k (world, metres); camera: the view's :class:`Camera`;
     mask: optional (H, W) bool restricting the pixels (e.g. non-background of Seg(I^{S,k}));
-    pixels the mesh does not cover are always dropped. Returns :class:`SemSamples` (J points,
+    pixels the mesh does not cover are always dropped, and so are points whose face normal n has
+    −n·r < ``min_cos`` (r the unit camera ray; −1 keeps all). Returns :class:`SemSamples` (J points,
     row-major pixel order), barycentric in the welded faces, so v_j follows the vertices.
     """
     from mitsuface.render import raycast
@@ -239,6 +252,15 @@ def sample_points(mesh: Mesh, camera: Camera, mask: np.ndarray | None = None) ->
             raise ValueError(f"sample_points(): expected ({camera.height}, {camera.width}) mask, "
                              f"got {m.shape}")
         keep = keep & m
+    if min_cos > -1.0:
+        v = mesh.vertices.astype(np.float64)
+        f = mesh.faces[np.maximum(rc["face_id"], 0)]
+        n = np.cross(v[f[..., 1]] - v[f[..., 0]], v[f[..., 2]] - v[f[..., 0]])
+        n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-30)
+        centre = -camera.R.T @ camera.t
+        r = np.nan_to_num(rc["position"].astype(np.float64)) - centre
+        r /= np.maximum(np.linalg.norm(r, axis=-1, keepdims=True), 1e-30)
+        keep = keep & (-(n * r).sum(-1) >= min_cos)
     rows, cols = np.nonzero(keep)
     return SemSamples(rc["face_id"][rows, cols].astype(np.int32),
                       rc["bary"][rows, cols].astype(np.float32),
@@ -376,7 +398,8 @@ def refine_views(mesh: Mesh, views, iters: int, weights: Weights = Weights(), sp
         if vw.flow is None:
             sem.append(None)
             continue
-        smp = sample_points(mesh, vw.camera, vw.sem_mask)
+        smp = sample_points(mesh, vw.camera, vw.sem_mask,
+                            weights.sem_min_cos if weights.sem_min_cos > 0 else -1.0)
         sem.append((smp, sem_targets(smp, vw.flow)))
     idx = mi.UInt32(render_index(mesh))
     edges = mesh_edges(mesh.faces)

@@ -372,3 +372,15 @@ def test_boundary_band():
     assert not boundary_band(np.ones((6, 6), np.int32), 3.0).any()
     with pytest.raises(ValueError, match=r"\(H, W\) labels"):
         boundary_band(np.zeros((4, 4, 2)), 1.0)
+
+
+def test_sample_points_min_cos_drops_grazing_points():
+    from mitsuface.refine_geometry import sample_points
+    mesh, cam, smp = _sem_setup()
+    assert len(sample_points(mesh, cam, None, 0.0).face) == len(smp.face)  # all face the camera
+    front = sample_points(mesh, cam, None, 0.5)
+    assert 0.5 * len(smp.face) < len(front.face) < len(smp.face)
+    # the dropped points are the ones near the silhouette: far from the sphere's image centre
+    centre = cam.project(np.zeros((1, 3)))[0]
+    r_all = np.linalg.norm(smp.pixel - centre, axis=1)
+    assert np.linalg.norm(front.pixel - centre, axis=1).max() < r_all.max()
