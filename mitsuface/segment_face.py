@@ -450,6 +450,7 @@ def segment_face(image_rgb8: np.ndarray, landmarks=None, prior: np.ndarray | Non
     out[fg & (inner > 1)] = inner[fg & (inner > 1)]
     if refine:
         out = refine_features(img, out)
+        out = align_lips(img, out)
     return out
 
 
@@ -627,6 +628,70 @@ def refine_features(image_rgb8: np.ndarray, seg: np.ndarray, groups=REFINE_GROUP
         Oc[take] = moved[take]
     for c in grabcut_classes:
         out = _refine_grabcut(image_rgb8, out, c)
+    return out
+
+
+#: :func:`align_lips`: largest vertical shift (× √face area), the half-height (px) of the
+#: dark-line detector, and the score penalty per px of shift.
+LIPS_SHIFT, LIPS_RIDGE_OFF, LIPS_PENALTY = 0.03, 2, 0.02
+
+
+def align_lips(image_rgb8: np.ndarray, seg: np.ndarray, max_shift: float = LIPS_SHIFT) -> np.ndarray:
+    """(H, W) uint8 ``seg`` with the lips (upper, lower, mouth opening) moved vertically onto the
+    photo's mouth line.
+
+    Between closed or slightly parted lips the photo has a thin dark line (the mouth line /
+    opening), a feature that does not depend on skin or lip colour. The split between the
+    upper lip (3) and lower lip or mouth opening (4, 5) of ``seg`` is traced per column (the
+    central 80 % of the columns); the lip group is shifted rigidly by the integer dy within
+    ± ``max_shift`` √area that maximises the mean dark-line response
+    r = ½ (L(y − o) + L(y + o)) − L(y) (CIELab lightness, σ = 1 px, o = :data:`LIPS_RIDGE_OFF`)
+    along the shifted split, minus :data:`LIPS_PENALTY` |dy|. Pixels it leaves become skin; it
+    takes pixels only from skin. (The landmarks' inner lip contour on a 45° view is often a few
+    px off the mouth line; measured on seeds 1–10 at ±45°: upper lip +0.02/+0.04, lower lip
+    +0.02/+0.03 mean IoU. Re-splitting each column at its own darkest row measured worse.)
+    """
+    import cv2
+    out = seg.copy()
+    R = np.isin(seg, (3, 4, 5))
+    if R.sum() < 30 or not (seg == 3).any() or not (seg == 4).any():
+        return out
+    h, w = seg.shape
+    k = max(2, int(round(max_shift * np.sqrt((seg > 0).sum()))))
+    L = cv2.GaussianBlur(cv2.cvtColor(image_rgb8, cv2.COLOR_RGB2LAB)[..., 0].astype(np.float32),
+                         (0, 0), 1.0)
+    o = LIPS_RIDGE_OFF
+    ridge = np.zeros_like(L)
+    ridge[o:h - o] = 0.5 * (L[:h - 2 * o] + L[2 * o:]) - L[o:h - o]
+    cols, rows = [], []
+    for x in np.nonzero(R.any(0))[0]:
+        c = seg[:, x]
+        y3, y45, y5 = np.nonzero(c == 3)[0], np.nonzero((c == 4) | (c == 5))[0], np.nonzero(c == 5)[0]
+        if len(y3) == 0 or len(y45) == 0:
+            continue
+        cols.append(x)
+        rows.append(y5.mean() if len(y5) else 0.5 * (y3.max() + y45.min()))
+    n = len(cols)
+    if n < 6:
+        return out
+    a, b = int(0.1 * n), max(int(0.9 * n), int(0.1 * n) + 1)
+    cols, rows = np.array(cols[a:b]), np.array(rows[a:b])
+    best, bdy = -np.inf, 0
+    for dy in range(-k, k + 1):
+        yy = np.clip(np.round(rows + dy).astype(int), 0, h - 1)
+        sc = ridge[yy, cols].mean() - LIPS_PENALTY * abs(dy)
+        if sc > best:
+            best, bdy = sc, dy
+    if bdy == 0:
+        return out
+    ry, rx = np.nonzero(R)
+    py = ry + bdy
+    ok = (py >= 0) & (py < h)
+    moved = np.zeros_like(seg)
+    moved[py[ok], rx[ok]] = seg[ry[ok], rx[ok]]
+    out[R & (moved == 0)] = 1
+    take = (moved > 0) & ((out == 1) | np.isin(out, (3, 4, 5)))
+    out[take] = moved[take]
     return out
 
 
