@@ -231,6 +231,61 @@ def landmark_yaw_deg(shape, lm) -> float | None:
     return float(np.degrees(np.arctan2(-f[0], -f[2])))
 
 
+#: :func:`mirror_check_landmarks`: the mirrored photo's landmarks replace the given ones when
+#: they imply a head yaw larger by more than this (degrees), on the same side.
+MIRROR_YAW_GAIN = 8.0
+
+
+@lru_cache(maxsize=1)
+def _mirror_table() -> np.ndarray:
+    """(478,) int64 left/right mirror permutation of the MediaPipe landmarks
+    (``tools/make_landmark_mirror.py``; ``mirror[33] = 263`` etc., midline points map to themselves)."""
+    from pathlib import Path
+    return np.load(Path(__file__).parent / "data" / "mediapipe_mirror.npy").astype(np.int64)
+
+
+def mirror_landmarks(image_rgb8: np.ndarray):
+    """Landmarks of ``image_rgb8`` detected on its mirror image and mapped back (None if no face).
+
+    x → W − 1 − x, and landmark i takes the mirrored detection of its mirror partner
+    (:func:`_mirror_table`), so that index i means the same face point as in a direct detection.
+    """
+    from mitsuface.detect_landmarks import detect_landmarks
+    from mitsuface.types import Landmarks
+    h, w = image_rgb8.shape[:2]
+    lm = detect_landmarks(np.ascontiguousarray(image_rgb8[:, ::-1]))
+    if lm is None or len(lm.xy) < 478:
+        return None
+    mir = _mirror_table()
+    xy = lm.xy[:478].copy()
+    xy[:, 0] = (w - 1) - xy[:, 0]
+    return Landmarks(xy[mir], lm.z[:478][mir].copy(), lm.width, lm.height, lm.tracker)
+
+
+def mirror_check_landmarks(image_rgb8: np.ndarray, lm):
+    """The mirrored photo's landmarks when they are more credible than ``lm``, else None.
+
+    MediaPipe is not mirror-symmetric: on a turned face it sometimes returns a face turned
+    too little (a synthetic −45° view: −28° by PnP, its mesh 30 px off the photo's features;
+    the mirrored photo gives −46°). It underestimates turns rather than overstating them, so
+    the detection that implies the larger turn on the same side is taken, when larger by
+    more than :data:`MIRROR_YAW_GAIN` and not a near-profile (|yaw| ≤ :data:`PROFILE_YAW_DEG`).
+    On seeds 1–10 at 0/±45° this switches 2 of 30 views (seed 8 −45°: silhouette 0.64 → 0.97).
+    """
+    shape = image_rgb8.shape[:2]
+    yaw = landmark_yaw_deg(shape, lm)
+    if yaw is None or abs(yaw) > PROFILE_YAW_DEG:
+        return None
+    m = mirror_landmarks(image_rgb8)
+    if m is None:
+        return None
+    yaw_m = landmark_yaw_deg(shape, m)
+    if (yaw_m is None or abs(yaw_m) > PROFILE_YAW_DEG or np.sign(yaw_m) != np.sign(yaw)
+            or abs(yaw_m) <= abs(yaw) + MIRROR_YAW_GAIN):
+        return None
+    return m
+
+
 def template_projection(shape, lm, template_name: str = "makehuman"):
     """The neutral template posed by PnP on the landmarks and ray-cast (the landmark prior).
 
@@ -386,7 +441,7 @@ def _check(image_rgb8, landmarks, prior):
 
 
 def segment_face(image_rgb8: np.ndarray, landmarks=None, prior: np.ndarray | None = None, *,
-                 register: bool = True, refine: bool = True) -> np.ndarray:
+                 register: bool = True, refine: bool = True, mirror_check: bool = True) -> np.ndarray:
     """§4.2 segmentation of a photo or render (see the module docstring for the method).
 
     image_rgb8: (H, W, 3) uint8 sRGB (or (H, W) grey).
@@ -395,11 +450,21 @@ def segment_face(image_rgb8: np.ndarray, landmarks=None, prior: np.ndarray | Non
                 required when ``landmarks`` is None.
     register:   prior path only: first move the prior onto the photo's head outline
                 (:func:`register_prior`; the profile views' pose prior is tens of pixels off).
-    refine:     snap the brows and eyes to the photo's colours (:func:`refine_features`).
+    refine:     snap the brows and eyes to the photo's colours (:func:`refine_features`) and
+                the lips to the mouth line (:func:`align_lips`).
+    mirror_check: landmarks given: also detect on the mirrored photo and use those landmarks
+                (dropping ``prior``) when they imply a clearly larger head turn
+                (:func:`mirror_check_landmarks`).
     Returns (H, W) uint8 labels, index into :data:`SEG_CLASSES`.
     """
     img, prior = _check(image_rgb8, landmarks, prior)
     h, w = img.shape[:2]
+    if landmarks is not None and mirror_check:
+        better = mirror_check_landmarks(img, landmarks)
+        if better is not None:
+            # the given landmarks under-state the head turn; the prior, fitted to them by the
+            # align stage, is not trusted either: the template projection takes its place
+            landmarks, prior = better, None
     if landmarks is not None and prior is not None:
         yaw = landmark_yaw_deg((h, w), landmarks)
         if yaw is None or abs(yaw) > PROFILE_YAW_DEG:
