@@ -698,7 +698,7 @@ def refine_features(image_rgb8: np.ndarray, seg: np.ndarray, groups=REFINE_GROUP
 
 #: :func:`align_lips`: largest vertical shift (× √face area), the half-height (px) of the
 #: dark-line detector, and the score penalty per px of shift.
-LIPS_SHIFT, LIPS_RIDGE_OFF, LIPS_PENALTY = 0.03, 2, 0.02
+LIPS_SHIFT, LIPS_RIDGE_OFF, LIPS_PENALTY = 0.06, 2, 0.02
 
 
 def align_lips(image_rgb8: np.ndarray, seg: np.ndarray, max_shift: float = LIPS_SHIFT) -> np.ndarray:
@@ -713,8 +713,10 @@ def align_lips(image_rgb8: np.ndarray, seg: np.ndarray, max_shift: float = LIPS_
     r = ½ (L(y − o) + L(y + o)) − L(y) (CIELab lightness, σ = 1 px, o = :data:`LIPS_RIDGE_OFF`)
     along the shifted split, minus :data:`LIPS_PENALTY` |dy|. Pixels it leaves become skin; it
     takes pixels only from skin. (The landmarks' inner lip contour on a 45° view is often a few
-    px off the mouth line; measured on seeds 1–10 at ±45°: upper lip +0.02/+0.04, lower lip
-    +0.02/+0.03 mean IoU. Re-splitting each column at its own darkest row measured worse.)
+    px, once 15 px, off the mouth line; measured on seeds 1–10 at +45°/−45°, pipeline prior:
+    upper lip 0.68/0.66 → 0.76/0.68, lower lip 0.73/0.70 → 0.81/0.72 mean IoU, front
+    unchanged; a search of ± 0.03 √area gained half of that. Re-splitting each column at its
+    own darkest row measured worse.)
     """
     import cv2
     out = seg.copy()
