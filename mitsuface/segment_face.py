@@ -624,6 +624,9 @@ REFINE_KEEP = 0.6
 REFINE_INSIDE = {(6,): 0.8, (7,): 0.8}
 #: Largest shift tried, × √(face area) (≈ 6 px for a 250-px face).
 REFINE_SHIFT = 0.025
+#: Per-group largest shift replacing :data:`REFINE_SHIFT` (when ``max_shift`` is left at it):
+#: the eyes ≈ 4 px (far eye at +45°/−45° 0.69/0.67 → 0.73/0.68 mean IoU against 0.025).
+REFINE_GROUP_SHIFT = {(8,): 0.018, (9,): 0.018}
 
 
 def refine_features(image_rgb8: np.ndarray, seg: np.ndarray, groups=REFINE_GROUPS,
@@ -643,13 +646,16 @@ def refine_features(image_rgb8: np.ndarray, seg: np.ndarray, groups=REFINE_GROUP
     out = seg.copy()
     h, w = seg.shape
     face = seg > 0
-    k = max(2, int(round(max_shift * np.sqrt(face.sum()))))
+    kmax = max(2, int(round(max_shift * np.sqrt(face.sum()))))
     lab = cv2.cvtColor(cv2.GaussianBlur(image_rgb8, (0, 0), 1.0), cv2.COLOR_RGB2LAB).astype(np.float32)
     for g in groups:
         R = np.isin(out, g)
         n = int(R.sum())
         if n < 12:
             continue
+        k = kmax
+        if max_shift == REFINE_SHIFT and tuple(g) in REFINE_GROUP_SHIFT:
+            k = max(2, int(round(REFINE_GROUP_SHIFT[tuple(g)] * np.sqrt(face.sum()))))
         ys, xs = np.nonzero(R)
         m = k + 4
         y0, y1 = max(ys.min() - m, 0), min(ys.max() + m + 1, h)
