@@ -165,3 +165,37 @@ def test_cli(tmp_path, capture):
         r = cli(*bad)
         assert r.returncode == 2 and r.stderr.startswith("mitsuface: error:") and \
             len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def test_mirror_table_and_mirror_landmarks(capture):
+    """The mirror permutation pairs left/right landmarks (eye corners, mouth corners, irises) and
+    is an involution; landmarks from the mirrored front photo, mapped back, land on the direct ones."""
+    from mitsuface.detect_landmarks import detect_landmarks
+    from mitsuface.segment_face import _mirror_table, mirror_check_landmarks, mirror_landmarks
+    mir = _mirror_table()
+    assert mir.shape == (478,) and sorted(mir.tolist()) == list(range(478))
+    assert (mir[mir] == np.arange(478)).all()
+    for a, b in ((33, 263), (61, 291), (468, 473), (234, 454)):
+        assert mir[a] == b and mir[b] == a
+    assert mir[1] == 1 and mir[152] == 152           # nose tip, chin on the midline
+    img, _ = _load(capture, "front")
+    lm, m = detect_landmarks(img), mirror_landmarks(img)
+    err = np.linalg.norm(lm.xy[:478] - m.xy, axis=1)
+    assert np.median(err) < 3.0, np.median(err)       # px at 320²; a wrong permutation is ≥ 10
+    assert mirror_check_landmarks(img, lm) is None     # frontal: no larger turn to find
+
+
+def test_align_lips_moves_onto_mouth_line():
+    """Lips drawn 6 px above a dark mouth line on a flat skin patch are moved onto it."""
+    from mitsuface.segment_face import align_lips
+    h = w = 200
+    img = np.full((h, w, 3), (200, 150, 120), np.uint8)
+    img[118:120, 60:140] = (90, 50, 40)               # mouth line, rows 118-119
+    seg = np.ones((h, w), np.uint8)
+    seg[100:113, 60:140] = 3                           # upper lip, split at row 113 (6 px high)
+    seg[113:126, 60:140] = 4
+    out = align_lips(img, seg)
+    ys3, ys4 = np.nonzero(out == 3)[0], np.nonzero(out == 4)[0]
+    assert abs((ys3.max() + ys4.min()) / 2 - 118.5) <= 1, (ys3.max(), ys4.min())   # was 6 px off
+    assert (out == 3).sum() == (seg == 3).sum() and (out == 4).sum() == (seg == 4).sum()
+    assert set(np.unique(out)) == {1, 3, 4}
