@@ -40,7 +40,7 @@ from mitsuface.project_photons import project_photons, render_segmentation
 from mitsuface.refine_geometry import (SEM_LARGESTEPS, RefineView, Weights, boundary_band,
                                        refine_views)
 from mitsuface.segment_face import truth_to_seg
-from mitsuface.synth import DEFAULT_VIEWS, synthesize, write_mesh_files
+from mitsuface.synth import DEFAULT_VIEWS, label_map, synthesize, write_mesh_files
 from mitsuface.template import load_template
 from mitsuface.warp_flow import compute_flow, warp_image
 
@@ -71,6 +71,10 @@ VARIANTS = {
     "ls_sem_band2_o3": dict(views=A5, warp=False, sem=True, outer=3, weights=LS, iters=300, band=2),
     "ls_sem_band_o3_cos": dict(views=A5, warp=False, sem=True, outer=3,
                                weights=replace(LS, sem_min_cos=0.3), iters=300, band=4),
+    "ls_sem_band_o3_edge10": dict(views=A5, warp=False, sem=True, outer=3,
+                                  weights=replace(LS, edge=10.0), iters=300, band=4),
+    "ls_sem_band_o3_noears": dict(views=A5, warp=False, sem=True, outer=3, weights=LS, iters=300,
+                                  band=4, exclude=("ears",)),
     "ls_front_sem_band": dict(views=("front",), warp=False, sem=True, outer=1, weights=LS, iters=300,
                               band=4),
     "ls30_sem_band_o2": dict(views=A5, warp=False, sem=True, outer=2, weights=LS30, iters=300,
@@ -105,7 +109,8 @@ def load_views(folder: Path, t):
     return out
 
 
-def make_view(t, mesh, d, warp: bool, sem: bool, prev, band: float = 0.0, texture: bool = True):
+def make_view(t, mesh, d, warp: bool, sem: bool, prev, band: float = 0.0, texture: bool = True,
+              exclude=()):
     cam, photo = d["camera"], d["photo"]
     info = {}
     f = None
@@ -128,6 +133,9 @@ def make_view(t, mesh, d, warp: bool, sem: bool, prev, band: float = 0.0, textur
         sem_mask = seg_render > 0
         if band > 0:
             sem_mask &= boundary_band(seg_render, band)
+        if exclude:  # no L_sem samples on these template regions (pixel labels of the mesh)
+            lab = label_map(t, mesh, cam)
+            sem_mask &= ~np.isin(lab, [t.region_id(n) for n in exclude])
     rv = RefineView(tex, cam, photo, np.ones(photo.shape[:2], bool),
                     flow=f if sem else None, sem_mask=sem_mask)
     return rv, info
@@ -153,7 +161,8 @@ def run_variant(t, vdata, truth_dir, name, iters, seed):
         names = ("front",) if (k == 0 and cfg.get("front_first")) else cfg["views"]
         infos, rvs = {}, []
         for v in names:
-            rv, info = make_view(t, mesh, vdata[v], warp, sem, prev, band, ws[k].photo != 0)
+            rv, info = make_view(t, mesh, vdata[v], warp, sem, prev, band, ws[k].photo != 0,
+                                 cfg.get("exclude", ()))
             rvs.append(rv)
             infos[v] = info
         t0 = time.perf_counter()

@@ -458,8 +458,9 @@ def refine_schedule(mesh: Mesh, views, outer: int, iters: int, weights: Weights 
         texture = reproject(mesh, view)   (warp + project the photo, (T, T, 3) float32)
 
     in that order, each called with the current mesh and the view updated so far (None = keep).
-    front_first=False uses all views from outer iteration 0 on (measured better with the
-    truth-camera study, benchmarks/refine_multiview.py ``ls_sem_band_o2`` vs ``_ff``).
+    front_first=False uses all views from outer iteration 0 on (measured better in the
+    truth-camera study, benchmarks/refine_multiview.py seed 2, two outer iterations of
+    :data:`SEM_LARGESTEPS`: 0.528 mm all views vs 0.644 mm front first, template 0.834 mm).
     views: list of :class:`RefineView`, ``views[front]`` the front view; outer ≥ 1 outer
     iterations of ``iters`` Adam steps (:func:`refine_views`). Returns ``(RefineResult, views)``,
     the result's history a list of the inner histories, views as last updated.
