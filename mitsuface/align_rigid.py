@@ -51,6 +51,12 @@ lips, no lower face) and robust losses change the median by < 0.5° either way. 
 fit gains a little (3.3/3.5/4.3° → see README); sliding on the neutral template loses (3.3° → 3.7°).
 Cross-view texture sliding (:func:`refine_poses_crossview`) on the joint fit, same seeds, medians
 front / ±45°: 2.53 / 3.67 / 3.65° → 2.96 / 4.29 / 2.70° (not adopted by ``align_capture``).
+The dense region stage (:func:`refine_poses_regions`, adopted), seeds 1–10 at 512 px, 5 views,
+medians joint → dense: rotation front / left 45° / right 45° 1.97 / 3.50 / 2.93° →
+2.21 / 1.48 / 1.50°, translation |t| 11.5 / 18.5 / 18.5 → 8.6 / 7.9 / 8.7 mm, camera centre
+21.9 / 34.9 / 28.2 → 24.3 / 13.3 / 16.4 mm; ±90° 5.06 / 3.17° → 4.14 / 1.68°
+(``benchmarks/results/align.json``; its floor, ~1–1.5°, is the photo segmentation: with truth
+segmentations an earlier version reached 0.7–1.3°).
 
 Units: rotations in degrees at the API, positions in metres (diagnostics in mm), pixels in the
 OpenCV convention of :mod:`mitsuface.camera`.
