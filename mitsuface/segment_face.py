@@ -47,7 +47,12 @@ Method (:func:`segment_face`), the same for photos and renders so that the two a
    :data:`PRIOR_FUSE_WEIGHT` in the fusion).
 5. **Feature refinement** (:func:`refine_features`): each brow and eye region is shifted
    rigidly (a few px) onto the photo's local contrast against skin, then the eyes are re-cut by
-   a local GrabCut (sclera/iris against skin).
+   a local GrabCut (sclera/iris against skin); the lips are shifted vertically onto the photo's
+   mouth line, a thin dark line (:func:`align_lips`).
+0. **Mirror check** (before all of this, when landmarks are given,
+   :func:`mirror_check_landmarks`): MediaPipe also runs on the mirrored photo; when its
+   landmarks, mapped back, imply a clearly larger head turn on the same side, they replace the
+   given ones and the prior (fitted to the given ones) is dropped for the template projection.
 
 Measured by ``benchmarks/segmentation.py`` (IoU per class vs truth, 0/±45/±90°).
 """
