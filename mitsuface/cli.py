@@ -150,7 +150,7 @@ def cmd_evaluate(args) -> int:
 def cmd_align(args) -> int:
     from mitsuface.pipeline import align_capture
     s = align_capture(args.capture, args.out, template=args.template, iters=args.iters,
-                      refine=args.refine)
+                      refine=args.refine, dense=not args.no_dense)
     print(f"aligned {len(s['views'])} view(s) ({', '.join(s['views'])}) into {args.out}")
     return 0
 
@@ -321,6 +321,9 @@ def build_parser() -> argparse.ArgumentParser:
     al.add_argument("--refine", choices=("none", "crossview"), default="none",
                     help="pose refinement after the joint fit: crossview = slide each view on "
                          "another view's projected texture (README: alignment)")
+    al.add_argument("--no-dense", action="store_true",
+                    help="skip the landmark-free region alignment after the joint landmark fit "
+                         "(2-3x faster, less accurate at 45 deg; README: alignment)")
     al.set_defaults(func=cmd_align)
 
     su = sub.add_parser("surrogate", help="warp each aligned photo and project it into a surrogate texture (§4.2)")

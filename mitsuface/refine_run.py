@@ -78,6 +78,7 @@ class RefineConfig:
     template: str = "makehuman"
     render_spp: int = 16
     realign_iters: int = 2
+    dense_align: bool = True
     sem_band_px: float = 0.0
     front_first: bool = True
     weights: dict = field(default_factory=dict)
@@ -95,7 +96,7 @@ _TABLES = {
     "run": {"outer": int, "iters": int, "size": int, "spp": int, "texture_size": int,
             "views": list, "front": str, "seed": int, "template": str, "render_spp": int,
             "sem_band_px": float, "front_first": bool},
-    "align": {"realign_iters": int},
+    "align": {"realign_iters": int, "dense_align": bool},
     "ablation": {"warp": bool, "sem": bool, "front_only": bool},
 }
 
@@ -433,7 +434,8 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
             shutil.rmtree(part)
             shutil.copytree(src, part)
         else:
-            align_capture(capture, part, template=cfg.template, progress=progress)
+            align_capture(capture, part, template=cfg.template, progress=progress,
+                          dense=cfg.dense_align)
         run.finish("align", time.perf_counter() - t0)
     bar.update()
     if stopped("align"):
