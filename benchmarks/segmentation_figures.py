@@ -7,6 +7,8 @@
   final result; white = truth outlines.
 * docs/segment_profile_prior.png — right90 of seed 2 and left90 of seed 5: the pose prior of
   the align stage (front camera turned by 90°), after register_prior, and the final result.
+* docs/segment_mirror_lips.png — right45 of seed 8 with the given (under-turned) landmarks and
+  after the mirror check; left45 of seed 8 lips before/after align_lips.
 """
 from __future__ import annotations
 
@@ -38,7 +40,7 @@ def _tile(img, seg, truth, box, title, scale=2):
 def main() -> int:
     import cv2
     from mitsuface.detect_landmarks import detect_landmarks, load_rgb8
-    from mitsuface.segment_face import register_prior, segment_face, truth_to_seg
+    from mitsuface.segment_face import align_lips, register_prior, segment_face, truth_to_seg
     from mitsuface.template import load_template
     t = load_template("makehuman")
     caps, priors = ROOT / "runs/bench/segment_captures", ROOT / "runs/bench/segment_priors"
@@ -79,7 +81,29 @@ def main() -> int:
     out = cv2.resize(out, (out.shape[1] * 3 // 5, out.shape[0] * 3 // 5), interpolation=cv2.INTER_AREA)
     cv2.imwrite(str(ROOT / "docs" / "segment_profile_prior.png"), out[..., ::-1],
                 [cv2.IMWRITE_PNG_COMPRESSION, 9])
-    print("wrote docs/segment_45_features.png, docs/segment_profile_prior.png")
+    # mirror check (seed 8 right45: MediaPipe's face under-turned) and the lips on the mouth line
+    img, truth, prior = load(8, "right45")
+    lm = detect_landmarks(img)
+    box = (0, img.shape[0], 60, img.shape[1])
+    row1 = np.concatenate([
+        _tile(img, segment_face(img, lm, prior, mirror_check=False), truth, box,
+              "seed 8 right45: given landmarks + prior", 1),
+        _tile(img, segment_face(img, lm, prior), truth, box, "mirror check (final)", 1)], 1)
+    img, truth, prior = load(8, "left45")
+    lm = detect_landmarks(img)
+    ys, xs = np.nonzero(np.isin(truth, (3, 4)))
+    box = (max(ys.min() - 30, 0), ys.max() + 30, max(xs.min() - 30, 0), xs.max() + 30)
+    base = segment_face(img, lm, prior, refine=False)
+    row2 = np.concatenate([
+        _tile(img, base, truth, box, "seed 8 left45 lips: before", 4),
+        _tile(img, align_lips(img, base), truth, box, "align_lips", 4)], 1)
+    w = max(row1.shape[1], row2.shape[1])
+    out = np.concatenate([np.pad(r, ((0, 0), (0, w - r.shape[1]), (0, 0))) for r in (row1, row2)], 0)
+    out = cv2.resize(out, (out.shape[1] * 3 // 5, out.shape[0] * 3 // 5), interpolation=cv2.INTER_AREA)
+    cv2.imwrite(str(ROOT / "docs" / "segment_mirror_lips.png"), out[..., ::-1],
+                [cv2.IMWRITE_PNG_COMPRESSION, 9])
+    print("wrote docs/segment_45_features.png, docs/segment_profile_prior.png, "
+          "docs/segment_mirror_lips.png")
     return 0
 
 
