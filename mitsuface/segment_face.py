@@ -372,8 +372,10 @@ PROFILE_YAW_DEG = 65.0
 PRIOR_CORE = 0.04
 #: Landmark path: width of the probable-foreground band around mesh ∪ prior, × √(mesh area).
 OUTER_BAND = 0.06
-#: :func:`_readd_features`: band (× √area) and CIELab distance from the background colours.
-READD_BAND, READD_DIST = 0.03, 18.0
+#: :func:`_readd_features`: band (× √area) and CIELab distance from the background colours
+#: (12 against 18: far eye at −45° 0.675 → 0.722 mean IoU on seeds 1–10, the rest within 0.002;
+#: 9 and 24 measured worse).
+READD_BAND, READD_DIST = 0.03, 12.0
 
 
 def _readd_features(image_rgb8, fg, labels, scale) -> np.ndarray:
