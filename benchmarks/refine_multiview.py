@@ -37,10 +37,10 @@ from mitsuface.camera import Camera
 from mitsuface.evaluate import evaluate_cli
 from mitsuface.imageio import load_image
 from mitsuface.project_photons import project_photons, render_segmentation
-from mitsuface.refine_geometry import (SEM_LARGESTEPS, RefineView, Weights, boundary_band,
-                                       refine_views)
+from mitsuface.refine_geometry import SEM_LARGESTEPS, RefineView, Weights, refine_views
+from mitsuface.refine_geometry import sem_mask as make_sem_mask
 from mitsuface.segment_face import truth_to_seg
-from mitsuface.synth import DEFAULT_VIEWS, label_map, synthesize, write_mesh_files
+from mitsuface.synth import DEFAULT_VIEWS, synthesize, write_mesh_files
 from mitsuface.template import load_template
 from mitsuface.warp_flow import compute_flow, warp_image
 
@@ -75,6 +75,8 @@ VARIANTS = {
                                   weights=replace(LS, edge=10.0), iters=300, band=4),
     "ls_sem_band_o3_noears": dict(views=A5, warp=False, sem=True, outer=3, weights=LS, iters=300,
                                   band=4, exclude=("ears",)),
+    "ls_sem_band2_o3_noears": dict(views=A5, warp=False, sem=True, outer=3, weights=LS, iters=300,
+                                   band=2, exclude=("ears",)),
     "ls_front_sem_band": dict(views=("front",), warp=False, sem=True, outer=1, weights=LS, iters=300,
                               band=4),
     "ls30_sem_band_o2": dict(views=A5, warp=False, sem=True, outer=2, weights=LS30, iters=300,
@@ -130,12 +132,7 @@ def make_view(t, mesh, d, warp: bool, sem: bool, prev, band: float = 0.0, textur
         tex = np.zeros((8, 8, 3), np.float32)
     sem_mask = None
     if sem:
-        sem_mask = seg_render > 0
-        if band > 0:
-            sem_mask &= boundary_band(seg_render, band)
-        if exclude:  # no L_sem samples on these template regions (pixel labels of the mesh)
-            lab = label_map(t, mesh, cam)
-            sem_mask &= ~np.isin(lab, [t.region_id(n) for n in exclude])
+        sem_mask = make_sem_mask(t, mesh, cam, seg_render, band, tuple(exclude))
     rv = RefineView(tex, cam, photo, np.ones(photo.shape[:2], bool),
                     flow=f if sem else None, sem_mask=sem_mask)
     return rv, info

@@ -102,12 +102,16 @@ class Weights:
 
 
 #: The best configuration measured by benchmarks/refine_multiview.py (truth cameras, template
-#: start, seeds 1–3 at 256 px; README / benchmarks/results/refine_multiview.json): L_sem only
-#: (L_photo adds Monte-Carlo noise and no information the flow does not carry, see
+#: start, seeds 1–3 at 256 px; benchmarks/results/refine_multiview.json ``largesteps_study``):
+#: L_sem only (L_photo adds Monte-Carlo noise and no information the flow does not carry, see
 #: docs/gradients.md "What moves the geometry"), Large Steps λ = 100, uniform Adam lr 3e-3,
-#: 300 iterations per outer iteration, L_sem samples within 4 px of a segmentation boundary
-#: (:func:`boundary_band`), two outer iterations.
+#: :data:`SEM_ITERS` iterations per outer iteration, :data:`SEM_OUTER` outer iterations with all
+#: views (flows and :func:`sem_mask` recomputed on the refined mesh before each).
 SEM_LARGESTEPS = Weights(photo=0.0, sem=1e-3, edge=1.0, laplace=10.0, lr=3e-3, largesteps=100.0)
+SEM_ITERS, SEM_OUTER = 300, 3
+#: L_sem samples: within SEM_BAND_PX of a boundary of Seg(I^{S,k}) (:func:`boundary_band`), none
+#: on the template regions SEM_EXCLUDE (ear folds flipped on seed 2 otherwise: 38–44 triangles).
+SEM_BAND_PX, SEM_EXCLUDE = 2.0, ("ears",)
 
 
 @dataclass(frozen=True)
@@ -289,6 +293,29 @@ def boundary_band(seg: np.ndarray, radius_px: float) -> np.ndarray:
     if not edge.any():
         return edge
     return ndimage.distance_transform_edt(~edge) < radius_px
+
+
+def sem_mask(template, mesh: Mesh, camera: Camera, seg_render: np.ndarray,
+             band_px: float = SEM_BAND_PX, exclude=SEM_EXCLUDE) -> np.ndarray:
+    """The L_sem sample pixels of :data:`SEM_LARGESTEPS` (:attr:`RefineView.sem_mask`), (H, W) bool.
+
+    template: :class:`~mitsuface.types.Template` (its per-face ``region`` labels); mesh: the
+    current v^k (template topology); camera: the view; seg_render: (H, W) int Seg(I^{S,k}) of
+    that render (0 = background, e.g. :func:`mitsuface.project_photons.render_segmentation`).
+    True = not background, within ``band_px`` of a segmentation boundary (0 = no band limit) and
+    not on a template region named in ``exclude``.
+    """
+    from mitsuface.synth import label_map
+    seg = np.asarray(seg_render)
+    if seg.shape != (camera.height, camera.width):
+        raise ValueError(f"sem_mask(): expected ({camera.height}, {camera.width}) seg_render, "
+                         f"got {seg.shape}")
+    m = seg > 0
+    if band_px > 0:
+        m &= boundary_band(seg, band_px)
+    if exclude:
+        m &= ~np.isin(label_map(template, mesh, camera), [template.region_id(n) for n in exclude])
+    return m
 
 
 def sem_targets(samples: SemSamples, flow: np.ndarray) -> np.ndarray:

@@ -384,3 +384,22 @@ def test_sample_points_min_cos_drops_grazing_points():
     centre = cam.project(np.zeros((1, 3)))[0]
     r_all = np.linalg.norm(smp.pixel - centre, axis=1)
     assert np.linalg.norm(front.pixel - centre, axis=1).max() < r_all.max()
+
+
+def test_sem_mask_band_and_excluded_regions():
+    from mitsuface.project_photons import render_segmentation
+    from mitsuface.refine_geometry import boundary_band, sem_mask
+    from mitsuface.synth import label_map
+    from mitsuface.template import load_template
+    t = load_template("makehuman")
+    cam = Camera.orbit(70, 0, 0.6, target=np.array([0.0, 0.0, 0.03]), fov_deg=30, width=96, height=96)
+    seg = render_segmentation(t, t.mesh, cam)
+    ears = label_map(t, t.mesh, cam) == t.region_id("ears")
+    assert ears.sum() > 20  # the ear is in view
+    full = sem_mask(t, t.mesh, cam, seg, band_px=0, exclude=())
+    assert np.array_equal(full, seg > 0)
+    m = sem_mask(t, t.mesh, cam, seg, band_px=2.0, exclude=("ears",))
+    assert not (m & ears).any() and m.any()
+    assert np.array_equal(m, (seg > 0) & boundary_band(seg, 2.0) & ~ears)
+    with pytest.raises(ValueError, match=r"\(96, 96\) seg_render"):
+        sem_mask(t, t.mesh, cam, seg[:10])
