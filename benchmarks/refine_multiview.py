@@ -37,8 +37,7 @@ from mitsuface.camera import Camera
 from mitsuface.evaluate import evaluate_cli
 from mitsuface.imageio import load_image
 from mitsuface.project_photons import project_photons, render_segmentation
-from mitsuface.refine_geometry import (SEM_LARGESTEPS, RefineView, Weights, carry_rigid_parts,
-                                       eye_parts, refine_views)
+from mitsuface.refine_geometry import SEM_LARGESTEPS, RefineView, Weights, refine_views
 from mitsuface.refine_geometry import sem_mask as make_sem_mask
 from mitsuface.segment_face import truth_to_seg
 from mitsuface.synth import DEFAULT_VIEWS, synthesize, write_mesh_files
@@ -78,8 +77,6 @@ VARIANTS = {
                                   band=4, exclude=("ears",)),
     "ls_sem_band2_o3_noears": dict(views=A5, warp=False, sem=True, outer=3, weights=LS, iters=300,
                                    band=2, exclude=("ears",)),
-    "ls_sem_band2_o3_noears_eyes": dict(views=A5, warp=False, sem=True, outer=3, weights=LS,
-                                        iters=300, band=2, exclude=("ears",), rigid_eyes=True),
     "ls_front_sem_band": dict(views=("front",), warp=False, sem=True, outer=1, weights=LS, iters=300,
                               band=4),
     "ls30_sem_band_o2": dict(views=A5, warp=False, sem=True, outer=2, weights=LS30, iters=300,
@@ -157,7 +154,6 @@ def run_variant(t, vdata, truth_dir, name, iters, seed):
            "front_first": cfg.get("front_first", False),
            "weights": [w.__dict__ for w in ws], "outer_runs": []}
     t_all = time.perf_counter()
-    eyes = eye_parts(t) if cfg.get("rigid_eyes") else []
     for k in range(outer):
         names = ("front",) if (k == 0 and cfg.get("front_first")) else cfg["views"]
         infos, rvs = {}, []
@@ -170,7 +166,7 @@ def run_variant(t, vdata, truth_dir, name, iters, seed):
         res = refine_views(mesh, rvs, its[k], ws[k], spp=8, seed=seed * 7 + 100000 * k)
         wall = time.perf_counter() - t0
         h = res.history
-        mesh = carry_rigid_parts(mesh, res.mesh, eyes) if cfg.get("rigid_eyes") else res.mesh
+        mesh = res.mesh
         rec["outer_runs"].append({
             "views": list(names), "prep": infos, "refine_s": round(wall, 1),
             "s_per_iter_median": round(float(np.median(h["seconds"][1:] or h["seconds"])), 3),

@@ -361,39 +361,6 @@ def L_sem(v, faces: np.ndarray, samples: SemSamples, camera: Camera, target_px: 
                    + dr.square(w - mi.Float(tgt[:, 1].astype(np.float32))))
 
 
-# ------------------------------------------------------------------------------ rigid parts
-def eye_parts(template, radius: float = 0.006):
-    """[(part, anchor)] for the two eyeballs of ``template``: part (P,) int64 the vertices of
-    faces labelled eye_left / eye_right, anchor (A,) int64 the other vertices within ``radius``
-    metres of them (the lids). For :func:`carry_rigid_parts`."""
-    from scipy.spatial import cKDTree
-    from mitsuface.evaluate import vertex_labels
-    lab = vertex_labels(template.mesh.faces, template.region, template.mesh.n_vertices)
-    v = template.mesh.vertices.astype(np.float64)
-    out = []
-    for name in ("eye_left", "eye_right"):
-        part = np.nonzero(lab == template.region_id(name))[0]
-        if len(part) == 0:
-            continue
-        other = np.setdiff1d(np.arange(len(v)), part)
-        d = cKDTree(v[part]).query(v[other])[0]
-        out.append((part, other[d < radius]))
-    return out
-
-
-def carry_rigid_parts(start: Mesh, refined: Mesh, parts) -> Mesh:
-    """Move each rigid part (an eyeball) by the mean displacement of its anchors (the lids):
-    L_sem moves the lids and the eyeball separately (the eyeball is its own component, so the
-    Large Steps smoothing does not couple them) and they cross. parts: [(part, anchor)] vertex
-    index arrays (:func:`eye_parts`); start/refined: the same topology, before/after."""
-    v = refined.vertices.astype(np.float64).copy()
-    v0 = start.vertices.astype(np.float64)
-    for part, anchor in parts:
-        if len(anchor):
-            v[part] = v0[part] + (v[anchor] - v0[anchor]).mean(0)
-    return refined.with_vertices(v.astype(np.float32))
-
-
 # ------------------------------------------------------------------------------ optimization
 def render_index(mesh: Mesh) -> np.ndarray:
     """(3R,) uint32 indices into the flat welded positions for the flat render positions."""

@@ -404,21 +404,3 @@ def test_sem_mask_band_and_excluded_regions():
     with pytest.raises(ValueError, match=r"\(96, 96\) seg_render"):
         sem_mask(t, t.mesh, cam, seg[:10])
 
-
-def test_carry_rigid_parts_moves_part_with_its_anchors():
-    from mitsuface.refine_geometry import carry_rigid_parts, eye_parts
-    from mitsuface.template import load_template
-    mesh = uv_sphere(8, 10, 0.1)
-    V = mesh.vertices.astype(np.float64)
-    part, anchor = np.array([0, 1, 2]), np.array([5, 6])
-    moved = V.copy()
-    moved[5] += [0.002, 0, 0]
-    moved[6] += [0.004, 0.002, 0]
-    moved[part] += 0.05  # whatever the optimizer did to the part is replaced
-    out = carry_rigid_parts(mesh, mesh.with_vertices(moved.astype(np.float32)), [(part, anchor)])
-    assert np.allclose(out.vertices[part], V[part] + [0.003, 0.001, 0], atol=1e-6)
-    assert np.allclose(out.vertices[3:], moved[3:], atol=1e-7)
-    t = load_template("makehuman")
-    eyes = eye_parts(t)
-    assert len(eyes) == 2 and all(len(p) > 50 and len(a) > 50 and not np.intersect1d(p, a).size
-                                  for p, a in eyes)
