@@ -17,6 +17,13 @@ Variants (``refine_views``; outer iterations re-project textures / re-flow on th
   all5_warp_sem  five views, warped textures + L_sem with the flow targets
   *_o2         a second outer iteration (textures and flows recomputed on the refined mesh)
   *_reg        stronger regularizers / smaller lr
+  ls_*         Large Steps (refine_geometry.SEM_LARGESTEPS: L_sem only, λ 100, uniform Adam lr 3e-3,
+               300 iterations per outer), flows and L_sem masks recomputed on the refined mesh;
+               _band/_band2 = samples within 4/2 px of a segmentation boundary, _noears = none on
+               the ears, _oN = N outer iterations with all views, _ff = front view first,
+               ls_front_* = front view only. Best: ls_sem_band2_o3_noears.
+  e.g. ``python benchmarks/refine_multiview.py 256 30 1,2,3 ls_sem_band2_o3_noears``
+  (REFINE_MULTIVIEW_MESHES=DIR keeps the refined vertices as DIR/<variant>_seed<N>.npy)
 Scan-to-mesh error: ``evaluate_cli`` of the written PLY against the truth folder.
 
 ``python benchmarks/refine_multiview.py [size] [iters] [seeds,...] [variants,...]``
