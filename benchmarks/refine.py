@@ -106,7 +106,8 @@ def run_variant(capture: Path, run: Path, cfg: Path, align_run: Path | None) -> 
            "peak_rss_mib": log["peak_rss_mib"], "validity": log["validity"],
            "before": geometry(run / "start" / "mesh.ply", truth),
            "outer": [{"views": o["views"], "L_photo_first_last": [o["losses"]["L_photo"][0],
-                                                                  o["losses"]["L_photo"][-1]],
+                                                                  o["losses"]["L_photo"][-1]]
+                      if o["losses"].get("L_photo") else None,
                       "s_per_iter_median": o["s_per_iter_median"], "validity": o["validity"],
                       "geometry": geometry(run / o["mesh"], truth)} for o in log["outer"]]}
     rec["after"] = rec["outer"][-1]["geometry"]
@@ -139,6 +140,109 @@ def summarize(runs: list) -> dict:
     return out
 
 
+DIAG_KEY = "sem_largesteps_pipeline_diag"
+#: --sem-diag variants: (cameras, photo segmentations, [align] realign_iters).
+DIAG_VARIANTS = {"aligned": ("aligned", "photo", None),
+                 "aligned_norealign": ("aligned", "photo", 0),
+                 "truth_cams": ("truth", "photo", 0),
+                 "truth_cams_truth_seg": ("truth", "truth", 0)}
+
+
+def diag_align_run(src: Path, capture: Path, dst: Path, cams: str, seg: str) -> Path:
+    """DIAGNOSTIC ONLY (never the method): a copy of the finished alignment run ``src`` with the
+    truth cameras (``truth/views.json``) in ``poses/`` and/or the truth labels
+    (``truth_to_seg(truth/labels_<view>.png)``) as the photo segmentations. The identity fit
+    (``identity.json``, hence the start mesh) is kept, so every variant starts from the same v⁰."""
+    import shutil
+    import cv2
+    from mitsuface.camera import Camera
+    from mitsuface.segment_face import truth_to_seg
+    from mitsuface.template import load_template
+    if (dst / "summary.json").is_file():
+        return dst
+    if dst.exists():
+        shutil.rmtree(dst)
+    shutil.copytree(src, dst)
+    truth = capture / "truth"
+    views = json.loads((truth / "views.json").read_text())
+    names = load_template("makehuman").region_names
+    for pose in sorted((dst / "poses").glob("*.json")):
+        v = pose.name[:-5]
+        if v.endswith(".info") or v not in views:
+            continue
+        if cams == "truth":
+            pose.write_text(Camera.from_json(views[v]["camera"]).to_json())
+        if seg == "truth":
+            labels = cv2.imread(str(truth / f"labels_{v}.png"), cv2.IMREAD_UNCHANGED)
+            cv2.imwrite(str(dst / "segmentation" / f"{v}_photo.png"), truth_to_seg(labels, names))
+    return dst
+
+
+def sem_diag(a) -> None:
+    """Why SEM_LARGESTEPS helps with truth cameras + truth segmentations
+    (benchmarks/refine_multiview.py) but not in ``mitsuface refine``: the preset
+    (scenes/refine_sem_largesteps.toml) at a small setting from each subject's existing alignment
+    run, with the cameras and/or the photo segmentations replaced by the truth
+    (:func:`diag_align_run`). Written to refine.json under DIAG_KEY (the rest of the file kept)."""
+    import tomllib
+    from mitsuface.cli import _parse_seeds
+    base = tomllib.loads((REPO / "scenes" / "refine_sem_largesteps.toml").read_text())
+    run_over = {"size": a.refine_size or 192, "texture_size": a.texture_size, "render_spp": 4}
+    if a.outer_diag:
+        run_over["outer"] = a.outer_diag
+    root = RUNS / "sem_diag"
+    data = json.loads(OUT.read_text()) if OUT.is_file() else {}
+    res = data.get(DIAG_KEY) or {"runs": []}
+    res.update({"config": "scenes/refine_sem_largesteps.toml", "run_overrides": run_over,
+                "capture_size": a.size, "code": _code_state(),
+                "align_source": a.align_tag,
+                "note": "diagnostic only: truth cameras / truth segmentations are substituted in a "
+                        "copy of the alignment run (benchmarks/refine.py diag_align_run); the start "
+                        "mesh (identity fit of the alignment) is the same for every variant"})
+    for seed in _parse_seeds(a.seeds):
+        capture = CAPTURES / f"seed{seed:04d}_{a.size}"
+        src = RUNS / a.align_tag / "full" / f"seed{seed:04d}" / "align"
+        if not (src / "summary.json").is_file():
+            print(f"seed {seed}: no finished alignment run at {src}; skipped", flush=True)
+            continue
+        for name in a.diag_variants.split(","):
+            cams, seg, realign = DIAG_VARIANTS[name]
+            cfgd = json.loads(json.dumps(base))
+            cfgd["run"].update(run_over)
+            if realign is not None:
+                cfgd["align"]["realign_iters"] = realign
+            lines = []
+            for table, body in cfgd.items():
+                lines.append(f"[{table}]")
+                lines += [f"{k} = {_toml_value(v)}" for k, v in body.items()]
+            cfg = root / name / "refine.toml"
+            cfg.parent.mkdir(parents=True, exist_ok=True)
+            cfg.write_text("\n".join(lines) + "\n")
+            align = src if (cams, seg) == ("aligned", "photo") else diag_align_run(
+                src, capture, root / "align" / f"seed{seed:04d}_{cams}_{seg}", cams, seg)
+            run = root / name / f"seed{seed:04d}"
+            load0 = os.getloadavg()
+            rec = run_variant(capture, run, cfg, align)
+            rec.update({"seed": seed, "variant": name, "cameras": cams, "seg_photo": seg,
+                        "realign_iters": cfgd["align"]["realign_iters"],
+                        "run": str(run.relative_to(REPO)),
+                        "loadavg_before": [round(x, 2) for x in load0],
+                        "loadavg_after": [round(x, 2) for x in os.getloadavg()]})
+            rec["under_load"] = max(rec["loadavg_before"][0], rec["loadavg_after"][0]) > 2.5
+            res["runs"] = [r for r in res["runs"] if not (r["seed"] == seed and r["variant"] == name)]
+            res["runs"].append(rec)
+            data = json.loads(OUT.read_text()) if OUT.is_file() else {}
+            data[DIAG_KEY] = res
+            OUT.write_text(json.dumps(data, indent=1))
+            msg = rec.get("error") or (
+                f"median {rec['before']['median_mm']} -> "
+                + " -> ".join(str(o["geometry"]["median_mm"]) for o in rec["outer"])
+                + f" mm, jaw_profile {rec['before']['regions_median_mm'].get('jaw_profile')} -> "
+                f"{rec['after']['regions_median_mm'].get('jaw_profile')}, flipped "
+                f"{rec['validity']['flipped_triangles']}, {rec['seconds_total']} s")
+            print(f"seed {seed} {name}: {msg}", flush=True)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seeds", default="21-25")
@@ -151,7 +255,15 @@ def main():
     ap.add_argument("--variants", default=",".join(VARIANTS))
     ap.add_argument("--smoke", action="store_true", help="mark the results as a smoke run")
     ap.add_argument("--tag", default=None, help="runs/bench/refine/<tag>/ (default from sizes)")
+    ap.add_argument("--sem-diag", action="store_true",
+                    help="diagnostic of scenes/refine_sem_largesteps.toml (see sem_diag) instead")
+    ap.add_argument("--diag-variants", default=",".join(DIAG_VARIANTS))
+    ap.add_argument("--align-tag", default="s256_r192_o2_i8",
+                    help="--sem-diag: reuse runs/bench/refine/<tag>/full/seedNNNN/align")
+    ap.add_argument("--outer-diag", type=int, default=None, help="--sem-diag: [run] outer")
     a = ap.parse_args()
+    if a.sem_diag:
+        return sem_diag(a)
     from mitsuface.cli import _parse_seeds
     seeds = _parse_seeds(a.seeds)
     variants = a.variants.split(",")

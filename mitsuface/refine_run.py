@@ -60,6 +60,9 @@ class RefineConfig:
     realign_iters: sliding re-alignment steps per view between outer iterations (0 = keep the
     cameras); sem_band_px: L_sem samples only the pixels within this distance of a boundary of
     Seg(I^{S,k}) (:func:`~mitsuface.refine_geometry.boundary_band`; 0 = every covered face pixel);
+    sem_exclude: template region names (e.g. ``["ears"]``) whose pixels in the render of v^k L_sem
+    does not sample (:func:`~mitsuface.refine_geometry.sem_mask`; the band and the exclusion are
+    recomputed on v^k in every outer iteration);
     front_first: outer iteration 0 with the front view only (§4.4; False = all views from the
     start); weights: {Weights field: value} (from the paper names L_photo, L_sem, L_edge,
     L_laplace, plus lr and the other :class:`~mitsuface.refine_geometry.Weights` fields);
@@ -80,6 +83,7 @@ class RefineConfig:
     realign_iters: int = 2
     dense_align: bool = True
     sem_band_px: float = 0.0
+    sem_exclude: tuple = ()
     front_first: bool = True
     weights: dict = field(default_factory=dict)
     warp: bool = True
@@ -89,13 +93,14 @@ class RefineConfig:
     def to_json(self) -> dict:
         d = asdict(self)
         d["views"] = list(self.views)
+        d["sem_exclude"] = list(self.sem_exclude)
         return d
 
 
 _TABLES = {
     "run": {"outer": int, "iters": int, "size": int, "spp": int, "texture_size": int,
             "views": list, "front": str, "seed": int, "template": str, "render_spp": int,
-            "sem_band_px": float, "front_first": bool},
+            "sem_band_px": float, "sem_exclude": list, "front_first": bool},
     "align": {"realign_iters": int, "dense_align": bool},
     "ablation": {"warp": bool, "sem": bool, "front_only": bool},
 }
@@ -166,6 +171,8 @@ def _check_config(c: RefineConfig, path) -> None:
         raise InputError(f"{where}: size and texture_size must be <= 8192")
     if not c.views or not all(isinstance(v, str) and v for v in c.views):
         raise InputError(f"{where}: views must be a non-empty list of view names")
+    if not all(isinstance(v, str) and v for v in c.sem_exclude):
+        raise InputError(f"{where}: sem_exclude must be a list of template region names")
     if c.front not in c.views:
         raise InputError(f"{where}: front view '{c.front}' is not in views {list(c.views)}")
 
@@ -404,20 +411,24 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
     from tqdm import tqdm
     from mitsuface.mesh_validity import self_intersecting_pairs, validity_report
     from mitsuface.pipeline import align_capture
-    from mitsuface.refine_geometry import RefineView, boundary_band, refine_views
+    from mitsuface.refine_geometry import RefineView, refine_views, sem_mask
     from mitsuface.template import load_template
     from mitsuface.imageio import load_image, save_exr
     cfg = config if isinstance(config, RefineConfig) else load_config(config)
     capture, out = Path(capture), Path(out)
     if not capture.exists():
         raise InputError(f"'{capture}': capture folder not found")
+    t = load_template(cfg.template)
+    bad = [n for n in cfg.sem_exclude if n not in t.region_names]
+    if bad:
+        raise InputError(f"sem_exclude: unknown template region(s) {', '.join(bad)} (known: "
+                         f"{', '.join(t.region_names)})")
     run = _Run(out, capture, cfg, resume)
     t_start = time.perf_counter()
     stages = ["align", "start"] + [s for k in range(cfg.outer) for s in (f"prepare_{k}", f"refine_{k}")] + ["report"]
     if stop_after is not None and stop_after not in stages:
         raise ValueError(f"refine_capture(): stop_after {stop_after!r} is not a stage ({', '.join(stages)})")
     bar = tqdm(stages, desc="refine stages", unit="stage", disable=not progress)
-    t = load_template(cfg.template)
     photos, used_views = None, None
 
     def stopped(stage):
@@ -523,9 +534,7 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
                 if flow is not None:
                     import cv2
                     seg_k = cv2.imread(str(prep / f"{v}_seg_render.png"), cv2.IMREAD_UNCHANGED)
-                    seg_r = seg_k > 0
-                    if cfg.sem_band_px > 0:
-                        seg_r &= boundary_band(seg_k, cfg.sem_band_px)
+                    seg_r = sem_mask(t, mesh, cam, seg_k, cfg.sem_band_px, cfg.sem_exclude)
                 rviews.append(RefineView(textures[v], cam, img, seg > 0, flow=flow, sem_mask=seg_r))
                 small[v] = (img, cam, seg > 0)
             t1 = time.perf_counter()

@@ -137,6 +137,8 @@ def test_stopped_run_resumes_from_the_last_finished_stage(run, tmp_path):
     ("[run]\nouter = 0\n", ["bad.toml", "outer"]),
     ("[weights]\nL_edge = -1.0\n", ["bad.toml", "L_edge"]),
     ("[run\nouter = 2\n", ["bad.toml", "TOML"]),
+    ("[run]\nsem_exclude = \"ears\"\n", ["bad.toml", "run.sem_exclude"]),
+    ("[run]\nsem_exclude = [\"antlers\"]\n", ["sem_exclude", "antlers"]),
 ])
 def test_bad_config_is_one_line_exit_2(tmp_path, text, words):
     cfg = tmp_path / "bad.toml"
@@ -217,5 +219,7 @@ def test_shipped_configs_parse_and_the_default_is_the_builtin():
     assert weights_of(c) == weights_of(d)
     assert {**c.to_json(), "weights": None} == {**d.to_json(), "weights": None}
     ls = load_config(scenes / "refine_sem_largesteps.toml", outer=1)
-    assert ls.outer == 1 and ls.sem_band_px == 4.0 and not ls.front_first
+    assert ls.outer == 1 and ls.sem_band_px == 2.0 and not ls.front_first
+    assert ls.sem_exclude == ("ears",)
+    assert load_config(scenes / "refine_sem_largesteps.toml").outer == 3
     assert weights_of(ls).largesteps == 100.0 and weights_of(ls).photo == 0.0
