@@ -141,18 +141,24 @@ def summarize(runs: list) -> dict:
 
 
 DIAG_KEY = "sem_largesteps_pipeline_diag"
-#: --sem-diag variants: (cameras, photo segmentations, [align] realign_iters).
-DIAG_VARIANTS = {"aligned": ("aligned", "photo", None),
-                 "aligned_norealign": ("aligned", "photo", 0),
-                 "truth_cams": ("truth", "photo", 0),
-                 "truth_cams_truth_seg": ("truth", "truth", 0)}
+#: --sem-diag variants: (cameras, photo segmentations, [align] realign_iters, [run] views).
+DIAG_VARIANTS = {"aligned": ("aligned", "photo", None, None),
+                 "aligned_norealign": ("aligned", "photo", 0, None),
+                 "truth_cams": ("truth", "photo", 0, None),
+                 "truth_cams_truth_seg": ("truth", "truth", 0, None),
+                 "aligned_no90": ("aligned", "photo", None, ["front", "left45", "right45"]),
+                 "truth_cams_no90": ("truth", "photo", 0, ["front", "left45", "right45"])}
 
 
 def diag_align_run(src: Path, capture: Path, dst: Path, cams: str, seg: str) -> Path:
     """DIAGNOSTIC ONLY (never the method): a copy of the finished alignment run ``src`` with the
     truth cameras (``truth/views.json``) in ``poses/`` and/or the truth labels
     (``truth_to_seg(truth/labels_<view>.png)``) as the photo segmentations. The identity fit
-    (``identity.json``, hence the start mesh) is kept, so every variant starts from the same v⁰."""
+    (``identity.json``, hence the start mesh v⁰) is kept, so every variant starts from the same v⁰.
+    v⁰ lives in the alignment's frame, not the truth's: the truth cameras are moved into it by the
+    rigid transform v⁰ → truth of the evaluation protocol (``geometry_errors``: ICP on the face
+    crop), R_c' = R_c R, t_c' = R_c t + t_c. ``diag.json``: per view the median / p95 distance (px)
+    between v⁰'s vertices projected by the aligned and by the truth camera."""
     import shutil
     import cv2
     from mitsuface.camera import Camera
@@ -163,18 +169,38 @@ def diag_align_run(src: Path, capture: Path, dst: Path, cams: str, seg: str) -> 
     if dst.exists():
         shutil.rmtree(dst)
     shutil.copytree(src, dst)
+    from mitsuface.evaluate import geometry_errors, load_mesh_file
+    from mitsuface.project_photons import _run_mesh
     truth = capture / "truth"
     views = json.loads((truth / "views.json").read_text())
-    names = load_template("makehuman").region_names
+    t = load_template("makehuman")
+    names = t.region_names
+    v0 = _run_mesh(src, t)
+    ge = geometry_errors(v0, load_mesh_file(truth / "mesh.ply"))
+    R, tt = np.asarray(ge.R, np.float64), np.asarray(ge.t, np.float64)
+    diag = {"v0_to_truth": {"R": R.tolist(), "t": tt.tolist(), "s": ge.s}, "camera_px": {}}
+
+    def proj(c, X):
+        x = (X @ c.R.T + c.t) @ c.K.T
+        return x[:, :2] / x[:, 2:]
     for pose in sorted((dst / "poses").glob("*.json")):
         v = pose.name[:-5]
         if v.endswith(".info") or v not in views:
             continue
         if cams == "truth":
-            pose.write_text(Camera.from_json(views[v]["camera"]).to_json())
+            ca = Camera.from_json(pose.read_text())
+            ct = Camera.from_json(views[v]["camera"])
+            ct = Camera(ct.K, ct.width, ct.height, ct.R @ R, ct.R @ tt + ct.t)
+            d = np.linalg.norm(proj(ca, v0.vertices.astype(np.float64))
+                               - proj(ct, v0.vertices.astype(np.float64)), axis=1)
+            diag["camera_px"][v] = {"median": round(float(np.median(d)), 2),
+                                    "p95": round(float(np.percentile(d, 95)), 2),
+                                    "image_px": ct.width}
+            pose.write_text(ct.to_json())
         if seg == "truth":
             labels = cv2.imread(str(truth / f"labels_{v}.png"), cv2.IMREAD_UNCHANGED)
             cv2.imwrite(str(dst / "segmentation" / f"{v}_photo.png"), truth_to_seg(labels, names))
+    (dst / "diag.json").write_text(json.dumps(diag, indent=1))
     return dst
 
 
@@ -206,9 +232,11 @@ def sem_diag(a) -> None:
             print(f"seed {seed}: no finished alignment run at {src}; skipped", flush=True)
             continue
         for name in a.diag_variants.split(","):
-            cams, seg, realign = DIAG_VARIANTS[name]
+            cams, seg, realign, views = DIAG_VARIANTS[name]
             cfgd = json.loads(json.dumps(base))
             cfgd["run"].update(run_over)
+            if views is not None:
+                cfgd["run"]["views"] = views
             if realign is not None:
                 cfgd["align"]["realign_iters"] = realign
             lines = []
@@ -223,8 +251,10 @@ def sem_diag(a) -> None:
             run = root / name / f"seed{seed:04d}"
             load0 = os.getloadavg()
             rec = run_variant(capture, run, cfg, align)
+            if (align / "diag.json").is_file():
+                rec["substitution"] = json.loads((align / "diag.json").read_text())
             rec.update({"seed": seed, "variant": name, "cameras": cams, "seg_photo": seg,
-                        "realign_iters": cfgd["align"]["realign_iters"],
+                        "realign_iters": cfgd["align"]["realign_iters"], "views": cfgd["run"]["views"],
                         "run": str(run.relative_to(REPO)),
                         "loadavg_before": [round(x, 2) for x in load0],
                         "loadavg_after": [round(x, 2) for x in os.getloadavg()]})
