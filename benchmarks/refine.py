@@ -17,6 +17,11 @@ region. Runs are resumable (a finished run is read back, not recomputed).
 
 ``python benchmarks/refine.py [--seeds 21-25] [--size 512] [--outer 3] [--iters 40] [--smoke]``
 → benchmarks/results/refine.json (rewritten after every run).
+
+``python benchmarks/refine.py --sem-diag --seeds 21,22 --size 256 --texture-size 512``: the
+SEM_LARGESTEPS preset (scenes/refine_sem_largesteps.toml, refined at 192 px) from the existing
+alignment runs, with truth cameras and/or truth segmentations substituted (DIAGNOSTIC ONLY, see
+:func:`sem_diag`) → refine.json "sem_largesteps_pipeline_diag" (the rest of the file kept).
 """
 from __future__ import annotations
 
