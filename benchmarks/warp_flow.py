@@ -199,13 +199,13 @@ def photo_vs_render(seeds, size: int, spp: int, work: str, params: dict,
             c: sum(1 for r in rk if c in r["before"]["per_class"] and c not in r["scored_classes"])
             for c in SEG_CLASSES[1:]}
         res[key] = summ
-    res["note"] = ("mean IoU = mean over project_photons.scored_classes: classes present in both "
-                   "Seg(I^R) and Seg(I^S) whose render region survives a 3×3 erosion (≥ 3 px thick "
-                   "somewhere); thinner regions (the template's inner_mouth sliver) are below the "
-                   "flow's resolution and are listed per class but not averaged. mean_iou_all_classes "
-                   "= over every class present in either map (the previous definition). Render = "
-                   "neutral template from the truth camera (the aligned pose). Pipeline variant: "
-                   f"{PIPELINE}")
+    res["note"] = ("mean IoU = mean over project_photons.scored_classes: every non-background "
+                   "class present in Seg(I^R) or Seg(I^S) (one map lacking it scores 0); the closed "
+                   "mouth's lip line is not inner_mouth in either map (segment_face.merge_thin_mouth, "
+                   "part of the class definition since 2026-12-13; before, a 1-px inner_mouth sliver "
+                   "was excluded by a 3-px-thickness rule). mean_iou_all_classes is now the same "
+                   "number. Render = neutral template from the truth camera (the aligned pose). "
+                   f"Pipeline variant: {PIPELINE}")
     return res
 
 

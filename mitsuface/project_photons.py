@@ -391,24 +391,13 @@ def class_iou(seg: np.ndarray, ref: np.ndarray) -> dict:
 def scored_classes(seg_photo: np.ndarray, seg_render: np.ndarray) -> list:
     """Names of the classes the flow's mean IoU is taken over (§4.2 acceptance, one rule for all).
 
-    A non-background class counts if it is present in **both** Seg(I^R) and Seg(I^S) (a class one
-    map lacks scores 0 whatever f does: a segmentation miss, not a flow error) and its render
-    region Seg(I^S) is at least 3 px thick somewhere, i.e. survives a 3×3 erosion. A region
-    thinner than that (the neutral template's parted-lips ``inner_mouth`` sliver: 4–15 px in one
-    row at 512²) is below the resolution of a flow specified to ±0.5 px: a one-pixel shift of
-    either border changes its IoU by ≥ 50 %. The excluded classes are still reported per class.
+    Every non-background class present in Seg(I^R) or Seg(I^S) (its union is not empty); a class
+    one map lacks scores 0. (A closed mouth's lip line is not an ``inner_mouth`` region in either
+    map: :func:`~mitsuface.segment_face.merge_thin_mouth` is part of the class definition.)
     """
-    import cv2
     from mitsuface.segment_face import SEG_CLASSES
-    out = []
-    for c, name in enumerate(SEG_CLASSES):
-        r = seg_render == c
-        if c == 0 or not r.any() or not (seg_photo == c).any():
-            continue
-        if cv2.erode(r.astype(np.uint8), np.ones((3, 3), np.uint8),
-                     borderType=cv2.BORDER_CONSTANT, borderValue=0).any():
-            out.append(name)
-    return out
+    return [name for c, name in enumerate(SEG_CLASSES)
+            if c > 0 and ((seg_render == c).any() or (seg_photo == c).any())]
 
 
 def mean_class_iou(seg: np.ndarray, ref: np.ndarray, classes) -> float | None:

@@ -85,12 +85,56 @@ FACE_OVAL = (10, 338, 297, 332, 284, 251, 389, 356, 454, 323, 361, 288, 397, 365
              109)
 
 
-def truth_to_seg(label_map: np.ndarray, region_names) -> np.ndarray:
-    """Template region ids (H, W) uint8 (255 = background) → (H, W) uint8 SEG labels."""
+#: An ``inner_mouth`` region thinner than this (pixels, a 3×3 opening removes it) is not a
+#: visible mouth interior but the lip line of a closed mouth: it belongs to the lips.
+MOUTH_MIN_PX = 3
+
+
+def merge_thin_mouth(seg: np.ndarray, min_px: int = MOUTH_MIN_PX) -> np.ndarray:
+    """(H, W) uint8 SEG labels with the parts of ``inner_mouth`` thinner than ``min_px`` relabelled.
+
+    Part of the class definition, applied to every label map (photo and render segmentations,
+    truth maps through :func:`truth_to_seg`): a mouth opening is ``inner_mouth`` only where it
+    survives a morphological opening with a ``min_px``-square kernel. Thinner pixels (the closed
+    mouth's lip line: 1–2 px at 512², below what a segmentation or a ±0.5 px flow resolves) go to
+    the nearer of upper and lower lip (skin if the map has neither), so the lip line stays the
+    boundary between the two lips. An open mouth (thick interior) is unchanged.
+    """
+    import cv2
+    seg = np.asarray(seg, np.uint8)
+    m = seg == 5
+    if not m.any():
+        return seg
+    k = np.ones((min_px, min_px), np.uint8)
+    thin = m & ~cv2.morphologyEx(m.astype(np.uint8), cv2.MORPH_OPEN, k,
+                                 borderType=cv2.BORDER_CONSTANT, borderValue=0).astype(bool)
+    if not thin.any():
+        return seg
+    out = seg.copy()
+    dist = [cv2.distanceTransform((seg != c).astype(np.uint8), cv2.DIST_L2, 3)
+            if (seg == c).any() else None for c in (3, 4)]
+    if dist[0] is None and dist[1] is None:
+        out[thin] = 1
+    elif dist[1] is None:
+        out[thin] = 3
+    elif dist[0] is None:
+        out[thin] = 4
+    else:
+        out[thin] = np.where(dist[0][thin] <= dist[1][thin], 3, 4)
+    return out
+
+
+def truth_to_seg(label_map: np.ndarray, region_names, merge_thin: bool = True) -> np.ndarray:
+    """Template region ids (H, W) uint8 (255 = background) → (H, W) uint8 SEG labels.
+
+    merge_thin: apply :func:`merge_thin_mouth` (the class definition; off only for the atlas,
+    which samples labels at points, not regions).
+    """
     lut = np.zeros(256, np.uint8)
     for i, name in enumerate(region_names):
         lut[i] = REGION_TO_SEG.get(name, 0)
-    return lut[np.asarray(label_map, np.uint8)]
+    out = lut[np.asarray(label_map, np.uint8)]
+    return merge_thin_mouth(out) if merge_thin else out
 
 
 def colourise(seg: np.ndarray, image_rgb8: np.ndarray | None = None, alpha: float = 0.55):
@@ -149,7 +193,7 @@ def build_atlas(template, size: int = 768) -> np.ndarray:
         fid = raycast(template.mesh, cam)["face_id"]
         reg = np.full(fid.shape, 255, np.uint8)
         reg[fid >= 0] = template.region[fid[fid >= 0]]
-        seg = truth_to_seg(reg, template.region_names)
+        seg = truth_to_seg(reg, template.region_names, merge_thin=False)
         c = lm.xy[tri]                                            # (T, 3, 2)
         d1, d2 = c[:, 1] - c[:, 0], c[:, 2] - c[:, 0]
         area = np.abs(d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]) / 2
@@ -523,7 +567,7 @@ def segment_face(image_rgb8: np.ndarray, landmarks=None, prior: np.ndarray | Non
     if refine:
         out = refine_features(img, out)
         out = align_lips(img, out)
-    return out
+    return merge_thin_mouth(out)
 
 
 def head_mask(image_rgb8: np.ndarray, face: np.ndarray, margin: float = 0.45) -> np.ndarray:

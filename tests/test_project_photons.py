@@ -165,19 +165,27 @@ def test_uv_raster_cache_matches_and_is_keyed_on_the_uv_layout(scene):
 
 
 def test_scored_classes_rule():
-    """Classes in both maps and ≥ 3 px thick in the render count; a 1-px sliver or a class the
-    photo lacks does not (it is still in class_iou)."""
+    """Every class present in either map counts (a class the photo lacks scores 0); a closed
+    mouth's 1-px lip line is not inner_mouth in any map (merge_thin_mouth), a thick one stays."""
     from mitsuface.project_photons import class_iou, mean_class_iou, scored_classes
+    from mitsuface.segment_face import merge_thin_mouth
     ref = np.zeros((40, 40), np.uint8)
     ref[5:35, 5:35] = 1                    # skin, thick
     ref[10:20, 10:20] = 2                  # nose, thick
-    ref[25, 10:30] = 5                     # inner_mouth, 1 px sliver
-    ref[30:33, 10:13] = 8                  # eye_left, exactly 3 px: survives a 3x3 erosion
+    ref[22:25, 10:30] = 3                  # upper lip
+    ref[26:29, 10:30] = 4                  # lower lip
+    ref[25, 10:30] = 5                     # inner_mouth, 1 px lip line
+    ref[30:33, 10:13] = 8                  # eye_left
     seg = ref.copy()
     seg[30:33, 10:13] = 1                  # the photo lacks eye_left
-    seg[24:27, 10:30] = 5                  # and has a thicker mouth
-    assert scored_classes(seg, ref) == ["skin", "nose"]
-    assert set(class_iou(seg, ref)) == {"skin", "nose", "inner_mouth", "eye_left"}
-    seg[30:33, 10:13] = 8
-    assert scored_classes(seg, ref) == ["skin", "nose", "eye_left"]
-    assert mean_class_iou(ref, ref, scored_classes(seg, ref)) == 1.0
+    seg[24:27, 10:30] = 5                  # and has a 3-px open mouth
+    ref2, seg2 = merge_thin_mouth(ref), merge_thin_mouth(seg)
+    assert not (ref2 == 5).any()
+    assert (ref2 == 3).sum() + (ref2 == 4).sum() == (ref == 3).sum() + (ref == 4).sum() + 20
+    assert np.array_equal(ref2[ref != 5], ref[ref != 5])        # only the line changed
+    assert np.array_equal(seg2, seg)                             # a 3-px opening is a mouth
+    both = ["skin", "nose", "upper_lip", "lower_lip", "inner_mouth", "eye_left"]
+    assert scored_classes(seg2, ref2) == both                   # present in either map
+    assert set(class_iou(seg2, ref2)) == set(both)
+    assert mean_class_iou(ref2, ref2, scored_classes(ref2, ref2)) == 1.0
+    assert mean_class_iou(seg2, ref2, ["eye_left"]) == 0.0      # missing in the photo: 0
