@@ -15,7 +15,10 @@ per method, each in its own run folder ``<runs>/align<seed>-<method>``:
 
 Errors from `evaluate.evaluate_run`: ``rotation_error_deg`` (geodesic), ``position_error_mm``
 (camera centre in the head frame, ≈ rotation error × distance) and ``translation_error_mm``
-(|t − t_true|: the head origin in the camera frame). Writes benchmarks/results/align.json:
+(|t − t_true|: the head origin in the camera frame), each also ``*_head_aligned``: the camera
+moved into the truth head frame by `evaluate.head_gauge` (rigid map of the fitted head's face crop
+onto the truth's; the two heads' frames need not coincide). Existing run folders are re-evaluated,
+not re-aligned (``run_made_utc`` says when each was made). Writes benchmarks/results/align.json:
 per method medians over the non-held-out seeds (``median``) and over the held-out ones
 (``median_held_out``), per seed errors, seconds per capture (the whole `align_capture`,
 segmentation and lighting included) and the load average (timings "under load" when > 2.5).
@@ -34,7 +37,9 @@ from common import machine, write_json  # noqa: E402
 
 METHODS = {"joint": dict(refine="none", dense=False), "dense": dict(refine="none", dense=True),
            "crossview": dict(refine="crossview", dense=False)}
-ERRORS = ("rotation_error_deg", "position_error_mm", "translation_error_mm")
+ERRORS = ("rotation_error_deg", "position_error_mm", "translation_error_mm",
+          "rotation_error_deg_head_aligned", "position_error_mm_head_aligned",
+          "translation_error_mm_head_aligned")
 VIEWS = ("front", "left45", "right45", "left90", "right90")
 
 
@@ -43,8 +48,8 @@ def medians(per_seed: dict, seeds) -> dict:
     for v in VIEWS:
         rs = [per_seed[s][v] for s in seeds if s in per_seed and v in per_seed[s]]
         med[v] = {"n_aligned": len(rs), "n_seeds": len(seeds),
-                  **{f"{k}_median": float(np.median([r[k] for r in rs])) if rs else None
-                     for k in ERRORS}}
+                  **{f"{k}_median": float(np.median([r[k] for r in rs])) if rs and all(k in r for r in rs)
+                     else None for k in ERRORS}}
     return med
 
 
@@ -70,7 +75,7 @@ def main():
     runs = Path(a.runs) if a.runs else roots[0]
     per_method, loads = {}, []
     for method in a.method:
-        per_seed, times, sources = {}, [], {}
+        per_seed, times, sources, made = {}, [], {}, {}
         for seed in seeds:
             name = a.pattern.format(seed=seed)
             subj = next((r / name for r in roots if (r / name / "truth" / "subject.json").is_file()),
@@ -85,12 +90,14 @@ def main():
             # align_capture's own wall time (also for runs made by an earlier invocation)
             times.append(json.loads((run / "summary.json").read_text())["seconds"])
             ev = evaluate_run(run, subj / "truth")
-            per_seed[seed] = {v: {k: r[k] for k in ERRORS} for v, r in ev["views"].items()}
+            per_seed[seed] = {v: {k: r[k] for k in ERRORS if k in r} for v, r in ev["views"].items()}
+            made[seed] = time.strftime("%Y-%m-%d %H:%M", time.gmtime((run / "summary.json").stat().st_mtime))
             print(method, seed, per_seed[seed], flush=True)
         tune = [s for s in seeds if s not in held]
         per_method[method] = {"median": medians(per_seed, tune),
                               "median_held_out": medians(per_seed, sorted(held)) if held else None,
                               "per_seed": per_seed, "subjects": sources,
+                              "run_made_utc": made,
                               "seconds_per_capture_median": float(np.median(times)) if times else None}
         print(method, per_method[method]["median"], flush=True)
     # load average after each new run (the current one when every run was already there)

@@ -828,6 +828,11 @@ def evaluate_run(run_dir, truth_dir) -> dict:
     ``run_dir/poses/<view>.json`` against ``truth_dir/views.json``, and per-class segmentation
     IoU of ``run_dir/segmentation/<view>_photo.png`` against ``truth_to_seg(labels_<view>.png)``
     when both and :mod:`mitsuface.segment_face` exist. Medians over views under ``"median"``.
+
+    With the run's fitted head and a truth mesh of the same topology the same three errors are
+    also given ``*_head_aligned``: the estimated camera moved into the truth head frame by
+    :func:`head_gauge` (the rigid map of fitted onto truth face, from geometry alone), i.e. the
+    camera relative to the head it was fitted with; ``head_gauge`` reports that map.
     """
     import cv2
     from mitsuface.align_rigid import pose_change
@@ -844,6 +849,7 @@ def evaluate_run(run_dir, truth_dir) -> dict:
     except ImportError:  # TODO: drop once mitsuface.segment_face has landed
         seg = None
     regions = json.loads((truth_dir / "labels.json").read_text()) if (truth_dir / "labels.json").is_file() else None
+    gauge = head_gauge(run_dir, truth_dir)
     out = {}
     for pf in sorted((run_dir / "poses").glob("*.json")):
         view = pf.stem
@@ -857,6 +863,15 @@ def evaluate_run(run_dir, truth_dir) -> dict:
         rec = {"rotation_error_deg": round(d_deg, 4), "position_error_mm": round(d_mm, 3),
                "translation_error_mm": round(t_mm, 3),
                "head_yaw_truth_deg": round(float(truth[view]["head_yaw_deg"]), 3)}
+        if gauge is not None:
+            g = gauge_camera(est, gauge["R"], gauge["t"])
+            ga_deg, ga_mm = pose_change(g, tc)
+            rec.update({"rotation_error_deg_head_aligned": round(ga_deg, 4),
+                        "position_error_mm_head_aligned": round(ga_mm, 3),
+                        "translation_error_mm_head_aligned":
+                            round(float(np.linalg.norm(g.t - tc.t) * 1e3), 3),
+                        "translation_error_xyz_mm_head_aligned":
+                            [round(float(x), 3) for x in (g.t - tc.t) * 1e3]})
         sp, tl = run_dir / "segmentation" / f"{view}_photo.png", truth_dir / f"labels_{view}.png"
         if seg is not None and regions is not None and sp.is_file() and tl.is_file():
             names = [regions[str(i)] for i in range(len(regions) - 1)]
@@ -871,6 +886,55 @@ def evaluate_run(run_dir, truth_dir) -> dict:
         out[view] = rec
     if not out:
         raise InputError(f"{run_dir}: no pose of a truth view")
-    med = {k: float(np.median([r[k] for r in out.values()]))
-           for k in ("rotation_error_deg", "position_error_mm", "translation_error_mm")}
-    return {"views": out, "median": med}
+    keys = ["rotation_error_deg", "position_error_mm", "translation_error_mm"]
+    if gauge is not None:
+        keys += [k + "_head_aligned" for k in keys]
+    med = {k: float(np.median([r[k] for r in out.values()])) for k in keys}
+    res = {"views": out, "median": med}
+    if gauge is not None:
+        res["head_gauge"] = {"rotation_deg": gauge["rotation_deg"], "translation_mm": gauge["translation_mm"],
+                             "n_vertices": gauge["n_vertices"]}
+    return res
+
+
+def gauge_camera(camera, R, t):
+    """``camera`` (head frame of the fitted head) expressed in the truth head frame, given the
+    rigid map X_truth ≈ R X_fit + t: x = R_c X_fit + t_c = (R_c Rᵀ) X_truth + (t_c − R_c Rᵀ t)."""
+    from mitsuface.camera import Camera
+    R2 = camera.R @ np.asarray(R).T
+    return Camera(camera.K, camera.width, camera.height, R2, camera.t - R2 @ np.asarray(t))
+
+
+def head_gauge(run_dir, truth_dir, radius: float = CROP_RADIUS) -> dict | None:
+    """Rigid map (no scale) from the run's fitted head to the truth head, over the face crop.
+
+    A camera pose is only defined relative to a head; the fitted head (template + identity
+    weights of ``RUN/identity.json``) and the truth head are different shapes whose frames need
+    not coincide (the template's origin sits at its own neck/skull, not the subject's). With the
+    same topology (synthetic subjects of the same template) the least-squares rigid transform
+    (Umeyama, no scale) of the fitted face-crop vertices (truth vertices within ``radius`` m of
+    the truth nose tip, the most +z vertex) onto the truth ones fixes that gauge once per capture,
+    from the geometry alone (no camera enters it). Returns ``{"R": (3, 3), "t": (3,) m,
+    "rotation_deg", "translation_mm", "n_vertices"}`` or None (no identity.json / truth mesh, or
+    another topology).
+    """
+    run_dir, truth_dir = Path(run_dir), Path(truth_dir)
+    mesh_file = truth_dir / "mesh.ply"
+    summ = run_dir / "summary.json"
+    if not (run_dir / "identity.json").is_file() or not mesh_file.is_file():
+        return None
+    try:
+        name = json.loads(summ.read_text()).get("template", "makehuman") if summ.is_file() else "makehuman"
+        from mitsuface.project_photons import fitted_head
+        from mitsuface.template import load_template
+        fit = np.asarray(fitted_head(run_dir, load_template(name)).vertices, np.float64)
+    except (OSError, ValueError, KeyError):
+        return None
+    vt = np.asarray(load_mesh_file(mesh_file).vertices, np.float64)
+    if vt.shape != fit.shape:
+        return None
+    crop = face_crop(vt, vt[np.argmax(vt[:, 2])], radius)
+    R, t = align_rigid_landmarks(fit[crop], vt[crop])
+    ang = float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))))
+    return {"R": R, "t": t, "rotation_deg": round(ang, 4),
+            "translation_mm": round(float(np.linalg.norm(t) * 1e3), 3), "n_vertices": int(crop.sum())}

@@ -331,13 +331,16 @@ def _photo_path(capture: Path, run: Path, view: str) -> Path:
     raise InputError(f"surrogate: no photo for view '{view}' in '{capture}'")
 
 
-def _run_mesh(run: Path, t) -> Mesh:
+def fitted_head(run: Path, t) -> Mesh:
     """The head ``mitsuface align`` fitted (template + ``RUN/identity.json`` weights, if any)."""
-    ident = run / "identity.json"
+    ident = Path(run) / "identity.json"
     if not ident.is_file():
         return t.mesh
     wid = np.asarray(json.loads(ident.read_text())["identity"], np.float32)
     return t.mesh.with_vertices(t.shape(identity=wid).astype(np.float32))
+
+
+_run_mesh = fitted_head   # the former private name (refine_run, benchmarks/refine.py)
 
 
 def render_segmentation(t, mesh: Mesh, camera: Camera, hit: dict | None = None) -> np.ndarray:
@@ -504,7 +507,7 @@ def surrogate_capture(capture, run, views=None, texture_size: int = 1024, p: flo
     if not names:
         raise InputError(f"surrogate: no aligned view in '{poses}'")
     t = load_template(template) if isinstance(template, str) else template
-    mesh = _run_mesh(run, t)
+    mesh = fitted_head(run, t)
     (run / "surrogate").mkdir(exist_ok=True)
     out = {}
     for view in tqdm(names, desc="surrogate", unit="view", disable=not progress):

@@ -302,3 +302,39 @@ def test_evaluate_cli_bad_input(tmp_path, head):
         ev.evaluate_cli(tmp_path / "pred.ply", truth)
     with pytest.raises(InputError, match="truth folder not found"):
         ev.evaluate_cli(tmp_path / "pred.ply", tmp_path / "nope")
+
+
+def test_run_errors_head_aligned_undo_a_head_frame_offset(tmp_path):
+    """A run whose fitted head sits in another frame than the truth head (rigid offset G) and
+    whose camera is exact relative to its own head: the raw pose errors see G, the head-aligned
+    ones (evaluate.head_gauge: fitted face → truth face, geometry only) are ~0."""
+    from mitsuface.camera import Camera
+    from mitsuface.synth import write_mesh_files
+    from mitsuface.template import load_template
+    t = load_template("makehuman")
+    R0 = ev._rodrigues(np.radians([1.5, -2.0, 0.7]))
+    t0 = np.array([0.004, -0.006, 0.003])                     # metres
+    v = t.mesh.vertices.astype(np.float64)
+    truth, run = tmp_path / "truth", tmp_path / "run"
+    (truth).mkdir()
+    (run / "poses").mkdir(parents=True)
+    write_mesh_files(t.mesh.with_vertices((v @ R0.T + t0).astype(np.float32)), truth)
+    tc = Camera.orbit(30.0, 5.0, 0.5, target=(0.0, 0.0, 0.03))
+    (truth / "views.json").write_text(json.dumps({"left30": {"camera": json.loads(tc.to_json()),
+                                                             "head_yaw_deg": -30.0}}))
+    # x = R_c X_truth + t_c with X_truth = R0 X_fit + t0: the exact camera of the fitted frame
+    est = Camera(tc.K, tc.width, tc.height, tc.R @ R0, tc.t + tc.R @ t0)
+    (run / "poses" / "left30.json").write_text(est.to_json())
+    (run / "identity.json").write_text(json.dumps({"identity": [0.0] * len(t.identity_names)}))
+    (run / "summary.json").write_text(json.dumps({"template": "makehuman"}))
+    r = ev.evaluate_run(run, truth)
+    g, rec = r["head_gauge"], r["views"]["left30"]
+    assert abs(g["rotation_deg"] - np.degrees(np.linalg.norm(np.radians([1.5, -2.0, 0.7])))) < 0.01
+    assert abs(g["translation_mm"] - np.linalg.norm(t0) * 1e3) < 0.05
+    assert rec["rotation_error_deg"] > 2.0 and rec["position_error_mm"] > 10.0
+    assert rec["rotation_error_deg_head_aligned"] < 0.01
+    assert rec["position_error_mm_head_aligned"] < 0.05
+    assert rec["translation_error_mm_head_aligned"] < 0.05
+    # no fitted head → no head-aligned keys (and no crash)
+    (run / "identity.json").unlink()
+    assert "rotation_error_deg_head_aligned" not in ev.evaluate_run(run, truth)["views"]["left30"]
