@@ -18,7 +18,10 @@ not a BSDF: docs/gradients.md, "Surrogate-texture scene"). The objective of one 
 §4.3 adds the segmentation-flow term L_sem^k (:func:`sample_points`, :func:`sem_targets`,
 :func:`L_sem`), §4.4 sums the per-view terms over views with one shared v (:func:`refine_views`)
 inside an outer schedule (:func:`refine_schedule`: front view first, then all views, re-align /
-re-flow / re-project between outer iterations). Camera refinement is not here yet.
+re-flow / re-project between outer iterations). With ``Weights.camera_lr > 0`` the camera
+extrinsics are refined jointly with v (§4.4, "camera extrinsics are refined jointly"): a rigid
+correction per view in its camera frame (:func:`camera_correction`, :func:`corrected_camera`),
+optimised by the same losses plus a weak prior toward zero.
 
 What moves the geometry (measured, docs/gradients.md): each view renders only its own
 surrogate texture, so L_photo carries the silhouette and the warp (the same segmentation flow
@@ -89,6 +92,10 @@ class Weights:
     sem_min_cos: L_sem keeps only sample points whose surface faces the camera with
     −n·r ≥ sem_min_cos (r the unit ray; 0 = every front-facing point): at grazing angles the flow
     is least reliable and a small screen motion asks for a large 3D one (ear folds flipped).
+    camera_lr: Adam step (px per iteration, roughly) of the per-view rigid camera corrections
+    q_k (:func:`camera_correction`; 0 = cameras fixed, the default); camera_prior: weight of the
+    prior E_cam = camera_prior · Σ_k ‖q_k‖² (q in px, so E_cam is in px² like L_sem; 1e-5 is 1 %
+    of w_sem = 1e-3: it only settles directions the losses leave free).
     """
 
     photo: float = 1.0
@@ -99,6 +106,8 @@ class Weights:
     views_scale_regularizers: bool = False
     largesteps: float = 0.0
     sem_min_cos: float = 0.0
+    camera_lr: float = 0.0
+    camera_prior: float = 1e-5
 
 
 #: The best configuration measured by benchmarks/refine_multiview.py (truth cameras, template
@@ -151,10 +160,17 @@ class SemSamples:
 
 @dataclass
 class RefineResult:
-    """mesh: refined :class:`Mesh`; history: per-iteration losses and seconds."""
+    """mesh: refined :class:`Mesh`; history: per-iteration losses and seconds.
+
+    cameras: the views' cameras after the refinement, one :class:`Camera` per view in the order
+    given (= the input cameras unless ``Weights.camera_lr > 0``); camera_q: (K, 6) float64 the
+    corrections q_k (px units, :func:`camera_correction`) that turned the input cameras into them.
+    """
 
     mesh: Mesh
     history: dict = field(default_factory=dict)
+    cameras: list = field(default_factory=list)
+    camera_q: np.ndarray | None = None
 
 
 # ------------------------------------------------------------------------------ adjacency
@@ -330,19 +346,112 @@ def sem_targets(samples: SemSamples, flow: np.ndarray) -> np.ndarray:
     return samples.pixel + f[r, c].astype(np.float64)
 
 
-def project_dr(p, camera: Camera):
-    """Ψ̃: world ``mi.Point3f`` → OpenCV pixels (u, v) as two ``mi.Float`` (pinhole, differentiable)."""
+# ------------------------------------------------------------------------------ camera corrections
+def camera_scales(camera: Camera) -> tuple:
+    """(s_ω, s_τ) of :func:`camera_correction`: ω = s_ω q_ω (rad per px), τ = s_τ q_τ (metres per
+    px); s_ω = 1/f_x, s_τ = d/f_x with d = ‖t‖ the distance from the camera centre to the world
+    origin (the head centre, camera.py conventions; 1 m if the camera sits at the origin)."""
+    d = float(np.linalg.norm(camera.t))
+    return 1.0 / camera.fx, (d if d > 1e-6 else 1.0) / camera.fx
+
+
+def camera_correction(q, camera: Camera):
+    """The rigid correction (ΔR(ω), τ) of a view, in its OpenCV camera frame: X_c' = ΔR X_c + τ.
+
+    q: 6 parameters (ω_px (3), τ_px (3)), either a numpy (6,) array or a differentiable
+    ``mi.Float`` of width 6; ω = q[:3]/f_x radians (rotation vector), τ = q[3:]·d/f_x metres
+    (:func:`camera_scales`), so one unit of q_ω,x/y or q_τ,x/y moves the image of the head centre
+    by about 1 px, and q_ω,z / q_τ,z move a point r px from the principal point by r/f_x px:
+    Adam's per-parameter steps (``Weights.camera_lr``) are then in image px for every component.
+    ΔR = I + a[ω]× + b[ω]×², a = sin θ/θ, b = (1 − cos θ)/θ², θ = ‖ω‖; in Dr.Jit a and b are their
+    Taylor series in θ² to θ⁶ (no square root, so the gradient at q = 0 is finite; relative error
+    < 1e-9 for θ < 0.3 rad ≈ 17°, far beyond the few-degree corrections this is for).
+    Returns (ΔR as 3 × 3 nested lists, τ as a 3-list) of ``mi.Float`` (Dr.Jit q) or
+    ((3, 3), (3,)) float64 arrays (numpy q, exact sin/cos).
+    """
+    s_w, s_t = camera_scales(camera)
+    if isinstance(q, np.ndarray) or isinstance(q, (list, tuple)):
+        q = np.asarray(q, np.float64).reshape(6)
+        w, tau = q[:3] * s_w, q[3:] * s_t
+        th2 = float(w @ w)
+        th = np.sqrt(th2)
+        a = np.sin(th) / th if th > 1e-8 else 1.0 - th2 / 6
+        b = (1 - np.cos(th)) / th2 if th > 1e-8 else 0.5 - th2 / 24
+        K = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
+        return np.eye(3) + a * K + b * (K @ K), tau
+    import drjit as dr
+    mi = mitsuba()
+    c = [dr.gather(mi.Float, q, mi.UInt32(i)) for i in range(6)]
+    w, tau = [x * s_w for x in c[:3]], [x * s_t for x in c[3:]]
+    th2 = w[0] * w[0] + w[1] * w[1] + w[2] * w[2]
+    a = 1.0 - th2 / 6.0 + th2 * th2 / 120.0 - th2 * th2 * th2 / 5040.0
+    b = 0.5 - th2 / 24.0 + th2 * th2 / 720.0 - th2 * th2 * th2 / 40320.0
+    K = [[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]]
+    R = [[(1.0 if i == j else 0.0) + a * K[i][j] + b * (w[i] * w[j] - (th2 if i == j else 0.0))
+          for j in range(3)] for i in range(3)]
+    return R, tau
+
+
+def corrected_camera(camera: Camera, q) -> Camera:
+    """``camera`` with the correction q (numpy (6,), :func:`camera_correction`) applied:
+    R' = ΔR R, t' = ΔR t + τ (K, size unchanged)."""
+    dR, tau = camera_correction(np.asarray(q, np.float64), camera)
+    return Camera(camera.K, camera.width, camera.height, dR @ camera.R, dR @ camera.t + tau)
+
+
+def camera_error(cam: Camera, ref: Camera, points: np.ndarray) -> dict:
+    """How far ``cam`` is from ``ref`` (same frame): median / p95 distance (px) between the
+    projections of ``points`` (N, 3) metres by both, the rotation angle of R_cam R_refᵀ (degrees)
+    and the camera-centre distance (mm)."""
+    p = np.asarray(points, np.float64)
+    d = np.linalg.norm(cam.project(p) - ref.project(p), axis=1)
+    c = np.clip((np.trace(cam.R @ ref.R.T) - 1) / 2, -1.0, 1.0)
+    ctr = lambda k: -k.R.T @ k.t  # noqa: E731
+    return {"median_px": round(float(np.nanmedian(d)), 3), "p95_px": round(float(np.nanpercentile(d, 95)), 3),
+            "rotation_deg": round(float(np.degrees(np.arccos(c))), 4),
+            "centre_mm": round(float(1e3 * np.linalg.norm(ctr(cam) - ctr(ref))), 3)}
+
+
+def _camera_transform_points(p, camera: Camera, q):
+    """X_c' = ΔR(q) (R X + t) + τ for a ``mi.Point3f`` p; returns the three ``mi.Float`` coordinates."""
     R, t = camera.R.tolist(), camera.t.tolist()  # Python floats: numpy scalars would convert p
-    x, y, z = (R[i][0] * p.x + R[i][1] * p.y + R[i][2] * p.z + t[i] for i in range(3))
+    xc = [R[i][0] * p.x + R[i][1] * p.y + R[i][2] * p.z + t[i] for i in range(3)]
+    if q is None:
+        return xc
+    dR, tau = camera_correction(q, camera)
+    return [dR[i][0] * xc[0] + dR[i][1] * xc[1] + dR[i][2] * xc[2] + tau[i] for i in range(3)]
+
+
+def _world_points_for_camera(p, camera: Camera, q):
+    """The world points X' that ``camera`` sees where the corrected camera sees p:
+    X' = Rᵀ(ΔR(R p + t) + τ − t) (``mi.Point3f``). Rendering X' with the uncorrected scene sensor
+    equals rendering p with the corrected camera (same pinhole, emitted texture), and the
+    gradient goes through the mesh, the path ``prb_projective`` differentiates (silhouettes
+    included), not through the sensor."""
+    mi = mitsuba()
+    x = _camera_transform_points(p, camera, q)
+    R, t = camera.R.tolist(), camera.t.tolist()
+    y = [x[i] - t[i] for i in range(3)]
+    return mi.Point3f(*(R[0][j] * y[0] + R[1][j] * y[1] + R[2][j] * y[2] for j in range(3)))
+
+
+def project_dr(p, camera: Camera, q=None):
+    """Ψ̃: world ``mi.Point3f`` → OpenCV pixels (u, v) as two ``mi.Float`` (pinhole, differentiable).
+
+    q: optional ``mi.Float`` (6,) camera correction (:func:`camera_correction`): the points are
+    projected by :func:`corrected_camera` (camera, q), differentiably in q."""
+    x, y, z = _camera_transform_points(p, camera, q)
     return camera.fx * x / z + camera.cx, camera.fy * y / z + camera.cy
 
 
-def L_sem(v, faces: np.ndarray, samples: SemSamples, camera: Camera, target_px: np.ndarray):
+def L_sem(v, faces: np.ndarray, samples: SemSamples, camera: Camera, target_px: np.ndarray,
+          q=None):
     """§4.3 L_sem^k(v) = 1/J Σ_j ‖Ψ̃(v_j) − target_j‖², v_j = Σ_c bary_jc v_{faces[face_j, c]}.
 
     v: flat ``mi.Float`` (3V,) welded positions, metres; faces: (F, 3) int32 welded faces;
-    samples: :class:`SemSamples` of v^k; target_px: (J, 2) px, Ψ̃(v^k_j) + f_j (:func:`sem_targets`).
-    Returns a ``mi.Float`` scalar in px² (0 when there are no samples).
+    samples: :class:`SemSamples` of v^k; target_px: (J, 2) px, Ψ̃(v^k_j) + f_j (:func:`sem_targets`);
+    q: optional ``mi.Float`` (6,) camera correction of this view (Ψ̃ by the corrected camera,
+    :func:`project_dr`). Returns a ``mi.Float`` scalar in px² (0 when there are no samples).
     """
     import drjit as dr
     mi = mitsuba()
@@ -356,7 +465,7 @@ def L_sem(v, faces: np.ndarray, samples: SemSamples, camera: Camera, target_px: 
     p = dr.zeros(mi.Point3f, J)
     for c in range(3):
         p += _points(v, corner[:, c]) * mi.Float(samples.bary[:, c])
-    u, w = project_dr(p, camera)
+    u, w = project_dr(p, camera, q)
     return dr.mean(dr.square(u - mi.Float(tgt[:, 0].astype(np.float32)))
                    + dr.square(w - mi.Float(tgt[:, 1].astype(np.float32))))
 
@@ -394,7 +503,7 @@ def _check_view(view: RefineView, k: int) -> None:
 
 
 def refine_views(mesh: Mesh, views, iters: int, weights: Weights = Weights(), spp: int = 8,
-                 seed: int = 0) -> RefineResult:
+                 seed: int = 0, camera_fixed: int | None = 0) -> RefineResult:
     """§4.4 multi-view optimization of one welded geometry v with Adam:
 
         E(v) = Σ_views [w_photo L_photo + w_sem L_sem^k] + s (w_edge L_edge + w_laplace L_laplace)
@@ -406,6 +515,19 @@ def refine_views(mesh: Mesh, views, iters: int, weights: Weights = Weights(), sp
     ``seed + it + 1000·view``. L_sem (views with a flow) samples the start mesh = v^k once
     (:func:`sample_points`). Returns the refined mesh and a history with per-iteration
     ``L_photo`` and ``L_sem`` (summed over views), ``L_edge``, ``L_laplace``, ``E``, ``seconds``.
+
+    Joint camera refinement (``weights.camera_lr > 0``): every view k but ``camera_fixed`` gets
+    6 parameters q_k (zero at the start; :func:`camera_correction`: X_c' = ΔR(ω_k) X_c + τ_k in
+    its camera frame), optimised by a second Adam (step ``camera_lr``, px) on the same E plus
+    E_cam = camera_prior · Σ_k ‖q_k‖² (history ``L_camera`` = Σ_k ‖q_k‖², px²). L_sem projects
+    with the corrected camera (:func:`project_dr`); L_photo renders the view's mesh moved by the
+    inverse correction (:func:`_world_points_for_camera`, equivalent to moving the sensor).
+    Gauge: moving v and *every* camera by one rigid motion changes no term (L_edge and
+    L_laplace are rigid-invariant), so one view — ``camera_fixed``, an index into ``views``, by
+    default 0, the front view in :mod:`mitsuface.refine_run` — keeps its camera and defines the
+    frame (None: every camera moves and only the prior pins the frame). A common scale of v and
+    the other cameras' distances is left only to L_edge (edge lengths). Returns the cameras in
+    :attr:`RefineResult.cameras` (the inputs when camera_lr = 0) and q in ``camera_q``.
     """
     import drjit as dr
     from mitsuface.scene import build_refine_scene
@@ -417,6 +539,13 @@ def refine_views(mesh: Mesh, views, iters: int, weights: Weights = Weights(), sp
         raise ValueError("refine_views(): expected at least one view, got none")
     for k, view in enumerate(views):
         _check_view(view, k)
+    if camera_fixed is not None and not 0 <= camera_fixed < len(views):
+        raise ValueError(f"refine_views(): camera_fixed {camera_fixed} is not a view index "
+                         f"(0..{len(views) - 1})")
+    if not (np.isfinite(weights.camera_lr) and weights.camera_lr >= 0
+            and np.isfinite(weights.camera_prior) and weights.camera_prior >= 0):
+        raise ValueError(f"refine_views(): camera_lr and camera_prior must be finite and >= 0, "
+                         f"got {weights.camera_lr}, {weights.camera_prior}")
     scenes = [build_refine_scene(mesh, vw.texture, vw.camera, spp=spp) if weights.photo != 0
               else None for vw in views]
     params = [mi.traverse(sc) if sc is not None else None for sc in scenes]
@@ -444,32 +573,52 @@ def refine_views(mesh: Mesh, views, iters: int, weights: Weights = Weights(), sp
         opt = mi.ad.Adam(lr=weights.lr)
         opt["v"] = mi.Float(mesh.vertices.astype(np.float32).ravel())
         positions = lambda: opt["v"]  # noqa: E731
+    moving = [k for k in range(len(views)) if k != camera_fixed] if weights.camera_lr > 0 else []
+    opt_cam = mi.ad.Adam(lr=weights.camera_lr) if moving else None
+    for k in moving:
+        opt_cam[f"q{k}"] = dr.zeros(mi.Float, 6)
     hist = {k: [] for k in ("L_photo", "L_sem", "L_edge", "L_laplace", "E", "seconds")}
+    if moving:
+        hist["L_camera"] = []
     for it in range(iters):
         t0 = time.perf_counter()
         v = positions()
         pos = dr.gather(mi.Float, v, idx)
-        photo_sum, sem_sum = mi.Float(0.0), mi.Float(0.0)
+        photo_sum, sem_sum, cam_sum = mi.Float(0.0), mi.Float(0.0), mi.Float(0.0)
         for k, (vw, sc, pr) in enumerate(zip(views, scenes, params)):
+            q = opt_cam[f"q{k}"] if k in moving else None
+            if q is not None:
+                cam_sum += dr.sum(dr.square(q))
             if weights.photo != 0:
-                pr[KEY] = pos
+                pr[KEY] = pos if q is None else dr.ravel(_world_points_for_camera(
+                    dr.unravel(mi.Point3f, pos), vw.camera, q))
                 pr.update()
                 img = mi.render(sc, pr, seed=seed + it + 1000 * k, spp=spp)
                 photo_sum += L_photo(img, vw.photo, vw.mask)
             if sem[k] is not None:
-                sem_sum += L_sem(v, mesh.faces, sem[k][0], vw.camera, sem[k][1])
+                sem_sum += L_sem(v, mesh.faces, sem[k][0], vw.camera, sem[k][1], q)
         terms = {"L_photo": photo_sum, "L_sem": sem_sum, "L_edge": L_edge(v, v0, edges, scale),
                  "L_laplace": L_laplace(v, v0, ring, scale)}
         E = (weights.photo * photo_sum + weights.sem * sem_sum
              + s_reg * (weights.edge * terms["L_edge"] + weights.laplace * terms["L_laplace"]))
+        if moving:
+            terms["L_camera"] = cam_sum
+            E = E + weights.camera_prior * cam_sum
         dr.backward(E)
         opt.step()
+        if opt_cam is not None:
+            opt_cam.step()
         for k, x in terms.items():
             hist[k].append(float(x[0]))
         hist["E"].append(float(E[0]))
         hist["seconds"].append(time.perf_counter() - t0)
     out = np.array(dr.detach(positions()), np.float32).reshape(-1, 3)
-    return RefineResult(mesh.with_vertices(out), hist)
+    qs = np.zeros((len(views), 6))
+    for k in moving:
+        qs[k] = np.array(dr.detach(opt_cam[f"q{k}"]), np.float64)
+    cams = [corrected_camera(vw.camera, qs[k]) if k in moving else vw.camera
+            for k, vw in enumerate(views)]
+    return RefineResult(mesh.with_vertices(out), hist, cams, qs)
 
 
 def refine_schedule(mesh: Mesh, views, outer: int, iters: int, weights: Weights = Weights(),
@@ -488,6 +637,8 @@ def refine_schedule(mesh: Mesh, views, outer: int, iters: int, weights: Weights 
     front_first=False uses all views from outer iteration 0 on (measured better in the
     truth-camera study, benchmarks/refine_multiview.py seed 2, two outer iterations of
     :data:`SEM_LARGESTEPS`: 0.528 mm all views vs 0.644 mm front first, template 0.834 mm).
+    With ``weights.camera_lr > 0`` the front view's camera is held fixed (the gauge,
+    :func:`refine_views`) and the other views continue from their refined cameras.
     views: list of :class:`RefineView`, ``views[front]`` the front view; outer ≥ 1 outer
     iterations of ``iters`` Adam steps (:func:`refine_views`). Returns ``(RefineResult, views)``,
     the result's history a list of the inner histories, views as last updated.
@@ -511,7 +662,10 @@ def refine_schedule(mesh: Mesh, views, outer: int, iters: int, weights: Weights 
                     views[i] = replace(views[i], sem_mask=remask(mesh, views[i]))
                 if reproject is not None:
                     views[i] = replace(views[i], texture=reproject(mesh, views[i]))
-        res = refine_views(mesh, [views[i] for i in used], iters, weights, spp, seed + 100000 * k)
+        res = refine_views(mesh, [views[i] for i in used], iters, weights, spp, seed + 100000 * k,
+                           camera_fixed=used.index(front) if front in used else 0)
+        for j, i in enumerate(used):  # the jointly refined cameras (the same ones if camera_lr = 0)
+            views[i] = replace(views[i], camera=res.cameras[j])
         mesh = res.mesh
         history.append(res.history)
     return RefineResult(mesh, {"outer": history}), views

@@ -404,3 +404,123 @@ def test_sem_mask_band_and_excluded_regions():
     with pytest.raises(ValueError, match=r"\(96, 96\) seg_render"):
         sem_mask(t, t.mesh, cam, seg[:10])
 
+
+
+# ------------------------------------------------------------------------------ joint camera refinement
+def _rigid_offset_q(cam, deg=(0.6, -0.9, 0.4), mm=(3.0, -2.0, 6.0)):
+    """The q (px units, refine_geometry.camera_correction) of a known rigid offset."""
+    from mitsuface.refine_geometry import camera_scales
+    s_w, s_t = camera_scales(cam)
+    return np.concatenate([np.radians(deg) / s_w, 1e-3 * np.asarray(mm) / s_t])
+
+
+def test_camera_correction_matches_numpy_and_composes_like_a_camera():
+    """Dr.Jit ΔR(q) (series) = numpy ΔR(q) (exact); project_dr with q = the corrected camera's
+    numpy projection; the L_photo point transform is the inverse of the correction."""
+    import drjit as dr
+    from mitsuface.refine_geometry import (_world_points_for_camera, camera_correction,
+                                           corrected_camera, project_dr)
+    mi = mitsuba()
+    mesh, cam, smp = _sem_setup()
+    q = _rigid_offset_q(cam, deg=(4.0, -7.0, 3.0), mm=(10.0, -5.0, 20.0))
+    R_np, t_np = camera_correction(q, cam)
+    R_dr, t_dr = camera_correction(_f(q), cam)
+    assert np.abs(np.array([[float(x[0]) for x in row] for row in R_dr]) - R_np).max() < 1e-6
+    assert np.abs(np.array([float(x[0]) for x in t_dr]) - t_np).max() < 1e-7
+    assert np.abs(R_np @ R_np.T - np.eye(3)).max() < 1e-12
+    assert abs(np.degrees(np.arccos((np.trace(R_np) - 1) / 2)) - np.linalg.norm([4, 7, 3])) < 1e-6
+    c2 = corrected_camera(cam, q)
+    P = mesh.vertices.astype(np.float64)
+    u, v = project_dr(mi.Point3f(*(_f(P[:, i]) for i in range(3))), cam, _f(q))
+    uv = np.stack([np.array(u), np.array(v)], 1)
+    assert np.abs(uv - c2.project(P)).max() < 1e-3
+    assert np.abs(c2.project(P) - cam.project(P)).max() > 5  # the offset is visible
+    X = _world_points_for_camera(mi.Point3f(*(_f(P[:, i]) for i in range(3))), cam, _f(q))
+    X = np.stack([np.array(X.x), np.array(X.y), np.array(X.z)], 1)
+    assert np.abs(cam.project(X) - c2.project(P)).max() < 1e-3
+
+
+def test_L_sem_camera_gradient_matches_finite_differences():
+    """d L_sem / d q (the 6 camera parameters, px units) by Dr.Jit AD vs central differences."""
+    import drjit as dr
+    from mitsuface.refine_geometry import L_sem
+    mesh, cam, smp = _sem_setup()
+    rng = np.random.default_rng(3)
+    tgt = smp.pixel + rng.normal(0, 1.5, smp.pixel.shape)
+    v = _f(mesh.vertices)
+    q0 = rng.normal(0, 1.0, 6)
+    for i in range(6):
+        d = np.zeros(6)
+        d[i] = 1.0
+        q = _f(q0)
+        dr.enable_grad(q)
+        dr.backward(L_sem(v, mesh.faces, smp, cam, tgt, q))
+        ad = float(np.dot(np.array(dr.grad(q), np.float64), d))
+        h = 1e-2
+        fd = (float(L_sem(v, mesh.faces, smp, cam, tgt, _f(q0 + h * d))[0])
+              - float(L_sem(v, mesh.faces, smp, cam, tgt, _f(q0 - h * d))[0])) / (2 * h)
+        assert abs(ad - fd) < 1e-2 * abs(fd) + 1e-4, (i, ad, fd)
+        assert abs(fd) > 1e-2, (i, fd)  # every parameter moves the projections
+
+
+def _perturbed_camera_toy(q_true):
+    """Truth geometry = the start mesh (a sphere), four views; view 2's camera is off by the
+    known rigid offset q_true: its sample points come from the wrong camera and its flow is the
+    true camera's projection of them minus their pixel (an oracle L_sem)."""
+    from mitsuface.refine_geometry import RefineView, corrected_camera, sample_points
+    mesh = uv_sphere(16, 20, 0.1)
+    views, truth_cams = [], []
+    for k, yaw in enumerate((0, 70, -70, 180)):
+        true_cam = Camera.orbit(yaw, 15, 0.45, fov_deg=35, width=64, height=64)
+        cam = corrected_camera(true_cam, q_true) if k == 2 else true_cam
+        smp = sample_points(mesh, cam)
+        flow = np.zeros((64, 64, 2), np.float32)
+        flow[smp.pixel[:, 1].astype(int), smp.pixel[:, 0].astype(int)] = \
+            _projections(mesh.vertices, mesh.faces, smp, true_cam) - smp.pixel
+        views.append(RefineView(np.zeros((4, 4, 3), np.float32), cam, np.zeros((64, 64, 3), np.float32),
+                                np.ones((64, 64), bool), flow=flow))
+        truth_cams.append(true_cam)
+    return mesh, views, truth_cams
+
+
+def test_joint_camera_refinement_recovers_a_known_rigid_offset():
+    """The perturbed view's pose error (median / p95 reprojection distance of the mesh vertices
+    vs the true camera) falls by ≥ 80 % / 70 % with camera_lr > 0; with camera_lr = 0 the cameras
+    come back unchanged and the geometry absorbs the offset instead. (The rotation angle falls
+    less: an orbit about the head centre, ω_y with −τ_x in px units, moves a 0.1 m sphere's
+    surface points by ~0.2 px per 0.6° at 64 px, so it is weakly determined; measured 1.15° →
+    0.73° with 150 steps while the reprojection error goes 1.79 → 0.21 px.)"""
+    from mitsuface.refine_geometry import Weights, camera_error, refine_views
+    cam0 = Camera.orbit(-70, 15, 0.45, fov_deg=35, width=64, height=64)
+    q_true = _rigid_offset_q(cam0)
+    mesh, views, truth_cams = _perturbed_camera_toy(q_true)
+    P = mesh.vertices.astype(np.float64)
+    before = camera_error(views[2].camera, truth_cams[2], P)
+    assert before["median_px"] > 1.5 and before["rotation_deg"] > 0.8, before
+    w = Weights(photo=0.0, sem=1.0, edge=1.0, laplace=10.0, lr=1e-3, largesteps=10.0)
+    off = refine_views(mesh, views, 150, w)
+    assert off.camera_q is not None and not off.camera_q.any()
+    assert all(c is vw.camera for c, vw in zip(off.cameras, views))
+    assert "L_camera" not in off.history
+    from dataclasses import replace
+    on = refine_views(mesh, views, 150, replace(w, camera_lr=0.05))
+    after = camera_error(on.cameras[2], truth_cams[2], P)
+    assert after["median_px"] < 0.2 * before["median_px"], (before, after)
+    assert after["p95_px"] < 0.3 * before["p95_px"], (before, after)
+    assert after["rotation_deg"] < before["rotation_deg"], (before, after)
+    assert not on.camera_q[0].any()  # view 0 holds the gauge
+    for k in (1, 3):  # the correct cameras stay put
+        assert camera_error(on.cameras[k], truth_cams[k], P)["median_px"] < 0.3
+    move = lambda r: float(np.linalg.norm(r.mesh.vertices - mesh.vertices, axis=1).mean())  # noqa: E731
+    assert move(on) < 0.5 * move(off), (move(on), move(off))  # the geometry is the truth
+    assert on.history["L_sem"][-1] < 0.5 * off.history["L_sem"][-1]
+    assert len(on.history["L_camera"]) == 150
+
+
+def test_refine_views_camera_arguments_are_checked():
+    from mitsuface.refine_geometry import Weights, refine_views
+    mesh, views, _ = _perturbed_camera_toy(np.zeros(6))
+    with pytest.raises(ValueError, match="camera_fixed 4 is not a view index"):
+        refine_views(mesh, views, 1, Weights(photo=0.0, camera_lr=0.1), camera_fixed=4)
+    with pytest.raises(ValueError, match="camera_lr and camera_prior"):
+        refine_views(mesh, views, 1, Weights(photo=0.0, camera_lr=-1.0))
