@@ -362,8 +362,8 @@ def segment_render(t, mesh: Mesh, camera: Camera, lighting="ambient", spp: int =
     RGB render of ``mesh`` with the template albedo, prior = :func:`render_segmentation`.
 
     §4.2 segments photo and render with the same function so that the two are commensurate:
-    the ray-cast labels show template regions a photo segmentation never finds (the parted
-    lips' ``inner_mouth`` sliver of the neutral template), which no flow can match.
+    the ray-cast labels show template regions exactly as the template has them, which a photo
+    segmentation may draw differently (benchmarks/warp_flow.py compares both as Seg(I^S)).
     lighting: "ambient" or a :class:`~mitsuface.types.LightingSH` (the run's estimate).
     Returns ``((H, W) uint8 labels, source)`` with source "segment_face" or, when no face is
     found on the render (landmarker fails, e.g. profiles), "raycast" (the prior itself).

@@ -85,26 +85,31 @@ FACE_OVAL = (10, 338, 297, 332, 284, 251, 389, 356, 454, 323, 361, 288, 397, 365
              109)
 
 
-#: An ``inner_mouth`` region thinner than this (pixels, a 3×3 opening removes it) is not a
-#: visible mouth interior but the lip line of a closed mouth: it belongs to the lips.
+#: An ``inner_mouth`` region thinner than ``max(MOUTH_MIN_PX, ⌊MOUTH_MIN_FRAC · √(face pixels)⌋)``
+#: pixels is not a visible mouth interior but the lip line of a closed mouth: it belongs to the
+#: lips. √(face area) is 250–320 px for a head filling a 512² photo: 3 px there, 5–7 px at 1024².
 MOUTH_MIN_PX = 3
+MOUTH_MIN_FRAC = 0.011
 
 
-def merge_thin_mouth(seg: np.ndarray, min_px: int = MOUTH_MIN_PX) -> np.ndarray:
+def merge_thin_mouth(seg: np.ndarray, min_px: int | None = None) -> np.ndarray:
     """(H, W) uint8 SEG labels with the parts of ``inner_mouth`` thinner than ``min_px`` relabelled.
 
     Part of the class definition, applied to every label map (photo and render segmentations,
     truth maps through :func:`truth_to_seg`): a mouth opening is ``inner_mouth`` only where it
-    survives a morphological opening with a ``min_px``-square kernel. Thinner pixels (the closed
-    mouth's lip line: 1–2 px at 512², below what a segmentation or a ±0.5 px flow resolves) go to
-    the nearer of upper and lower lip (skin if the map has neither), so the lip line stays the
-    boundary between the two lips. An open mouth (thick interior) is unchanged.
+    survives a morphological opening with a ``min_px``-square kernel (default: scaled with the
+    face, see :data:`MOUTH_MIN_FRAC`). Thinner pixels (the closed mouth's lip line: 1–2 px at
+    512², 2–3 px at 1024², below what a segmentation or a ±0.5 px flow resolves) go to the nearer
+    of upper and lower lip (skin if the map has neither), so the lip line stays the boundary
+    between the two lips. An open mouth (thick interior) is unchanged.
     """
     import cv2
     seg = np.asarray(seg, np.uint8)
     m = seg == 5
     if not m.any():
         return seg
+    if min_px is None:
+        min_px = max(MOUTH_MIN_PX, int(MOUTH_MIN_FRAC * np.sqrt(float((seg > 0).sum()))))
     k = np.ones((min_px, min_px), np.uint8)
     thin = m & ~cv2.morphologyEx(m.astype(np.uint8), cv2.MORPH_OPEN, k,
                                  borderType=cv2.BORDER_CONSTANT, borderValue=0).astype(bool)

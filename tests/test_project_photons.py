@@ -189,3 +189,23 @@ def test_scored_classes_rule():
     assert set(class_iou(seg2, ref2)) == set(both)
     assert mean_class_iou(ref2, ref2, scored_classes(ref2, ref2)) == 1.0
     assert mean_class_iou(seg2, ref2, ["eye_left"]) == 0.0      # missing in the photo: 0
+
+
+def test_merge_thin_mouth_scales_with_the_face():
+    """The lip-line width limit grows with the face: a 4-px line is a lip line on a face of
+    √area 600 px (limit 6 px), an 8-px opening is a mouth; on a small face 4 px is a mouth."""
+    from mitsuface.segment_face import merge_thin_mouth
+    big = np.zeros((640, 640), np.uint8)
+    big[20:620, 20:620] = 1
+    big[300:320, 200:400] = 3
+    big[324:344, 200:400] = 4
+    line = big.copy()
+    line[320:324, 200:400] = 5                                   # 4 px
+    assert not (merge_thin_mouth(line) == 5).any()
+    mouth = big.copy()
+    mouth[316:324, 200:400] = 5                                  # 8 px
+    assert (merge_thin_mouth(mouth) == 5).sum() == (mouth == 5).sum()
+    small = np.zeros((60, 60), np.uint8)
+    small[5:55, 5:55] = 1
+    small[30:34, 10:40] = 5                                      # 4 px on a 50-px face
+    assert (merge_thin_mouth(small) == 5).sum() == (small == 5).sum()
