@@ -97,8 +97,8 @@ def merge_thin_mouth(seg: np.ndarray, min_px: int | None = None) -> np.ndarray:
 
     Part of the class definition, applied to every label map (photo and render segmentations,
     truth maps through :func:`truth_to_seg`): a mouth opening is ``inner_mouth`` only where it
-    survives a morphological opening with a ``min_px``-square kernel (default: scaled with the
-    face, see :data:`MOUTH_MIN_FRAC`). Thinner pixels (the closed mouth's lip line: 1–2 px at
+    survives a morphological opening with a ``min_px``-square kernel (rounded up to odd;
+    default: scaled with the face, see :data:`MOUTH_MIN_FRAC`). Thinner pixels (the closed mouth's lip line: 1–2 px at
     512², 2–3 px at 1024², below what a segmentation or a ±0.5 px flow resolves) go to the nearer
     of upper and lower lip (skin if the map has neither), so the lip line stays the boundary
     between the two lips. An open mouth (thick interior) is unchanged.
@@ -110,7 +110,8 @@ def merge_thin_mouth(seg: np.ndarray, min_px: int | None = None) -> np.ndarray:
         return seg
     if min_px is None:
         min_px = max(MOUTH_MIN_PX, int(MOUTH_MIN_FRAC * np.sqrt(float((seg > 0).sum()))))
-    k = np.ones((min_px, min_px), np.uint8)
+    side = min_px | 1            # odd: OpenCV's opening with an even kernel shifts the region
+    k = np.ones((side, side), np.uint8)
     thin = m & ~cv2.morphologyEx(m.astype(np.uint8), cv2.MORPH_OPEN, k,
                                  borderType=cv2.BORDER_CONSTANT, borderValue=0).astype(bool)
     if not thin.any():
@@ -425,6 +426,7 @@ OUTER_BAND = 0.06
 #: (12 against 18: far eye at −45° 0.675 → 0.722 mean IoU on seeds 1–10, the rest within 0.002;
 #: 9 and 24 measured worse).
 READD_BAND, READD_DIST = 0.03, 12.0
+READD_MIN_LABEL = 2
 
 
 def _readd_features(image_rgb8, fg, labels, scale) -> np.ndarray:
@@ -438,7 +440,7 @@ def _readd_features(image_rgb8, fg, labels, scale) -> np.ndarray:
     """
     import cv2
     band = cv2.dilate(fg.astype(np.uint8), _disk(READD_BAND * scale)).astype(bool) & ~fg
-    cand = band & (labels >= 2)
+    cand = band & (labels >= READD_MIN_LABEL)
     if cand.sum() < 4:
         return fg
     ring = cv2.dilate(fg.astype(np.uint8), _disk(2 * READD_BAND * scale)).astype(bool) & ~fg & ~cand
@@ -685,8 +687,75 @@ REFINE_SHIFT = 0.025
 REFINE_GROUP_SHIFT = {(8,): 0.018, (9,): 0.018}
 
 
+#: :func:`_refine_brows_joint`: largest common shift of the two brows (× √face area) and the
+#: score penalty per px of shift.
+BROW_SHIFT, BROW_PENALTY = 0.035, 0.02
+
+
+def _refine_brows_joint(lab: np.ndarray, seg: np.ndarray, max_shift: float = BROW_SHIFT) -> np.ndarray:
+    """(H, W) uint8 ``seg`` with both brows (6, 7) moved by one common integer shift (dy, dx).
+
+    Their displacement from the photo's brows comes mostly from the head pose of the prior /
+    landmarks, common to both; the far-side brow of a turned face, foreshortened on the
+    outline, has too little contrast of its own to be placed alone. Per brow b, the darkness
+    map d_b = max(L_ref,b − L, 0) (CIELab lightness below the median of the skin in a ring
+    around b; brow hair is darker than skin, the background may be lighter or darker and is
+    excluded as outside the face); the shift maximises Σ_b (mean d_b inside b − mean d_b in a
+    2-px ring around b) − :data:`BROW_PENALTY` |(dy, dx)| within ± ``max_shift`` √area, each
+    brow keeping ≥ :data:`REFINE_INSIDE` of itself inside the face. Pixels a brow leaves become
+    skin; it takes pixels only from skin. lab: (H, W, 3) float32 CIELab of the photo.
+    """
+    import cv2
+    out = seg.copy()
+    h, w = seg.shape
+    face = seg > 0
+    k = max(2, int(round(max_shift * np.sqrt(face.sum()))))
+    brows = []
+    for c in (6, 7):
+        R = out == c
+        if R.sum() < 12:
+            continue
+        ring_ref = cv2.dilate(R.astype(np.uint8), _disk(k + 3)).astype(bool) & (out == 1)
+        if ring_ref.sum() < 12:
+            continue
+        d = np.maximum(np.median(lab[..., 0][ring_ref]) - lab[..., 0], 0.0)
+        d[~face] = 0.0
+        ry, rx = np.nonzero(R)
+        qy, qx = np.nonzero(cv2.dilate(R.astype(np.uint8), _disk(2)).astype(bool) & ~R)
+        brows.append((c, d, ry, rx, qy, qx, REFINE_INSIDE.get((c,), 1.0)))
+    if not brows:
+        return out
+    best, bd = -np.inf, (0, 0)
+    for dy in range(-k, k + 1):
+        for dx in range(-k, k + 1):
+            sc, ok_all = -BROW_PENALTY * np.hypot(dx, dy), True
+            for c, d, ry, rx, qy, qx, min_inside in brows:
+                py, px = ry + dy, rx + dx
+                ok = (py >= 0) & (py < h) & (px >= 0) & (px < w)
+                if ok.mean() < 0.98 or face[py[ok], px[ok]].mean() < min_inside:
+                    ok_all = False
+                    break
+                sy, sx = np.clip(qy + dy, 0, h - 1), np.clip(qx + dx, 0, w - 1)
+                sc += d[py[ok], px[ok]].mean() - d[sy, sx].mean()
+            if ok_all and sc > best:
+                best, bd = sc, (dy, dx)
+    if bd == (0, 0):
+        return out
+    dy, dx = bd
+    moved = np.zeros_like(out)
+    for c, d, ry, rx, qy, qx, _ in brows:
+        py, px = ry + dy, rx + dx
+        ok = (py >= 0) & (py < h) & (px >= 0) & (px < w)
+        moved[py[ok], px[ok]] = c
+        out[ry, rx] = 1
+    take = (moved > 0) & ((out == 1) | np.isin(out, (6, 7)))
+    out[take] = moved[take]
+    return out
+
+
 def refine_features(image_rgb8: np.ndarray, seg: np.ndarray, groups=REFINE_GROUPS,
-                    max_shift: float = REFINE_SHIFT, grabcut_classes=REFINE_GRABCUT) -> np.ndarray:
+                    max_shift: float = REFINE_SHIFT, grabcut_classes=REFINE_GRABCUT,
+                    joint_brows: bool = True) -> np.ndarray:
     """(H, W) uint8 ``seg`` with each brow, eye and the lips moved onto the photo's features.
 
     The region shapes come from the template (landmark mesh / aligned render); their position
@@ -704,6 +773,9 @@ def refine_features(image_rgb8: np.ndarray, seg: np.ndarray, groups=REFINE_GROUP
     face = seg > 0
     kmax = max(2, int(round(max_shift * np.sqrt(face.sum()))))
     lab = cv2.cvtColor(cv2.GaussianBlur(image_rgb8, (0, 0), 1.0), cv2.COLOR_RGB2LAB).astype(np.float32)
+    if joint_brows:
+        out = _refine_brows_joint(lab, out)
+        groups = [g for g in groups if not set(g) & {6, 7}]
     for g in groups:
         R = np.isin(out, g)
         n = int(R.sum())
