@@ -16,7 +16,12 @@ One job, in stages, each written to the run folder ``RUN`` atomically (built in
 * ``refine_k``    :func:`mitsuface.refine_geometry.refine_views` from v^k with every prepared view
                   (E = Σ_views [w L_photo + w L_sem^k] + w L_edge + w L_laplace): the mesh v^{k+1}
                   (PLY, OBJ with UVs), the losses per iteration, renders beside the photos, and the
-                  mesh-validity counts (:mod:`mitsuface.mesh_validity`).
+                  mesh-validity counts (:mod:`mitsuface.mesh_validity`). With [weights]
+                  camera_lr > 0 the extrinsics of every view but the front one are refined
+                  jointly (§4.4); ``refine_k/cameras/<view>.json`` (full-size) are the cameras
+                  after it (the prepared ones when camera_lr = 0) and the start of
+                  ``prepare_{k+1}`` (re-alignment, flow, texture); ``history.json``
+                  ``camera_correction`` the per-view correction (rotation °, translation mm).
 * ``report``      ``log.json`` (config, losses and seconds per iteration, peak memory, validity)
                   and ``summary.json``.
 
@@ -539,15 +544,31 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
                 small[v] = (img, cam, seg > 0)
             t1 = time.perf_counter()
             res = refine_views(mesh, rviews, cfg.iters, weights_of(cfg), spp=cfg.spp,
-                               seed=cfg.seed + 100000 * k)
+                               seed=cfg.seed + 100000 * k, camera_fixed=used.index(cfg.front)
+                               if cfg.front in used else 0)
             refine_s = time.perf_counter() - t1
             _mesh_files(res.mesh, part)
+            # the jointly refined extrinsics (= the prepared cameras when camera_lr = 0), full size
+            (part / "cameras").mkdir()
+            cam_info = {}
+            for j, v in enumerate(used):
+                rc = res.cameras[j]
+                full = Camera(cams[v].K, cams[v].width, cams[v].height, rc.R, rc.t)
+                _json_atomic(part / "cameras" / f"{v}.json", json.loads(full.to_json()))
+                if res.camera_q is not None and res.camera_q[j].any():
+                    from mitsuface.refine_geometry import camera_scales
+                    s_w, s_t = camera_scales(rc)
+                    q = res.camera_q[j]
+                    cam_info[v] = {"q_px": [round(float(x), 4) for x in q],
+                                   "rotation_deg": round(float(np.degrees(np.linalg.norm(q[:3]) * s_w)), 4),
+                                   "translation_mm": round(float(1e3 * np.linalg.norm(q[3:]) * s_t), 3)}
             (part / "renders").mkdir()
             for v in tqdm(used, desc=f"outer {k}: renders", unit="view", leave=False,
                           disable=not progress):
                 img, cam, face = small[v]
                 side_by_side(img, render_view(mesh, textures[v], cam, cfg.render_spp),
-                             render_view(res.mesh, textures[v], cam, cfg.render_spp),
+                             render_view(res.mesh, textures[v], res.cameras[used.index(v)],
+                                         cfg.render_spp),
                              part / "renders" / f"{v}.png", face)
             validity = validity_report(res.mesh, mesh0, pairs0)
             sec = res.history.get("seconds", [])
@@ -557,10 +578,15 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
                 "s_per_iter_median": round(float(np.median(sec[1:] or sec)), 4) if sec else None,
                 "max_vertex_move_mm": round(float(1e3 * np.linalg.norm(
                     res.mesh.vertices - mesh.vertices, axis=1).max()), 4),
-                "validity": validity, "peak_rss_mib": peak_rss_mib()})
+                "validity": validity, "peak_rss_mib": peak_rss_mib(),
+                "camera_correction": cam_info})
             run.finish(stage, time.perf_counter() - t0)
         bar.update()
         mesh = t.mesh.with_vertices(np.load(out / stage / "vertices.npy"))
+        for v in used:  # the next outer iteration starts from the refined cameras
+            f = out / stage / "cameras" / f"{v}.json"
+            if f.is_file():
+                cams[v] = Camera.from_json(f.read_text())
         if stopped(stage):
             return {"stopped_after": stage}
 
@@ -594,6 +620,7 @@ def _log(out: Path, cfg: RefineConfig, state: dict) -> dict:
                       "seconds_per_iter": h["history"].get("seconds", []),
                       "s_per_iter_median": h["s_per_iter_median"], "refine_s": h["refine_s"],
                       "prepare": p["info"], "realign": p["realign"],
+                      "camera_correction": h.get("camera_correction", {}),
                       "mesh": f"refine_{k}/mesh.ply", "mesh_obj": f"refine_{k}/mesh.obj",
                       "renders": sorted(f"refine_{k}/renders/{q.name}"
                                         for q in (out / f"refine_{k}" / "renders").glob("*.png")),

@@ -139,6 +139,9 @@ def test_stopped_run_resumes_from_the_last_finished_stage(run, tmp_path):
     ("[run\nouter = 2\n", ["bad.toml", "TOML"]),
     ("[run]\nsem_exclude = \"ears\"\n", ["bad.toml", "run.sem_exclude"]),
     ("[run]\nsem_exclude = [\"antlers\"]\n", ["sem_exclude", "antlers"]),
+    ("[weights]\ncamera_lr = -0.02\n", ["bad.toml", "camera_lr", ">= 0"]),
+    ("[weights]\ncamera_lr = \"fast\"\n", ["bad.toml", "camera_lr", "wrong type"]),
+    ("[weights]\ncamera_prior = nan\n", ["bad.toml", "camera_prior", "finite"]),
 ])
 def test_bad_config_is_one_line_exit_2(tmp_path, text, words):
     cfg = tmp_path / "bad.toml"
@@ -208,6 +211,37 @@ def test_report_has_error_maps_and_numbers(run, tmp_path):
         img = cv2.imread(str(tmp_path / name))
         assert img is not None and img.std() > 5 and name in html
     assert json.loads((tmp_path / "report.json").read_text())["validity"] == n["validity"]
+
+
+def test_camera_refinement_saves_the_cameras_and_the_next_outer_starts_from_them(run, tmp_path):
+    """[weights] camera_lr > 0 (L_photo on, so the render path of the correction runs too): the
+    front camera is the gauge and stays; the other view's refined camera is saved per outer
+    iteration and is the camera prepare_1 uses (realign_iters = 0 keeps it as is; all views
+    from outer 0 on)."""
+    from mitsuface.camera import Camera
+    subj, out, _ = run
+    cfg = RefineConfig(**{**TINY, "iters": 4, "front_first": False}, weights={"camera_lr": 0.5, "sem": 0.01})
+    refine_capture(subj, tmp_path / "cam", cfg, progress=False, align_run=out / "align")
+    r = tmp_path / "cam"
+    cam = lambda p: Camera.from_json(p.read_text())  # noqa: E731
+    for k in (0, 1):
+        f0, f1 = cam(r / f"prepare_{k}" / "front_camera.json"), cam(r / f"refine_{k}" / "cameras" / "front.json")
+        assert np.array_equal(f0.R, f1.R) and np.array_equal(f0.t, f1.t)
+        a, b = cam(r / f"prepare_{k}" / "left45_camera.json"), cam(r / f"refine_{k}" / "cameras" / "left45.json")
+        assert (a.width, a.height) == (b.width, b.height) and np.array_equal(a.K, b.K)
+        assert np.abs(a.t - b.t).max() > 1e-6 or np.abs(a.R - b.R).max() > 1e-7
+        h = json.loads((r / f"refine_{k}" / "history.json").read_text())
+        assert set(h["camera_correction"]) == {"left45"} and len(h["history"]["L_camera"]) == 4
+        assert 0 < h["camera_correction"]["left45"]["rotation_deg"] < 5
+    nxt = cam(r / "prepare_1" / "left45_camera.json")
+    prev = cam(r / "refine_0" / "cameras" / "left45.json")
+    assert np.allclose(nxt.R, prev.R, atol=1e-12) and np.allclose(nxt.t, prev.t, atol=1e-12)
+    log = json.loads((r / "log.json").read_text())
+    assert "left45" in log["outer"][1]["camera_correction"]
+    # camera_lr = 0 (the fixture run): the saved cameras are the prepared ones
+    for v in ("front", "left45"):
+        a, b = cam(out / "prepare_1" / f"{v}_camera.json"), cam(out / "refine_1" / "cameras" / f"{v}.json")
+        assert np.array_equal(a.R, b.R) and np.array_equal(a.t, b.t)
 
 
 def test_shipped_configs_parse_and_the_default_is_the_builtin():
