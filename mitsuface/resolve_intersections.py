@@ -1,0 +1,267 @@
+"""Remove the self-intersections that geometry refinement (§4.3) adds to the template mesh.
+
+Refinement moves every vertex of the fixed topology (v⁰ → v^k), but the photos constrain only
+the visible skin. The template's internal parts drift with the LargeSteps smoothing: the
+eyeballs, the upper and lower teeth and the tongue (detached shells) and the mouth bag (the
+``mouth_interior`` faces of the main surface). The template itself has them interpenetrating —
+the eyelid margins dip into the eyeballs, the teeth roots pierce the gums — so when a shell and
+its partner surface move differently the intersection curve slides onto other triangles and
+:mod:`mitsuface.mesh_validity` counts *new* pairs against v⁰ (eyeball–eyelid, teeth–mouth bag,
+teeth–tongue on the study runs).
+
+:func:`resolve_intersections` moves these parts as a rig would (the paper's rig transfer moves
+the internal parts with the surrounding skin): each *group* g — one per eyeball, one for the
+mouth (both teeth shells, the tongue and the mouth bag) — gets one rigid motion (R_g, t_g), the
+least-squares (Kabsch) fit of the displacement v⁰ → v^k of its *anchor* skin vertices: for an
+eyeball the eyelid vertices that intersect it in v⁰, for the mouth the seam vertices where the
+bag meets the lips. A vertex i of group g with weight w_i ∈ [0, 1] is placed at
+
+    v_i = v^k_i + w_i · (R_g v⁰_i + t_g − v^k_i),
+
+w = 1 on the shells, on the bag away from the lips (smoothstep over ``blend_radius`` from the
+lip seam) and on the skin anchors. Parts that move by one rigid motion keep exactly the
+intersecting pairs they had in v⁰. Then, at most ``max_iters`` rounds: every face of a remaining
+new pair that is not yet fully rigid joins the group of its partner face (its vertices get
+w = 1), and a new pair of two faces in no group (skin against skin) pulls those vertices a
+quarter of the way back towards v⁰ + the mean displacement of the pair. Skin therefore moves
+only where an intersection asks for it, by the anchor's rigid-fit residual.
+Units: metres (``blend_radius``), vertices (V, 3), faces (F, 3).
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from mitsuface.errors import InputError
+from mitsuface.types import Mesh
+
+#: Template regions of the main surface that photos do not constrain (moved with the mouth).
+BAG_REGIONS = ("mouth_interior",)
+
+
+def _components(faces: np.ndarray, n_vertices: int) -> np.ndarray:
+    """(F,) int component label per face (faces sharing a vertex are connected); the largest
+    component is 0, the detached shells 1, 2, … (ordered by their smallest face index)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    f = np.asarray(faces, np.int64)
+    a = coo_matrix((np.ones(f.size), (np.repeat(np.arange(len(f)), 3), f.ravel())),
+                   shape=(len(f), n_vertices)).tocsr()
+    _, lab = connected_components(a @ a.T, directed=False)
+    big = np.bincount(lab).argmax()
+    lab = np.where(lab == big, -1, lab)
+    _, lab = np.unique(lab, return_inverse=True)        # -1 → 0, the others 1..
+    return lab.astype(np.int64)
+
+
+def _kabsch(p: np.ndarray, q: np.ndarray):
+    """Rigid least-squares fit q ≈ p @ R.T + t; p, q (N, 3) metres. Returns R (3, 3), t (3,)."""
+    cp, cq = p.mean(0), q.mean(0)
+    u, _, vt = np.linalg.svd((p - cp).T @ (q - cq))
+    d = 1.0 if np.linalg.det(vt.T @ u.T) >= 0 else -1.0
+    r = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
+    return r, cq - cp @ r.T
+
+
+def _new_pairs(mesh: Mesh, old: set) -> np.ndarray:
+    """(P, 2) int64 self-intersecting pairs of ``mesh`` that are not in ``old``."""
+    from mitsuface.mesh_validity import self_intersecting_pairs
+    keep = [q for q in self_intersecting_pairs(mesh).tolist() if tuple(q) not in old]
+    return np.asarray(keep, np.int64).reshape(-1, 2)
+
+
+def _smoothstep(x):
+    x = np.clip(x, 0.0, 1.0)
+    return x * x * (3 - 2 * x)
+
+
+def resolve_intersections(mesh: Mesh, start: Mesh, template, start_pairs: np.ndarray | None = None,
+                          blend_radius: float = 0.003, max_iters: int = 30,
+                          mouth_anchor: str = "self") -> tuple[Mesh, dict]:
+    """Return (repaired mesh, info): the refined mesh with its internal parts moved rigidly
+    with the surrounding skin (module docstring) until no new self-intersecting pair is left.
+
+    mesh:  refined mesh v^k, (V, 3) vertices in metres, the template's faces (F, 3).
+    start: start mesh v⁰ (same faces); pairs are "new" and triangles "flipped" against it.
+    template: :class:`~mitsuface.types.Template` whose per-face ``region`` (F,) labels and
+        ``region_names`` give the mouth bag (:data:`BAG_REGIONS`).
+    start_pairs: optional (P, 2) int self-intersecting pairs of ``start`` (``refine_run``
+        saves them as ``start/self_intersecting_pairs.npy``); computed when None.
+    blend_radius: metres, the bag's weight rises from 0 at the lip seam to 1 at this distance.
+    max_iters: bound on the repair rounds (each runs one intersection test, ~0.2–0.5 s on the
+        38k-face MakeHuman head).
+    A mesh without new pairs is returned unchanged (the same object). info (JSON-ready):
+    new_pairs_before/after, flipped_before/after (vs ``start``), iterations, moved_vertices,
+    moved_skin_vertices, max_move_skin_mm, max_move_internal_mm, seconds, groups (per group:
+    anchors, rotation_deg, translation_mm, anchor_rms_mm = rigid-fit residual of the anchors).
+    """
+    from scipy.spatial import cKDTree
+    from mitsuface.mesh_validity import flipped_triangles, self_intersecting_pairs
+    t0 = time.perf_counter()
+    for name, m in (("mesh", mesh), ("start", start)):
+        if not isinstance(m, Mesh):
+            raise InputError(f"resolve_intersections(): {name} must be a Mesh, got "
+                             f"{type(m).__name__}")
+    f = np.asarray(mesh.faces, np.int64)
+    if start.faces.shape != mesh.faces.shape or not np.array_equal(start.faces, mesh.faces):
+        raise InputError(f"resolve_intersections(): mesh and start must share the faces, got "
+                         f"{mesh.faces.shape} and {start.faces.shape}")
+    region = np.asarray(template.region)
+    if region.shape != (len(f),):
+        raise InputError(f"resolve_intersections(): template region labels {region.shape} do "
+                         f"not match the mesh's {len(f)} faces")
+    if not (np.isfinite(mesh.vertices).all() and np.isfinite(start.vertices).all()):
+        raise InputError("resolve_intersections(): non-finite vertices")
+    if mouth_anchor not in ("self", "seam"):
+        raise InputError(f"resolve_intersections(): mouth_anchor must be 'self' or 'seam', got "
+                         f"{mouth_anchor!r}")
+    if max_iters < 0 or not blend_radius > 0:
+        raise InputError(f"resolve_intersections(): need max_iters ≥ 0 and blend_radius > 0, "
+                         f"got {max_iters}, {blend_radius}")
+    V = mesh.n_vertices
+    v0 = np.asarray(start.vertices, np.float64)
+    vk = np.asarray(mesh.vertices, np.float64)
+    p0 = self_intersecting_pairs(start) if start_pairs is None else \
+        np.asarray(start_pairs, np.int64).reshape(-1, 2)
+    old = {tuple(sorted(p)) for p in p0.tolist()}
+
+    new = _new_pairs(mesh, old)
+    info = {"new_pairs_before": int(len(new)),
+            "flipped_before": int(len(flipped_triangles(mesh, start))), "groups": {}}
+    if len(new) == 0:
+        info.update(new_pairs_after=0, flipped_after=info["flipped_before"], iterations=0,
+                    moved_vertices=0, moved_skin_vertices=0, max_move_skin_mm=0.0,
+                    max_move_internal_mm=0.0, seconds=round(time.perf_counter() - t0, 3))
+        return mesh, info
+
+    # ---- parts: detached shells, the mouth bag, skin (everything else on the main surface)
+    comp_f = _components(f, V)
+    names = tuple(template.region_names)
+    bag_f = (comp_f == 0) & np.isin(region, [names.index(n) for n in BAG_REGIONS if n in names])
+    skin_v = np.zeros(V, bool)
+    skin_v[f[(comp_f == 0) & ~bag_f].ravel()] = True
+    bag_v = np.zeros(V, bool)
+    bag_v[f[bag_f].ravel()] = True
+    bag_v &= ~skin_v
+    seam_v = np.zeros(V, bool)
+    seam_v[f[bag_f].ravel()] = True
+    seam_v &= skin_v                                     # where the bag meets the lips
+    shell_v = [np.unique(f[comp_f == c]) for c in range(1, int(comp_f.max()) + 1)]
+    # a shell in start pairs with the bag belongs to the mouth group; the others (eyeballs) are
+    # groups of their own, anchored on the skin they intersect in v⁰
+    group = np.full(V, -1)
+    weight = np.zeros(V)
+    anchors, gnames = [], []
+    mouth = None
+    for c, idx in enumerate(shell_v, start=1):
+        partners = [b if comp_f[a] == c else a for a, b in p0.tolist()
+                    if (comp_f[a] == c) != (comp_f[b] == c)]
+        partners = np.asarray(partners, np.int64)
+        if not len(partners):                         # touches nothing: own group, mean motion
+            group[idx] = len(anchors)
+            anchors.append(np.zeros(0, np.int64))
+            gnames.append(f"shell{c}")
+        elif bag_f[partners].any():
+            if mouth is None:
+                mouth = len(anchors)
+                anchors.append(np.nonzero(seam_v)[0])
+                gnames.append("mouth")
+            group[idx] = mouth
+        else:
+            g = len(anchors)
+            a = np.unique(f[partners[comp_f[partners] == 0]])
+            a = a[skin_v[a]]
+            anchors.append(a)
+            gnames.append(f"shell{c}")
+            group[idx] = g
+            group[a] = g
+            weight[a] = 1.0
+        weight[idx] = 1.0
+    if mouth is not None and bag_v.any() and seam_v.any():
+        d = cKDTree(v0[seam_v]).query(v0[bag_v])[0]
+        group[bag_v] = mouth
+        weight[bag_v] = _smoothstep(d / blend_radius)
+    if mouth is not None and mouth_anchor == "self":
+        anchors[mouth] = np.nonzero((group == mouth) & (weight >= 1))[0]
+    motions = []
+    for g, a in enumerate(anchors):
+        if len(a) >= 3:
+            R, tr = _kabsch(v0[a], vk[a])
+        else:                                           # no anchors: keep the mean shell motion
+            idx = group == g
+            R, tr = np.eye(3), (vk[idx] - v0[idx]).mean(0)
+        motions.append((R, tr))
+        res = v0[a] @ R.T + tr - vk[a] if len(a) else np.zeros((0, 3))
+        ang = float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
+        cen = v0[group == g].mean(0)
+        info["groups"][gnames[g]] = {
+            "anchors": int(len(a)), "rotation_deg": round(ang, 4),
+            "translation_mm": round(float(np.linalg.norm(cen @ R.T + tr - cen)) * 1e3, 4),
+            "anchor_rms_mm": round(float(np.sqrt((res ** 2).sum(1).mean())) * 1e3, 4) if len(a)
+            else None}
+    rigid = np.zeros((V, 3))
+    for g, (R, tr) in enumerate(motions):
+        idx = group == g
+        rigid[idx] = v0[idx] @ R.T + tr
+    back = np.zeros(V)                                   # skin pulled back towards v⁰ (fallback)
+    back_target = vk.copy()
+
+    def place():
+        v = vk + weight[:, None] * (rigid - vk)
+        return v + back[:, None] * (back_target - v)
+
+    flip_k = set(flipped_triangles(mesh, start).tolist())
+
+    def problems(m):
+        """New pairs (P, 2) and faces flipped by the repair (not by refinement), as (x, x)."""
+        fl = [x for x in flipped_triangles(m, start).tolist() if x not in flip_k]
+        return np.concatenate([_new_pairs(m, old), np.asarray(fl, np.int64).reshape(-1, 1)
+                               .repeat(2, 1)])
+
+    def join(x, y) -> bool:
+        """Face x joins a group (its own vertices' or face y's); False if it cannot."""
+        vx = f[x]
+        if (weight[vx] >= 1).all() and (group[vx] >= 0).all():
+            return False
+        g = group[vx][group[vx] >= 0]
+        if not len(g):
+            g = group[f[y]][group[f[y]] >= 0]
+        if not len(g):
+            return False
+        g = int(g[0])
+        free = group[vx] < 0
+        R, tr = motions[g]
+        rigid[vx[free]] = v0[vx[free]] @ R.T + tr
+        group[vx[free]] = g
+        weight[vx[group[vx] == g]] = 1.0
+        return True
+
+    cur = mesh.with_vertices(place())
+    bad = problems(cur)
+    it = 0
+    while len(bad) and it < max_iters:
+        it += 1
+        fixed_v = (weight >= 1) & (group >= 0)           # rigid before this round
+        for a, b in bad.tolist():
+            stuck = fixed_v[f[a]].all() and fixed_v[f[b]].all()
+            grouped = (group[f[a]] >= 0).any() or (group[f[b]] >= 0).any()
+            if stuck or not grouped:                     # skin against skin (or stuck): pull
+                vx = np.unique(f[[a, b]])                # its skin back towards v⁰ + mean shift
+                vx = vx[skin_v[vx]]
+                back_target[vx] = v0[vx] + (vk[vx] - v0[vx]).mean(0)
+                back[vx] = np.minimum(back[vx] + 0.25, 1.0)
+            else:
+                join(a, b)
+                join(b, a)
+        cur = mesh.with_vertices(place())
+        bad = problems(cur)
+    new = _new_pairs(cur, old)
+    d = np.linalg.norm(np.asarray(cur.vertices, np.float64) - vk, axis=1)
+    info.update(new_pairs_after=int(len(new)),
+                flipped_after=int(len(flipped_triangles(cur, start))), iterations=it,
+                moved_vertices=int((d > 0).sum()), moved_skin_vertices=int((d[skin_v] > 0).sum()),
+                max_move_skin_mm=round(float(d[skin_v].max(initial=0)) * 1e3, 4),
+                max_move_internal_mm=round(float(d[~skin_v].max(initial=0)) * 1e3, 4),
+                seconds=round(time.perf_counter() - t0, 3))
+    return cur, info
