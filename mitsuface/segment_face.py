@@ -45,10 +45,12 @@ Method (:func:`segment_face`), the same for photos and renders so that the two a
    are kept inside the new silhouette. When both landmarks and a prior are given, the landmark
    path is used with the prior in place of the template projection (weight
    :data:`PRIOR_FUSE_WEIGHT` in the fusion).
-5. **Feature refinement** (:func:`refine_features`): each brow and eye region is shifted
-   rigidly (a few px) onto the photo's local contrast against skin, then the eyes are re-cut by
-   a local GrabCut (sclera/iris against skin); the lips are shifted vertically onto the photo's
-   mouth line, a thin dark line (:func:`align_lips`).
+5. **Feature refinement** (:func:`refine_features`): the two brows are shifted rigidly by one
+   common shift (a few px) onto the photo's darker brow hair (:func:`_refine_brows_joint`: the
+   pose error is common to both, the far-side brow of a turned face is too foreshortened to be
+   placed alone); each eye region is shifted rigidly onto the local contrast against skin,
+   then re-cut by a local GrabCut (sclera/iris against skin); the lips are shifted vertically
+   onto the photo's mouth line, a thin dark line (:func:`align_lips`).
 0. **Mirror check** (before all of this, when landmarks are given,
    :func:`mirror_check_landmarks`): MediaPipe also runs on the mirrored photo; when its
    landmarks, mapped back, imply a clearly larger head turn on the same side, they replace the
@@ -426,7 +428,6 @@ OUTER_BAND = 0.06
 #: (12 against 18: far eye at −45° 0.675 → 0.722 mean IoU on seeds 1–10, the rest within 0.002;
 #: 9 and 24 measured worse).
 READD_BAND, READD_DIST = 0.03, 12.0
-READD_MIN_LABEL = 2
 
 
 def _readd_features(image_rgb8, fg, labels, scale) -> np.ndarray:
@@ -440,7 +441,7 @@ def _readd_features(image_rgb8, fg, labels, scale) -> np.ndarray:
     """
     import cv2
     band = cv2.dilate(fg.astype(np.uint8), _disk(READD_BAND * scale)).astype(bool) & ~fg
-    cand = band & (labels >= READD_MIN_LABEL)
+    cand = band & (labels >= 2)
     if cand.sum() < 4:
         return fg
     ring = cv2.dilate(fg.astype(np.uint8), _disk(2 * READD_BAND * scale)).astype(bool) & ~fg & ~cand
@@ -756,10 +757,14 @@ def _refine_brows_joint(lab: np.ndarray, seg: np.ndarray, max_shift: float = BRO
 def refine_features(image_rgb8: np.ndarray, seg: np.ndarray, groups=REFINE_GROUPS,
                     max_shift: float = REFINE_SHIFT, grabcut_classes=REFINE_GRABCUT,
                     joint_brows: bool = True) -> np.ndarray:
-    """(H, W) uint8 ``seg`` with each brow, eye and the lips moved onto the photo's features.
+    """(H, W) uint8 ``seg`` with each brow and eye moved onto the photo's features.
 
     The region shapes come from the template (landmark mesh / aligned render); their position
-    is a few pixels off on a turned face. Per group: the contrast map f = CIELab distance from
+    is a few pixels off on a turned face. ``joint_brows``: the brows are first moved together
+    by :func:`_refine_brows_joint` and left out of ``groups`` (seeds 1–10, pipeline prior,
+    far brow at +45°/−45° 0.595/0.663 → 0.699/0.662 mean IoU, near brows 0.759/0.812 →
+    0.811/0.822, front within 0.007, against each brow alone with the contrast below).
+    Per group: the contrast map f = CIELab distance from
     the local skin colour (median over the skin pixels in a ring around the group); the region
     is shifted rigidly (integer px within ± ``max_shift`` √area) to maximise mean f inside minus
     mean f in a 2-px ring around it, staying inside the face. Pixels it leaves become skin;

@@ -37,7 +37,9 @@ def _load(capture, view):
 
 def test_truth_to_seg_mapping():
     lab = np.array([[0, 1, 2, 10, 11, 255, 5, 9]], np.uint8)
-    assert truth_to_seg(lab, REGION_NAMES).tolist() == [[1, 0, 2, 1, 0, 0, 5, 9]]
+    assert truth_to_seg(lab, REGION_NAMES, merge_thin=False).tolist() == [[1, 0, 2, 1, 0, 0, 5, 9]]
+    # a 1-px mouth interior is a closed mouth's lip line (merge_thin_mouth): no lips here → skin
+    assert truth_to_seg(lab, REGION_NAMES).tolist() == [[1, 0, 2, 1, 0, 0, 1, 9]]
 
 
 def test_front_view_against_truth(capture):
@@ -199,3 +201,26 @@ def test_align_lips_moves_onto_mouth_line():
     assert abs((ys3.max() + ys4.min()) / 2 - 118.5) <= 1, (ys3.max(), ys4.min())   # was 6 px off
     assert (out == 3).sum() == (seg == 3).sum() and (out == 4).sum() == (seg == 4).sum()
     assert set(np.unique(out)) == {1, 3, 4}
+
+
+def test_brows_moved_together_onto_dark_hair():
+    """Two brows drawn 4 px too low and 3 px too far right on a flat skin patch are moved onto
+    the dark brow hair by one common shift; the far-side brow, without contrast of its own
+    here, is moved with the clear one (alone it would stay where it is)."""
+    from mitsuface.segment_face import refine_features
+    h = w = 240
+    img = np.full((h, w, 3), (200, 150, 120), np.uint8)
+    img[80:88, 50:100] = (70, 45, 35)                  # clear brow (subject's right)
+    seg = np.zeros((h, w), np.uint8)
+    seg[30:220, 30:210] = 1
+    seg[84:92, 53:103] = 7
+    seg[84:92, 153:178] = 6
+    alone = refine_features(img, seg, grabcut_classes=(), joint_brows=False)
+    assert ((alone == 6) == (seg == 6)).all()
+    out = refine_features(img, seg, grabcut_classes=())
+    for c, (y0, x0, x1) in {7: (80, 50, 100), 6: (80, 150, 175)}.items():
+        ys, xs = np.nonzero(out == c)
+        assert (ys.min(), xs.min(), xs.max() + 1) == (y0, x0, x1), (c, ys.min(), xs.min())
+    assert ((out == 6) | (out == 7)).sum() == ((seg == 6) | (seg == 7)).sum()
+    left = (np.isin(seg, (6, 7))) & ~np.isin(out, (6, 7))
+    assert (out[left] == 1).all()                      # pixels the brows leave become skin
