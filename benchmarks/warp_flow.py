@@ -37,7 +37,7 @@ VIEWS = ("front", "left45", "right45")
 
 def stats(x) -> dict:
     x = np.asarray(x, np.float64)
-    return {"median": float(np.median(x)), "p90": float(np.percentile(x, 90)),
+    return {"mean": float(x.mean()), "median": float(np.median(x)), "p90": float(np.percentile(x, 90)),
             "min": float(x.min()), "max": float(x.max()), "n": int(x.size)}
 
 
@@ -192,12 +192,11 @@ def photo_vs_render(seeds, size: int, spp: int, work: str, params: dict,
                           "per_class_median": {c: float(np.median([r[name]["per_class"][c] for r in rk
                                                                    if c in r[name]["per_class"]]))
                                                for c in SEG_CLASSES[1:]
-                                               if any(c in r[name]["per_class"] for r in rk)}}
+                                               if any(c in r[name]["per_class"] for r in rk)},
+                          "per_class_views": {c: sum(c in r[name]["per_class"] for r in rk)
+                                              for c in SEG_CLASSES[1:]}}
             if name != "before":
                 summ[name]["time_s"] = stats([r[name]["time_s"] for r in rk])
-        summ["excluded_class_counts"] = {
-            c: sum(1 for r in rk if c in r["before"]["per_class"] and c not in r["scored_classes"])
-            for c in SEG_CLASSES[1:]}
         res[key] = summ
     res["note"] = ("mean IoU = mean over project_photons.scored_classes: every non-background "
                    "class present in Seg(I^R) or Seg(I^S) (one map lacking it scores 0); the closed "
