@@ -78,7 +78,8 @@ def _smoothstep(x):
 
 def resolve_intersections(mesh: Mesh, start: Mesh, template, start_pairs: np.ndarray | None = None,
                           blend_radius: float = 0.003, max_iters: int = 30,
-                          mouth_anchor: str = "self") -> tuple[Mesh, dict]:
+                          mouth_anchor: str = "self", skin_blend: float = 0.002,
+                          anchor_radius: float = 0.005) -> tuple[Mesh, dict]:
     """Return (repaired mesh, info): the refined mesh with its internal parts moved rigidly
     with the surrounding skin (module docstring) until no new self-intersecting pair is left.
 
@@ -116,6 +117,8 @@ def resolve_intersections(mesh: Mesh, start: Mesh, template, start_pairs: np.nda
     if mouth_anchor not in ("self", "seam"):
         raise InputError(f"resolve_intersections(): mouth_anchor must be 'self' or 'seam', got "
                          f"{mouth_anchor!r}")
+    if skin_blend < 0:
+        raise InputError(f"resolve_intersections(): skin_blend must be ≥ 0, got {skin_blend}")
     if max_iters < 0 or not blend_radius > 0:
         raise InputError(f"resolve_intersections(): need max_iters ≥ 0 and blend_radius > 0, "
                          f"got {max_iters}, {blend_radius}")
@@ -154,13 +157,15 @@ def resolve_intersections(mesh: Mesh, start: Mesh, template, start_pairs: np.nda
     weight = np.zeros(V)
     anchors, gnames = [], []
     mouth = None
+    skin_groups = []
     for c, idx in enumerate(shell_v, start=1):
         partners = [b if comp_f[a] == c else a for a, b in p0.tolist()
                     if (comp_f[a] == c) != (comp_f[b] == c)]
         partners = np.asarray(partners, np.int64)
-        if not len(partners):                         # touches nothing: own group, mean motion
+        if not len(partners):                         # touches nothing: follow the skin near it
             group[idx] = len(anchors)
-            anchors.append(np.zeros(0, np.int64))
+            near = cKDTree(v0[idx]).query(v0[skin_v], distance_upper_bound=anchor_radius)[0]
+            anchors.append(np.nonzero(skin_v)[0][np.isfinite(near)])
             gnames.append(f"shell{c}")
         elif bag_f[partners].any():
             if mouth is None:
@@ -177,6 +182,7 @@ def resolve_intersections(mesh: Mesh, start: Mesh, template, start_pairs: np.nda
             group[idx] = g
             group[a] = g
             weight[a] = 1.0
+            skin_groups.append(g)
         weight[idx] = 1.0
     if mouth is not None and bag_v.any() and seam_v.any():
         d = cKDTree(v0[seam_v]).query(v0[bag_v])[0]
@@ -201,9 +207,36 @@ def resolve_intersections(mesh: Mesh, start: Mesh, template, start_pairs: np.nda
             "anchor_rms_mm": round(float(np.sqrt((res ** 2).sum(1).mean())) * 1e3, 4) if len(a)
             else None}
     rigid = np.zeros((V, 3))
+    skin_tree = cKDTree(v0[skin_v])
+    skin_ids = np.nonzero(skin_v)[0]
+
+    def grow(vx, g):
+        """Vertices vx (free or of group g) move rigidly with group g (w = 1); free skin within
+        skin_blend of them follows with w = smoothstep(1 − d / skin_blend), so no step in w."""
+        vx = vx[(group[vx] < 0) | (group[vx] == g)]
+        group[vx] = g
+        weight[vx] = 1.0
+        if skin_blend > 0 and len(vx):
+            d, j = skin_tree.query(v0[vx], k=64, distance_upper_bound=skin_blend)
+            ok = np.isfinite(d)
+            nb, dn = skin_ids[j[ok]], d[ok]
+            keep = (group[nb] < 0) | (group[nb] == g)
+            nb, dn = nb[keep], dn[keep]
+            w = _smoothstep(1.0 - dn / skin_blend)
+            order = np.argsort(-w)                       # largest weight per vertex wins
+            nb, w = nb[order], w[order]
+            nb, first = np.unique(nb, return_index=True)
+            group[nb] = g
+            weight[nb] = np.maximum(weight[nb], w[first])
+            vx = np.union1d(vx, nb)
+        R, tr = motions[g]
+        rigid[vx] = v0[vx] @ R.T + tr
+
     for g, (R, tr) in enumerate(motions):
         idx = group == g
         rigid[idx] = v0[idx] @ R.T + tr
+    for g in skin_groups:
+        grow(anchors[g], g)
     back = np.zeros(V)                                   # skin pulled back towards v⁰ (fallback)
     back_target = vk.copy()
 
@@ -229,12 +262,7 @@ def resolve_intersections(mesh: Mesh, start: Mesh, template, start_pairs: np.nda
             g = group[f[y]][group[f[y]] >= 0]
         if not len(g):
             return False
-        g = int(g[0])
-        free = group[vx] < 0
-        R, tr = motions[g]
-        rigid[vx[free]] = v0[vx[free]] @ R.T + tr
-        group[vx[free]] = g
-        weight[vx[group[vx] == g]] = 1.0
+        grow(vx, int(g[0]))
         return True
 
     cur = mesh.with_vertices(place())
