@@ -212,24 +212,30 @@ def resolve_intersections(mesh: Mesh, start: Mesh, template, start_pairs: np.nda
 
     def grow(vx, g):
         """Vertices vx (free or of group g) move rigidly with group g (w = 1); free skin within
-        skin_blend of them follows with w = smoothstep(1 − d / skin_blend), so no step in w."""
+        r_i = 4 |R_g v⁰_i + t_g − v^k_i| (clipped to [1, 3] · skin_blend) of vertex i follows with
+        w = smoothstep(1 − d / r_i), so w has no step (the skin strain stays ≲ 1/4 for jumps
+        up to 1.5 skin_blend)."""
         vx = vx[(group[vx] < 0) | (group[vx] == g)]
         group[vx] = g
         weight[vx] = 1.0
+        R, tr = motions[g]
         if skin_blend > 0 and len(vx):
-            d, j = skin_tree.query(v0[vx], k=64, distance_upper_bound=skin_blend)
-            ok = np.isfinite(d)
-            nb, dn = skin_ids[j[ok]], d[ok]
+            jump = np.linalg.norm(v0[vx] @ R.T + tr - vk[vx], axis=1)
+            rad = np.clip(4.0 * jump, skin_blend, 3.0 * skin_blend)
+            lists = skin_tree.query_ball_point(v0[vx], rad)
+            nb = np.concatenate([np.asarray(l, np.int64) for l in lists])
+            src = np.repeat(np.arange(len(vx)), [len(l) for l in lists])
+            nb = skin_ids[nb]
+            dn = np.linalg.norm(v0[nb] - v0[vx[src]], axis=1)
+            w = _smoothstep(1.0 - dn / rad[src])
             keep = (group[nb] < 0) | (group[nb] == g)
-            nb, dn = nb[keep], dn[keep]
-            w = _smoothstep(1.0 - dn / skin_blend)
+            nb, w = nb[keep], w[keep]
             order = np.argsort(-w)                       # largest weight per vertex wins
             nb, w = nb[order], w[order]
             nb, first = np.unique(nb, return_index=True)
             group[nb] = g
             weight[nb] = np.maximum(weight[nb], w[first])
             vx = np.union1d(vx, nb)
-        R, tr = motions[g]
         rigid[vx] = v0[vx] @ R.T + tr
 
     for g, (R, tr) in enumerate(motions):
@@ -265,6 +271,28 @@ def resolve_intersections(mesh: Mesh, start: Mesh, template, start_pairs: np.nda
         grow(vx, int(g[0]))
         return True
 
+    def pull(vx):
+        """Skin vertices vx go a quarter of the way (more each round) back to v⁰ + their mean
+        displacement; free skin within skin_blend follows with a smoothstep falloff."""
+        vx = vx[skin_v[vx]]
+        if not len(vx):
+            return
+        shift = (vk[vx] - v0[vx]).mean(0)
+        nb, w = vx, np.ones(len(vx))
+        if skin_blend > 0:
+            d, j = skin_tree.query(v0[vx], k=64, distance_upper_bound=skin_blend)
+            ok = np.isfinite(d)
+            nb = np.concatenate([vx, skin_ids[j[ok]]])
+            w = np.concatenate([w, _smoothstep(1.0 - d[ok] / skin_blend)])
+            order = np.argsort(-w)
+            nb, w = nb[order], w[order]
+            nb, first = np.unique(nb, return_index=True)
+            w = w[first]
+            keep = group[nb] < 0
+            nb, w = nb[keep], w[keep]
+        back_target[nb] = v0[nb] + shift
+        back[nb] = np.minimum(back[nb] + 0.25 * w, 1.0)
+
     cur = mesh.with_vertices(place())
     bad = problems(cur)
     it = 0
@@ -275,10 +303,7 @@ def resolve_intersections(mesh: Mesh, start: Mesh, template, start_pairs: np.nda
             stuck = fixed_v[f[a]].all() and fixed_v[f[b]].all()
             grouped = (group[f[a]] >= 0).any() or (group[f[b]] >= 0).any()
             if stuck or not grouped:                     # skin against skin (or stuck): pull
-                vx = np.unique(f[[a, b]])                # its skin back towards v⁰ + mean shift
-                vx = vx[skin_v[vx]]
-                back_target[vx] = v0[vx] + (vk[vx] - v0[vx]).mean(0)
-                back[vx] = np.minimum(back[vx] + 0.25, 1.0)
+                pull(np.unique(f[[a, b]]))               # its skin back towards v⁰ + mean shift
             else:
                 join(a, b)
                 join(b, a)
