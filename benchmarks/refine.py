@@ -22,6 +22,11 @@ region. Runs are resumable (a finished run is read back, not recomputed).
 SEM_LARGESTEPS preset (scenes/refine_sem_largesteps.toml, refined at 192 px) from the existing
 alignment runs, with truth cameras and/or truth segmentations substituted (DIAGNOSTIC ONLY, see
 :func:`sem_diag`) → refine.json "sem_largesteps_pipeline_diag" (the rest of the file kept).
+
+``python benchmarks/refine.py --camera-diag --seeds 21,22 --size 256 --texture-size 512
+[--camera-lr 0.05]``: the same setting with the joint camera refinement off vs on
+(:func:`camera_diag`; variants "aligned_truth_seg" and "aligned") → refine.json
+"camera_refine_diag".
 """
 from __future__ import annotations
 
@@ -280,6 +285,138 @@ def sem_diag(a) -> None:
             print(f"seed {seed} {name}: {msg}", flush=True)
 
 
+CAM_KEY = "camera_refine_diag"
+
+
+def camera_errors(run: Path, capture: Path) -> dict:
+    """Camera error vs the truth of a finished refine run, per view (px at the capture size,
+    degrees, mm; :func:`mitsuface.refine_geometry.camera_error` over all mesh vertices).
+
+    The truth cameras (``truth/views.json``) are moved into the frame of the mesh the cameras
+    belong to by the evaluation's rigid map of that mesh onto the truth (``geometry_errors``, ICP
+    on the face crop): ``before`` = the alignment poses (``align/poses``) with the start mesh v⁰,
+    ``outer`` = per outer iteration k the cameras after refine_k (``refine_k/cameras``, else the
+    prepared ``prepare_k`` cameras: runs without camera refinement) with that iteration's mesh;
+    ``after_in_start_frame`` = the last cameras in v⁰'s frame with v⁰'s vertices (the camera
+    motion alone, not mixed with the mesh's deformation and its ICP frame)."""
+    from mitsuface.camera import Camera
+    from mitsuface.evaluate import geometry_errors, load_mesh_file
+    from mitsuface.refine_geometry import camera_error
+    truth = capture / "truth"
+    tv = json.loads((truth / "views.json").read_text())
+    tmesh = load_mesh_file(truth / "mesh.ply")
+
+    def frame(mesh_file):
+        m = load_mesh_file(mesh_file)
+        ge = geometry_errors(m, tmesh)
+        return m.vertices.astype(np.float64), np.asarray(ge.R, np.float64), np.asarray(ge.t, np.float64)
+
+    frames = {}
+
+    def errs(cams: dict, mesh_file):
+        if mesh_file not in frames:
+            frames[mesh_file] = frame(mesh_file)
+        P, R, t = frames[mesh_file]
+        out = {}
+        for v, c in cams.items():
+            ct = Camera.from_json(tv[v]["camera"])
+            ct = Camera(ct.K, ct.width, ct.height, ct.R @ R, ct.R @ t + ct.t)
+            out[v] = camera_error(c, ct, P)
+        return out
+    log = json.loads((run / "log.json").read_text())
+    views = log["views"]
+    before = errs({v: Camera.from_json((run / "align" / "poses" / f"{v}.json").read_text())
+                   for v in views}, run / "start" / "mesh.ply")
+    outer = []
+    for o in log["outer"]:
+        k = o["outer"]
+        cams = {}
+        for v in o["views"]:
+            f = run / f"refine_{k}" / "cameras" / f"{v}.json"
+            cams[v] = Camera.from_json((f if f.is_file() else run / f"prepare_{k}" / f"{v}_camera.json").read_text())
+        outer.append(errs(cams, run / o["mesh"]))
+    return {"before": before, "outer": outer, "after": outer[-1],
+            "after_in_start_frame": errs(cams, run / "start" / "mesh.ply")}
+
+
+def camera_diag(a) -> None:
+    """Joint camera refinement (refine_geometry ``Weights.camera_lr``) in the --sem-diag setting:
+    for each subject and each of ``--diag-variants`` (default "aligned" = the pipeline as is, and
+    "aligned_truth_seg" = aligned cameras + truth segmentations), the SEM_LARGESTEPS preset once
+    with camera_lr = 0 and once with ``--camera-lr``, from the existing alignment runs (no
+    re-alignment of the capture); face-crop errors, flipped triangles, seconds, and the camera
+    error vs the truth before / after (:func:`camera_errors`). Written to refine.json CAM_KEY."""
+    import tomllib
+    from mitsuface.cli import _parse_seeds
+    base = tomllib.loads((REPO / "scenes" / "refine_sem_largesteps.toml").read_text())
+    run_over = {"size": a.refine_size or 192, "texture_size": a.texture_size, "render_spp": 4}
+    if a.outer_diag:
+        run_over["outer"] = a.outer_diag
+    root = RUNS / "camera_diag"
+    data = json.loads(OUT.read_text()) if OUT.is_file() else {}
+    res = data.get(CAM_KEY) or {"runs": []}
+    res.update({"config": "scenes/refine_sem_largesteps.toml", "run_overrides": run_over,
+                "capture_size": a.size, "code": _code_state(), "align_source": a.align_tag,
+                "camera_lr": a.camera_lr,
+                "note": "camera_lr = 0 vs > 0, everything else the preset; camera errors in px at "
+                        "the capture size (256), truth cameras moved into each mesh's frame by the "
+                        "evaluation's ICP map (benchmarks/refine.py camera_errors); timings under "
+                        "load (2 cores shared with other agents; loadavg per run)"})
+    for seed in _parse_seeds(a.seeds):
+        capture = CAPTURES / f"seed{seed:04d}_{a.size}"
+        src = RUNS / a.align_tag / "full" / f"seed{seed:04d}" / "align"
+        if not (src / "summary.json").is_file():
+            print(f"seed {seed}: no finished alignment run at {src}; skipped", flush=True)
+            continue
+        for name in a.diag_variants.split(","):
+            cams, seg, realign, views = DIAG_VARIANTS[name]
+            for lr in (0.0, a.camera_lr):
+                cfgd = json.loads(json.dumps(base))
+                cfgd["run"].update(run_over)
+                cfgd["weights"]["camera_lr"] = lr
+                if views is not None:
+                    cfgd["run"]["views"] = views
+                if realign is not None:
+                    cfgd["align"]["realign_iters"] = realign
+                tag = f"{name}_cam{lr:g}"
+                cfg = root / tag / "refine.toml"
+                cfg.parent.mkdir(parents=True, exist_ok=True)
+                cfg.write_text("\n".join(f"[{t}]\n" + "\n".join(f"{k} = {_toml_value(v)}"
+                                                                  for k, v in b.items())
+                                         for t, b in cfgd.items()) + "\n")
+                align = src if (cams, seg) == ("aligned", "photo") else diag_align_run(
+                    src, capture, RUNS / "sem_diag" / "align" / f"seed{seed:04d}_{cams}_{seg}", cams, seg)
+                run = root / tag / f"seed{seed:04d}"
+                load0 = os.getloadavg()
+                rec = run_variant(capture, run, cfg, align)
+                rec.update({"seed": seed, "variant": name, "camera_lr": lr, "cameras": cams,
+                            "seg_photo": seg, "realign_iters": cfgd["align"]["realign_iters"],
+                            "views": cfgd["run"]["views"], "run": str(run.relative_to(REPO)),
+                            "loadavg_before": [round(x, 2) for x in load0],
+                            "loadavg_after": [round(x, 2) for x in os.getloadavg()]})
+                if "after" in rec:
+                    rec["camera_error"] = camera_errors(run, capture)
+                    log = json.loads((run / "log.json").read_text())
+                    rec["camera_correction"] = [o.get("camera_correction", {}) for o in log["outer"]]
+                res["runs"] = [r for r in res["runs"] if not (r["seed"] == seed and r["variant"] == name
+                                                              and r["camera_lr"] == lr)]
+                res["runs"].append(rec)
+                data = json.loads(OUT.read_text()) if OUT.is_file() else {}
+                data[CAM_KEY] = res
+                OUT.write_text(json.dumps(data, indent=1))
+                if "error" in rec:
+                    msg = rec["error"]
+                else:
+                    ce = rec["camera_error"]
+                    msg = (f"median {rec['before']['median_mm']} -> "
+                           + " -> ".join(str(o["geometry"]["median_mm"]) for o in rec["outer"])
+                           + f" mm, flipped {rec['validity']['flipped_triangles']}, "
+                           f"{rec['seconds_total']} s, {rec['s_per_iter_median']} s/it; camera px "
+                           + ", ".join(f"{v} {ce['before'][v]['median_px']}->{ce['after'][v]['median_px']}"
+                                       for v in ce["after"]))
+                print(f"seed {seed} {name} camera_lr {lr:g}: {msg}", flush=True)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seeds", default="21-25")
@@ -298,7 +435,14 @@ def main():
     ap.add_argument("--align-tag", default="s256_r192_o2_i8",
                     help="--sem-diag: reuse runs/bench/refine/<tag>/full/seedNNNN/align")
     ap.add_argument("--outer-diag", type=int, default=None, help="--sem-diag: [run] outer")
+    ap.add_argument("--camera-diag", action="store_true",
+                    help="--sem-diag setting with the joint camera refinement off vs on (camera_diag)")
+    ap.add_argument("--camera-lr", type=float, default=0.05, help="--camera-diag: [weights] camera_lr")
     a = ap.parse_args()
+    if a.camera_diag:
+        if a.diag_variants == ",".join(DIAG_VARIANTS):
+            a.diag_variants = "aligned_truth_seg,aligned"
+        return camera_diag(a)
     if a.sem_diag:
         return sem_diag(a)
     from mitsuface.cli import _parse_seeds
