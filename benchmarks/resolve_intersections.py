@@ -1,8 +1,9 @@
 """resolve_intersections on existing refine runs: new self-intersecting pairs, flipped triangles
 and face-crop scan-to-mesh error against the truth, before and after the repair.
 
-For each run folder (default: the sem_diag study runs with 0 flips or the truth inputs, see
-RUNS) the final outer iteration's mesh (``refine_K/vertices.npy``, K the largest) is repaired
+For each run folder (default RUNS: the sem_diag study runs — truth cameras + truth
+segmentation, and runs without the 90° views — and the scenes/refine.toml "full" runs at 256 px,
+which also have flipped triangles) the final outer iteration's mesh (``refine_K/vertices.npy``, K the largest) is repaired
 against ``start/`` (v⁰ and its saved self-intersecting pairs) with
 :func:`mitsuface.resolve_intersections.resolve_intersections` (default settings). Counts come
 from :func:`mitsuface.mesh_validity.validity_report`; errors from
@@ -32,7 +33,9 @@ OUT = REPO / "benchmarks" / "results" / "resolve_intersections.json"
 SEM = REPO / "runs" / "bench" / "refine" / "sem_diag"
 RUNS = [SEM / "truth_cams_truth_seg" / "seed0021", SEM / "truth_cams_truth_seg" / "seed0022",
         SEM / "truth_cams_no90" / "seed0021", SEM / "aligned_truth_seg_no90" / "seed0022",
-        SEM / "aligned_no90" / "seed0021"]
+        SEM / "aligned_no90" / "seed0021",
+        REPO / "runs" / "bench" / "refine" / "s256_r192_o2_i8" / "full" / "seed0021",
+        REPO / "runs" / "bench" / "refine" / "s256_r192_o2_i8" / "full" / "seed0022"]
 
 
 def part_labels(t):
@@ -113,7 +116,8 @@ def main(argv=None):
               r["seconds"], "s", flush=True)
     out = {"what": "resolve_intersections (default settings) on the final mesh of existing refine "
                    "runs; error = evaluate_cli face crop vs the capture's truth",
-           "settings": {"blend_radius_m": 0.003, "max_iters": 30},
+           "settings": "resolve_intersections defaults (blend_radius 3 mm, skin_blend 2 mm, "
+                       "mouth_anchor 'self', repair_flips True, max_iters 30)",
            "host": platform.node(), "cpu_count": os.cpu_count(),
            "loadavg_at_end": [round(x, 2) for x in os.getloadavg()],
            "timing_note": "seconds measured under load (2 shared cores, other agents running; "

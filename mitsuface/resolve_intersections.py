@@ -10,21 +10,28 @@ its partner surface move differently the intersection curve slides onto other tr
 teeth–tongue on the study runs).
 
 :func:`resolve_intersections` moves these parts as a rig would (the paper's rig transfer moves
-the internal parts with the surrounding skin): each *group* g — one per eyeball, one for the
-mouth (both teeth shells, the tongue and the mouth bag) — gets one rigid motion (R_g, t_g), the
-least-squares (Kabsch) fit of the displacement v⁰ → v^k of its *anchor* skin vertices: for an
-eyeball the eyelid vertices that intersect it in v⁰, for the mouth the seam vertices where the
-bag meets the lips. A vertex i of group g with weight w_i ∈ [0, 1] is placed at
+the internal parts with the surrounding skin). Each *group* g — one per eyeball, one for the
+mouth (both teeth shells, the tongue and the mouth bag) — gets one rigid motion (R_g, t_g), a
+least-squares (Kabsch) fit of the displacement v⁰ → v^k of its *anchors*: for an eyeball the
+eyelid (skin) vertices of the faces that intersect it in v⁰; for the mouth (``mouth_anchor``)
+its own rigid vertices ("self": the rigid motion closest to where refinement left the teeth,
+tongue and deep bag) or the lip seam ("seam"). A vertex i of group g with weight w_i ∈ [0, 1] is
+placed at
 
     v_i = v^k_i + w_i · (R_g v⁰_i + t_g − v^k_i),
 
-w = 1 on the shells, on the bag away from the lips (smoothstep over ``blend_radius`` from the
-lip seam) and on the skin anchors. Parts that move by one rigid motion keep exactly the
-intersecting pairs they had in v⁰. Then, at most ``max_iters`` rounds: every face of a remaining
-new pair that is not yet fully rigid joins the group of its partner face (its vertices get
-w = 1), and a new pair of two faces in no group (skin against skin) pulls those vertices a
-quarter of the way back towards v⁰ + the mean displacement of the pair. Skin therefore moves
-only where an intersection asks for it, by the anchor's rigid-fit residual.
+with w = 1 on the shells, on the eyelid anchors and on the bag away from the lips (the bag's w
+rises from 0 at the lip seam to 1 at ``blend_radius``). Skin around a w = 1 skin vertex follows
+with a smoothstep falloff (radius ``skin_blend`` to 3 ``skin_blend``, wider where the rigid
+pose is farther from v^k) so the skin does not fold. Parts moved by one rigid motion keep
+exactly the intersecting pairs they had in v⁰ (the eyelid anchors are exactly the lid faces
+that intersect the eyeball). Then, at most ``max_iters`` rounds of repair: every face of a
+remaining new pair (or of a triangle the repair flipped) that is not yet fully rigid joins the
+group of its own or its partner's vertices (w = 1, with the falloff); a pair with no group
+(skin against skin) or of two rigid faces pulls its skin (with the falloff) a quarter of the
+way more towards v⁰ + the pair's mean displacement. Triangles flipped against v⁰ (by the
+refinement or by the repair) are repaired the same way, as a pair of the face with itself.
+Skin therefore moves only near the eyelid margins and where an intersection or a flip asks.
 Units: metres (``blend_radius``), vertices (V, 3), faces (F, 3).
 """
 from __future__ import annotations
@@ -79,7 +86,7 @@ def _smoothstep(x):
 def resolve_intersections(mesh: Mesh, start: Mesh, template, start_pairs: np.ndarray | None = None,
                           blend_radius: float = 0.003, max_iters: int = 30,
                           mouth_anchor: str = "self", skin_blend: float = 0.002,
-                          anchor_radius: float = 0.005) -> tuple[Mesh, dict]:
+                          anchor_radius: float = 0.005, repair_flips: bool = True) -> tuple[Mesh, dict]:
     """Return (repaired mesh, info): the refined mesh with its internal parts moved rigidly
     with the surrounding skin (module docstring) until no new self-intersecting pair is left.
 
@@ -90,9 +97,17 @@ def resolve_intersections(mesh: Mesh, start: Mesh, template, start_pairs: np.nda
     start_pairs: optional (P, 2) int self-intersecting pairs of ``start`` (``refine_run``
         saves them as ``start/self_intersecting_pairs.npy``); computed when None.
     blend_radius: metres, the bag's weight rises from 0 at the lip seam to 1 at this distance.
+    mouth_anchor: "self" or "seam", the anchors of the mouth's rigid motion (module docstring).
+    skin_blend: metres, the skin falloff radius around skin that moves rigidly (0: none).
+    anchor_radius: metres, a shell that intersects nothing in v⁰ follows the skin within this
+        distance of it.
+    repair_flips: also repair the triangles that refinement flipped (n·n⁰ < 0): they join a
+        group or are pulled back like a skin-against-skin pair; False: only those the repair
+        itself would flip.
     max_iters: bound on the repair rounds (each runs one intersection test, ~0.2–0.5 s on the
         38k-face MakeHuman head).
-    A mesh without new pairs is returned unchanged (the same object). info (JSON-ready):
+    A mesh without new pairs (and, with ``repair_flips``, without flips) is returned unchanged
+    (the same object). info (JSON-ready):
     new_pairs_before/after, flipped_before/after (vs ``start``), iterations, moved_vertices,
     moved_skin_vertices, max_move_skin_mm, max_move_internal_mm, seconds, groups (per group:
     anchors, rotation_deg, translation_mm, anchor_rms_mm = rigid-fit residual of the anchors).
@@ -132,7 +147,7 @@ def resolve_intersections(mesh: Mesh, start: Mesh, template, start_pairs: np.nda
     new = _new_pairs(mesh, old)
     info = {"new_pairs_before": int(len(new)),
             "flipped_before": int(len(flipped_triangles(mesh, start))), "groups": {}}
-    if len(new) == 0:
+    if len(new) == 0 and not (repair_flips and info["flipped_before"]):
         info.update(new_pairs_after=0, flipped_after=info["flipped_before"], iterations=0,
                     moved_vertices=0, moved_skin_vertices=0, max_move_skin_mm=0.0,
                     max_move_internal_mm=0.0, seconds=round(time.perf_counter() - t0, 3))
@@ -218,6 +233,8 @@ def resolve_intersections(mesh: Mesh, start: Mesh, template, start_pairs: np.nda
         vx = vx[(group[vx] < 0) | (group[vx] == g)]
         group[vx] = g
         weight[vx] = 1.0
+        if len(vx) and back is not None:
+            back[vx] = 0.0                               # rigid now: no pull-back on top
         R, tr = motions[g]
         if skin_blend > 0 and len(vx):
             jump = np.linalg.norm(v0[vx] @ R.T + tr - vk[vx], axis=1)
@@ -241,6 +258,7 @@ def resolve_intersections(mesh: Mesh, start: Mesh, template, start_pairs: np.nda
     for g, (R, tr) in enumerate(motions):
         idx = group == g
         rigid[idx] = v0[idx] @ R.T + tr
+    back = None
     for g in skin_groups:
         grow(anchors[g], g)
     back = np.zeros(V)                                   # skin pulled back towards v⁰ (fallback)
@@ -250,10 +268,11 @@ def resolve_intersections(mesh: Mesh, start: Mesh, template, start_pairs: np.nda
         v = vk + weight[:, None] * (rigid - vk)
         return v + back[:, None] * (back_target - v)
 
-    flip_k = set(flipped_triangles(mesh, start).tolist())
+    flip_k = set() if repair_flips else set(flipped_triangles(mesh, start).tolist())
 
     def problems(m):
-        """New pairs (P, 2) and faces flipped by the repair (not by refinement), as (x, x)."""
+        """New pairs (P, 2) and flipped faces as (x, x) pairs (without ``repair_flips``: only
+        the faces that the repair flipped)."""
         fl = [x for x in flipped_triangles(m, start).tolist() if x not in flip_k]
         return np.concatenate([_new_pairs(m, old), np.asarray(fl, np.int64).reshape(-1, 1)
                                .repeat(2, 1)])

@@ -88,3 +88,29 @@ def test_bad_input():
                                                             region_names=t.region_names))
     with pytest.raises(InputError):
         resolve_intersections(start, start, t, max_iters=-1)
+
+
+def test_flipped_skin_triangle_is_repaired():
+    start, t, n_sheet = _scene()
+    v = start.vertices.astype(np.float64).copy()
+    v[:n_sheet, 2] += 0.002                  # lid lifted off the eyeball: no pair at all
+    # a sheet vertex far from the eye (x = y = 20 mm, 1 mm grid) dragged 3 mm sideways: the
+    # triangles around it turn over
+    k = int(np.argmin(np.linalg.norm(v[:n_sheet, :2] - [0.02, 0.02], axis=1)))
+    v[k, 0] += 0.003
+    mesh = start.with_vertices(v)
+    before = validity_report(mesh, start)
+    assert before["flipped_triangles"] > 0 and before["new_self_intersecting_pairs"] >= 0
+    out, info = resolve_intersections(mesh, start, t)
+    after = validity_report(out, start)
+    assert after["flipped_triangles"] == 0 and after["new_self_intersecting_pairs"] == 0
+    assert info["flipped_before"] == before["flipped_triangles"] and info["flipped_after"] == 0
+    # only skin near the dragged vertex moved (falloff ≤ 3 · skin_blend = 6 mm); the eyeball
+    # follows the lifted lid (rig transfer), the lid's anchors move exactly with it
+    d = np.linalg.norm(out.vertices.astype(np.float64) - v, axis=1)[:n_sheet]
+    assert d[k] > 0.001
+    far = np.linalg.norm(start.vertices[:n_sheet, :2] - start.vertices[k, :2], axis=1) > 0.0065
+    assert d[far].max() < 1e-6
+    # unchanged when flips are left alone and nothing intersects anew
+    same, _ = resolve_intersections(mesh, start, t, repair_flips=False)
+    assert same is mesh
