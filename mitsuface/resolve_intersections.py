@@ -307,8 +307,8 @@ def resolve_intersections(mesh: Mesh, start: Mesh, template, start_pairs: np.nda
             nb, w = nb[order], w[order]
             nb, first = np.unique(nb, return_index=True)
             w = w[first]
-            keep = group[nb] < 0
-            nb, w = nb[keep], w[keep]
+        keep = group[nb] < 0                             # rigid vertices stay rigid
+        nb, w = nb[keep], w[keep]
         back_target[nb] = v0[nb] + shift
         back[nb] = np.minimum(back[nb] + 0.25 * w, 1.0)
 
