@@ -33,15 +33,16 @@ Method (:func:`segment_face`), the same for photos and renders so that the two a
    projection's (eroded) neck. GrabCut stops at hair and background by colour; the neck
    (face-coloured) is cut by the template's neck. The mesh is *not* forced into the result: on
    the far side of a turned face MediaPipe's contour overshoots onto the background. Feature
-   pixels just outside the cut that are unlike every background colour are put back
-   (:func:`_readd_features`: a dark far-side eye on the outline).
+   pixels just outside the cut that are unlike every nearby background colour are put back
+   (:func:`_readd_features`: a dark far-side eye or brow on the outline).
 4. **Prior path** (``landmarks is None``, e.g. full profiles where the landmarker fails; also
    when a prior is given and the landmarks imply |yaw| > :data:`PROFILE_YAW_DEG`): the
    ``prior`` label map (the align stage's fitted head rendered from the view's pose prior) is
    first moved onto the photo (:func:`register_prior`: chamfer match of its contour against the
    outline of a GrabCut head mask, shift/scale/aspect; the profile pose prior is 20–80 px off),
-   then seeds GrabCut (eroded prior = sure fg, dilated-prior band = probable, rest = sure bg);
-   the result is clipped to the dilated prior (no neck growth) and the prior's inner regions
+   then seeds GrabCut (eroded prior = sure fg, dilated-prior band and the head in front of
+   the prior, towards its nose (:func:`_head_front`) = probable, rest = sure bg); the result
+   is clipped to that (no neck growth) and the prior's inner regions
    are kept inside the new silhouette. When both landmarks and a prior are given, the landmark
    path is used with the prior in place of the template projection (weight
    :data:`PRIOR_FUSE_WEIGHT` in the fusion).
@@ -422,12 +423,22 @@ def _grabcut(image_rgb8, sure_fg, probable_fg, sure_bg, iters: int = 4) -> np.nd
 PROFILE_YAW_DEG = 65.0
 #: Prior path: the prior eroded by this × √area is sure foreground.
 PRIOR_CORE = 0.04
+#: Prior path: the result is clipped to the prior dilated by this × √area.
+PRIOR_BAND = 0.06
 #: Landmark path: width of the probable-foreground band around mesh ∪ prior, × √(mesh area).
 OUTER_BAND = 0.06
 #: :func:`_readd_features`: band (× √area) and CIELab distance from the background colours
 #: (12 against 18: far eye at −45° 0.675 → 0.722 mean IoU on seeds 1–10, the rest within 0.002;
 #: 9 and 24 measured worse).
 READD_BAND, READD_DIST = 0.03, 12.0
+#: Skin-labelled pixels within the band of a brow are candidates too (the brow's outer end on
+#: the far-side outline; far brow at −45° 0.662 → 0.677, +45° 0.699 → 0.703, the rest ±0.002
+#: on seeds 1–10; all skin pixels of the band measured worse: far eye at −45° −0.044).
+READD_BROW_SKIN = True
+#: The background colours are taken only within this × √area of the candidates (the global
+#: ring holds the head hair, as dark as brow hair): far brow at +45° 0.703 → 0.717, −45°
+#: 0.678 → 0.681, far eye at −45° −0.004 (0.04 and 0.06 within 0.004 of this).
+READD_LOCAL = 0.1
 
 
 def _readd_features(image_rgb8, fg, labels, scale) -> np.ndarray:
@@ -435,16 +446,24 @@ def _readd_features(image_rgb8, fg, labels, scale) -> np.ndarray:
 
     GrabCut's face colour model is skin only, so a far-side eye or brow on the outline of a
     turned face can be cut off; the landmark mesh there may as well overshoot onto the
-    background. A feature pixel within the band outside ``fg`` is put back when its colour is
-    farther than :data:`READD_DIST` from every cluster (k-means, 3) of the background in a
-    ring around ``fg``; only pixels connected to ``fg``.
+    background. A feature pixel (and, :data:`READD_BROW_SKIN`, a skin pixel near a brow)
+    within the band outside ``fg`` is put back when its colour is farther than
+    :data:`READD_DIST` from every cluster (k-means, 3) of the background in a ring around
+    ``fg``, near the candidates (:data:`READD_LOCAL`); only pixels connected to ``fg``.
     """
     import cv2
     band = cv2.dilate(fg.astype(np.uint8), _disk(READD_BAND * scale)).astype(bool) & ~fg
     cand = band & (labels >= 2)
+    if READD_BROW_SKIN:
+        brow = cv2.dilate(np.isin(labels, (6, 7)).astype(np.uint8), _disk(READD_BAND * scale)).astype(bool)
+        cand |= band & brow & (labels == 1)
     if cand.sum() < 4:
         return fg
     ring = cv2.dilate(fg.astype(np.uint8), _disk(2 * READD_BAND * scale)).astype(bool) & ~fg & ~cand
+    if READD_LOCAL:
+        near = cv2.dilate(cand.astype(np.uint8), _disk(READD_LOCAL * scale)).astype(bool)
+        if (ring & near).sum() >= 20:
+            ring &= near
     if ring.sum() < 20:
         return fg
     lab = cv2.cvtColor(image_rgb8, cv2.COLOR_RGB2LAB).astype(np.float32)
@@ -566,7 +585,9 @@ def segment_face(image_rgb8: np.ndarray, landmarks=None, prior: np.ndarray | Non
         pm = (prior > 0).astype(np.uint8)
         scale = np.sqrt(max(pm.sum(), 1))
         sure_fg = cv2.erode(pm, _disk(PRIOR_CORE * scale)).astype(bool)
-        outer = cv2.dilate(pm, _disk(0.06 * scale)).astype(bool)
+        outer = cv2.dilate(pm, _disk(PRIOR_BAND * scale)).astype(bool)
+        if PRIOR_FRONT and scale >= 8:
+            outer |= _head_front(prior, head_mask(img, pm > 0))
         probable = outer & ~sure_fg
         fg = _grabcut(img, sure_fg, probable, ~outer)
         inner = np.where(fg, prior, 0).astype(np.uint8)
@@ -576,6 +597,33 @@ def segment_face(image_rgb8: np.ndarray, landmarks=None, prior: np.ndarray | Non
         out = refine_features(img, out)
         out = align_lips(img, out)
     return merge_thin_mouth(out)
+
+
+#: Prior path: the head in front of the (registered) prior, towards the nose, may be face
+#: (:func:`_head_front`): it joins the probable foreground (seeds 1–10, silhouette at +90°
+#: 0.930 → 0.942, −90° 0.959 → 0.957; a wider band all round, 0.09 or 0.12, lost 0.01–0.05).
+PRIOR_FRONT = True
+
+
+def _head_front(prior: np.ndarray, head: np.ndarray) -> np.ndarray:
+    """(H, W) bool: the pixels of ``head`` in front of ``prior``'s face, row by row.
+
+    A profile's face is the front of the head: where the registered prior stops short of the
+    head outline on the side it looks to (its nose side), the head pixels beyond the prior's
+    frontmost pixel of the row, within the prior's rows, are face or hair, not background;
+    GrabCut decides by colour. Empty when the prior has no nose (facing unknown).
+    """
+    out = np.zeros(prior.shape, bool)
+    pm = prior > 0
+    nose = prior == SEG_CLASSES.index("nose")
+    if nose.sum() <= 10:
+        return out
+    facing = np.sign(np.nonzero(nose)[1].mean() - np.nonzero(pm)[1].mean())
+    xs = np.arange(prior.shape[1])
+    for y in np.nonzero(pm.any(1))[0]:
+        row = np.nonzero(pm[y])[0]
+        out[y] = head[y] & ((xs > row.max()) if facing > 0 else (xs < row.min()))
+    return out
 
 
 def head_mask(image_rgb8: np.ndarray, face: np.ndarray, margin: float = 0.45) -> np.ndarray:
