@@ -40,8 +40,9 @@ Method (:func:`segment_face`), the same for photos and renders so that the two a
    ``prior`` label map (the align stage's fitted head rendered from the view's pose prior) is
    first moved onto the photo (:func:`register_prior`: chamfer match of its contour against the
    outline of a GrabCut head mask, shift/scale/aspect; the profile pose prior is 20–80 px off),
-   then seeds GrabCut (eroded prior = sure fg, dilated-prior band and the head in front of
-   the prior, towards its nose (:func:`_head_front`) = probable, rest = sure bg); the result
+   then seeds GrabCut (eroded prior = sure fg, dilated-prior band — wider behind the face
+   above the nose, :func:`_behind_prior` — and the head in front of the prior, towards its
+   nose (:func:`_head_front`) = probable, rest = sure bg); the result
    is clipped to that (no neck growth) and the prior's inner regions
    are kept inside the new silhouette. When both landmarks and a prior are given, the landmark
    path is used with the prior in place of the template projection (weight
@@ -588,6 +589,8 @@ def segment_face(image_rgb8: np.ndarray, landmarks=None, prior: np.ndarray | Non
         outer = cv2.dilate(pm, _disk(PRIOR_BAND * scale)).astype(bool)
         if PRIOR_FRONT and scale >= 8:
             outer |= _head_front(prior, head_mask(img, pm > 0))
+        if PRIOR_BACK and scale >= 8:
+            outer |= _behind_prior(prior, PRIOR_BACK * scale)
         probable = outer & ~sure_fg
         fg = _grabcut(img, sure_fg, probable, ~outer)
         inner = np.where(fg, prior, 0).astype(np.uint8)
@@ -624,6 +627,35 @@ def _head_front(prior: np.ndarray, head: np.ndarray) -> np.ndarray:
         row = np.nonzero(pm[y])[0]
         out[y] = head[y] & ((xs > row.max()) if facing > 0 else (xs < row.min()))
     return out
+
+
+#: Prior path: behind the prior (away from the nose) and above the nose's lowest row the
+#: band is this × √area (:func:`_behind_prior`): there the face borders hair or the ear,
+#: not the skin-coloured neck, and GrabCut can tell them apart by colour; a registered prior
+#: that is too small or too far forward cut the cheek and temple (seeds 1–10, silhouette at
+#: +90°/−90° 0.942/0.957 → 0.950/0.961; 0.08: 0.948/0.962, 0.13: 0.952/0.959, 0.2: seed 5,
+#: bald, 0.88 → 0.83; that bald subject at −90° 0.93 → 0.89 even at 0.1: scalp taken as face).
+PRIOR_BACK = 0.1
+
+
+def _behind_prior(prior: np.ndarray, r: float) -> np.ndarray:
+    """(H, W) bool: the prior dilated by ``r`` px, behind it (away from its nose: the columns
+    behind the nose's mean column) and above the nose's lowest row (hair or ear there, not
+    the neck). Empty when the prior has no nose."""
+    import cv2
+    out = np.zeros(prior.shape, bool)
+    pm = prior > 0
+    nose = prior == SEG_CLASSES.index("nose")
+    if nose.sum() <= 10:
+        return out
+    ny, nx = np.nonzero(nose)
+    facing = np.sign(nx.mean() - np.nonzero(pm)[1].mean())
+    d = cv2.dilate(pm.astype(np.uint8), _disk(r)).astype(bool)
+    xs = np.arange(prior.shape[1])[None, :]
+    back = (xs < nx.mean()) if facing > 0 else (xs > nx.mean())
+    d &= back
+    d[ny.max():] = False
+    return d
 
 
 def head_mask(image_rgb8: np.ndarray, face: np.ndarray, margin: float = 0.45) -> np.ndarray:

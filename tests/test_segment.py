@@ -224,3 +224,21 @@ def test_brows_moved_together_onto_dark_hair():
     assert ((out == 6) | (out == 7)).sum() == ((seg == 6) | (seg == 7)).sum()
     left = (np.isin(seg, (6, 7))) & ~np.isin(out, (6, 7))
     assert (out[left] == 1).all()                      # pixels the brows leave become skin
+
+
+def test_prior_path_bands_front_and_back():
+    """_head_front: head pixels in front of a profile prior (its nose side), within its rows;
+    _behind_prior: the dilated prior behind the nose column and above the nose's lowest row."""
+    from mitsuface.segment_face import _behind_prior, _head_front
+    prior = np.zeros((100, 100), np.uint8)
+    prior[20:80, 30:60] = 1
+    prior[40:50, 55:60] = 2                            # nose on the image right: facing +x
+    head = np.zeros((100, 100), bool)
+    head[10:90, 20:75] = True
+    front = _head_front(prior, head)
+    assert front[20:80, 60:75].all() and not front[:20].any() and not front[80:].any()
+    assert not front[:, :60].any()
+    back = _behind_prior(prior, 8)
+    assert back[25:49, 22:30].all()                    # behind, above the nose's lowest row (49)
+    assert not back[50:].any() and not back[:, 58:].any()
+    assert not _head_front(np.where(prior == 2, 1, prior).astype(np.uint8), head).any()  # no nose
