@@ -1,8 +1,13 @@
 """Face segmentation (mitsuface.segment_face) vs truth label maps: IoU per class and view.
 
     .venv/bin/python benchmarks/segmentation.py --seeds 1-10 [--out benchmarks/results/segmentation.json]
-    .venv/bin/python benchmarks/segmentation.py --seeds 11-12 --work runs/bench/landmark_captures \
+    .venv/bin/python benchmarks/segmentation.py --seeds 11-12 --work runs/bench/segment_heldout \
         --out benchmarks/results/segmentation_heldout.json
+    .venv/bin/python benchmarks/segmentation.py --seeds 1-3 --views left45,right45 \
+        --modes pipeline --out /tmp/seg.json          # a quick subset while iterating
+
+Seeds 1–10 are the development set; 11–12 (``runs/bench/segment_heldout``) are held out: only
+reported, never used for a choice.
 
 Each seed is a synthetic subject (mitsuface.synth, 512², 16 spp; captures are cached in --work and
 reused) seen at yaw 0 / ±45 / ±90. Two modes, both measured:
@@ -88,11 +93,16 @@ def main(argv=None) -> int:
     ap.add_argument("--work", default="runs/bench/segment_captures")
     ap.add_argument("--priors", default="runs/bench/segment_priors")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "segmentation.json"))
+    ap.add_argument("--views", default=",".join(VIEWS), help="comma-separated subset of " + ",".join(VIEWS))
+    ap.add_argument("--modes", default="pipeline,standalone", help="pipeline and/or standalone")
     args = ap.parse_args(argv)
     seeds = _parse_seeds(args.seeds)
+    views = tuple(v for v in args.views.split(",") if v)
+    modes = tuple(m for m in args.modes.split(",") if m)
+    if not views or set(views) - set(VIEWS) or not modes or set(modes) - {"pipeline", "standalone"}:
+        ap.error(f"--views must be a subset of {','.join(VIEWS)}, --modes of pipeline,standalone")
     t = load_template("makehuman")
     names = (*SEG_CLASSES[1:], "silhouette")
-    modes = ("pipeline", "standalone")
     scores = {m: {v: {c: [] for c in names} for v in VIEWS} for m in modes}
     prior_scores = {v: {c: [] for c in names} for v in VIEWS}
     per_seed = {}
@@ -112,11 +122,13 @@ def main(argv=None) -> int:
             pfile.parent.mkdir(parents=True, exist_ok=True)
             np.savez_compressed(pfile, **priors)
         per_seed[s] = {}
-        for v in VIEWS:
+        for v in views:
             truth = truth_to_seg(cv2.imread(str(cap / "truth" / f"labels_{v}.png"), 0), t.region_names)
             landmarks_found[v] += lms[v] is not None
-            runs = {"pipeline": (lms[v], priors.get(v))}
-            if lms[v] is not None:
+            runs = {}
+            if "pipeline" in modes:
+                runs["pipeline"] = (lms[v], priors.get(v))
+            if "standalone" in modes and lms[v] is not None:
                 runs["standalone"] = (lms[v], None)
             for m, (lm, prior) in runs.items():
                 if lm is None and prior is None:
@@ -145,13 +157,15 @@ def main(argv=None) -> int:
                 prior_scores[v]["silhouette"].append(iou(p > 0, truth > 0))
         print(f"seed {s}: pipeline silhouette " + ", ".join(
             f"{v} {per_seed[s].get('pipeline/' + v, {}).get('silhouette', float('nan')):.3f}"
-            for v in VIEWS), flush=True)
+            for v in views), flush=True)
 
     def table(sc):
         return {v: {c: (round(float(np.mean(x)), 3) if x else None) for c, x in d.items()}
                 for v, d in sc.items()}
     res = {"machine": machine(), "loadavg": [round(x, 2) for x in os.getloadavg()],
-           "seeds": seeds, "size": args.size, "spp": args.spp,
+           "timing_note": "segment_seconds measured under load (2 shared cores; loadavg at the end)",
+           "seeds": seeds, "views": list(views), "modes": list(modes),
+           "size": args.size, "spp": args.spp,
            "mean_iou": {m: table(scores[m]) for m in modes},
            "prior_mean_iou": table(prior_scores),
            "n": {m: {v: {c: len(x) for c, x in d.items()} for v, d in scores[m].items()}
