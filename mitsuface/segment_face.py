@@ -769,8 +769,13 @@ REFINE_GROUP_SHIFT = {(8,): 0.018, (9,): 0.018}
 
 
 #: :func:`_refine_brows_joint`: largest common shift of the two brows (× √face area) and the
-#: score penalty per px of shift.
+#: score penalty per px of shift (0 and 0.05 gave the same shifts; 0.025 and 0.05 √area the
+#: same means within 0.01).
 BROW_SHIFT, BROW_PENALTY = 0.035, 0.02
+#: Then each brow alone within ± BROW_LOCAL px of the common shift, penalty per px (1 px:
+#: seeds 1–10, far brow −45° 0.681 → 0.689, near brows +0.004 to +0.013, far brow +45°
+#: 0.717 → 0.715; 2 px gained less).
+BROW_LOCAL, BROW_LOCAL_PENALTY = 1, 0.5
 
 
 def _refine_brows_joint(lab: np.ndarray, seg: np.ndarray, max_shift: float = BROW_SHIFT) -> np.ndarray:
@@ -783,8 +788,10 @@ def _refine_brows_joint(lab: np.ndarray, seg: np.ndarray, max_shift: float = BRO
     around b; brow hair is darker than skin, the background may be lighter or darker and is
     excluded as outside the face); the shift maximises Σ_b (mean d_b inside b − mean d_b in a
     2-px ring around b) − :data:`BROW_PENALTY` |(dy, dx)| within ± ``max_shift`` √area, each
-    brow keeping ≥ :data:`REFINE_INSIDE` of itself inside the face. Pixels a brow leaves become
-    skin; it takes pixels only from skin. lab: (H, W, 3) float32 CIELab of the photo.
+    brow keeping ≥ :data:`REFINE_INSIDE` of itself inside the face; then each brow alone
+    maximises its own term within ± :data:`BROW_LOCAL` px of that shift (penalty
+    :data:`BROW_LOCAL_PENALTY` per px). Pixels a brow leaves become skin; it takes pixels only
+    from skin. lab: (H, W, 3) float32 CIELab of the photo.
     """
     import cv2
     out = seg.copy()
@@ -820,11 +827,25 @@ def _refine_brows_joint(lab: np.ndarray, seg: np.ndarray, max_shift: float = BRO
                 sc += d[py[ok], px[ok]].mean() - d[sy, sx].mean()
             if ok_all and sc > best:
                 best, bd = sc, (dy, dx)
-    if bd == (0, 0):
+    per = {}
+    for c, d, ry, rx, qy, qx, min_inside in brows:
+        bb, per[c] = -np.inf, bd
+        for ey in range(-BROW_LOCAL, BROW_LOCAL + 1):
+            for ex in range(-BROW_LOCAL, BROW_LOCAL + 1):
+                py, px = ry + bd[0] + ey, rx + bd[1] + ex
+                ok = (py >= 0) & (py < h) & (px >= 0) & (px < w)
+                if ok.mean() < 0.98 or face[py[ok], px[ok]].mean() < min_inside:
+                    continue
+                sy = np.clip(qy + bd[0] + ey, 0, h - 1)
+                sx = np.clip(qx + bd[1] + ex, 0, w - 1)
+                sc = d[py[ok], px[ok]].mean() - d[sy, sx].mean() - BROW_LOCAL_PENALTY * np.hypot(ey, ex)
+                if sc > bb:
+                    bb, per[c] = sc, (bd[0] + ey, bd[1] + ex)
+    if all(v == (0, 0) for v in per.values()):
         return out
-    dy, dx = bd
     moved = np.zeros_like(out)
     for c, d, ry, rx, qy, qx, _ in brows:
+        dy, dx = per[c]
         py, px = ry + dy, rx + dx
         ok = (py >= 0) & (py < h) & (px >= 0) & (px < w)
         moved[py[ok], px[ok]] = c
@@ -842,8 +863,9 @@ def refine_features(image_rgb8: np.ndarray, seg: np.ndarray, groups=REFINE_GROUP
     The region shapes come from the template (landmark mesh / aligned render); their position
     is a few pixels off on a turned face. ``joint_brows``: the brows are first moved together
     by :func:`_refine_brows_joint` and left out of ``groups`` (seeds 1–10, pipeline prior,
-    far brow at +45°/−45° 0.595/0.663 → 0.699/0.662 mean IoU, near brows 0.759/0.812 →
-    0.811/0.822, front within 0.007, against each brow alone with the contrast below).
+    common shift only: far brow at +45°/−45° 0.595/0.663 → 0.699/0.662 mean IoU, near brows
+    0.759/0.812 → 0.811/0.822, front within 0.007, against each brow alone with the
+    contrast below).
     Per group: the contrast map f = CIELab distance from
     the local skin colour (median over the skin pixels in a ring around the group); the region
     is shifted rigidly (integer px within ± ``max_shift`` √area) to maximise mean f inside minus
