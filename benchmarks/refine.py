@@ -24,7 +24,8 @@ alignment runs, with truth cameras and/or truth segmentations substituted (DIAGN
 :func:`sem_diag`) → refine.json "sem_largesteps_pipeline_diag" (the rest of the file kept).
 
 ``python benchmarks/refine.py --camera-diag --seeds 21,22 --size 256 --texture-size 512
-[--camera-lr 0.05]``: the same setting with the joint camera refinement off vs on
+[--camera-lr 0.05] [--camera-warmup N] [--camera-only]``: the same setting with the joint camera
+refinement off vs on
 (:func:`camera_diag`; variants "aligned_truth_seg" and "aligned") → refine.json
 "camera_refine_diag".
 """
@@ -370,15 +371,18 @@ def camera_diag(a) -> None:
             continue
         for name in a.diag_variants.split(","):
             cams, seg, realign, views = DIAG_VARIANTS[name]
-            for lr in (0.0, a.camera_lr):
+            for lr in ((a.camera_lr,) if a.camera_only else (0.0, a.camera_lr)):
+                warm = a.camera_warmup if lr > 0 else 0
                 cfgd = json.loads(json.dumps(base))
                 cfgd["run"].update(run_over)
                 cfgd["weights"]["camera_lr"] = lr
+                if warm:
+                    cfgd["weights"]["camera_warmup"] = warm
                 if views is not None:
                     cfgd["run"]["views"] = views
                 if realign is not None:
                     cfgd["align"]["realign_iters"] = realign
-                tag = f"{name}_cam{lr:g}"
+                tag = f"{name}_cam{lr:g}" + (f"_w{warm}" if warm else "")
                 cfg = root / tag / "refine.toml"
                 cfg.parent.mkdir(parents=True, exist_ok=True)
                 cfg.write_text("\n".join(f"[{t}]\n" + "\n".join(f"{k} = {_toml_value(v)}"
@@ -389,7 +393,8 @@ def camera_diag(a) -> None:
                 run = root / tag / f"seed{seed:04d}"
                 load0 = os.getloadavg()
                 rec = run_variant(capture, run, cfg, align)
-                rec.update({"seed": seed, "variant": name, "camera_lr": lr, "cameras": cams,
+                rec.update({"seed": seed, "variant": name, "camera_lr": lr, "camera_warmup": warm,
+                            "cameras": cams,
                             "seg_photo": seg, "realign_iters": cfgd["align"]["realign_iters"],
                             "views": cfgd["run"]["views"], "run": str(run.relative_to(REPO)),
                             "loadavg_before": [round(x, 2) for x in load0],
@@ -398,8 +403,9 @@ def camera_diag(a) -> None:
                     rec["camera_error"] = camera_errors(run, capture)
                     log = json.loads((run / "log.json").read_text())
                     rec["camera_correction"] = [o.get("camera_correction", {}) for o in log["outer"]]
-                res["runs"] = [r for r in res["runs"] if not (r["seed"] == seed and r["variant"] == name
-                                                              and r["camera_lr"] == lr)]
+                res["runs"] = [r for r in res["runs"] if not (
+                    r["seed"] == seed and r["variant"] == name and r["camera_lr"] == lr
+                    and r.get("camera_warmup", 0) == warm)]
                 res["runs"].append(rec)
                 data = json.loads(OUT.read_text()) if OUT.is_file() else {}
                 data[CAM_KEY] = res
@@ -414,7 +420,7 @@ def camera_diag(a) -> None:
                            f"{rec['seconds_total']} s, {rec['s_per_iter_median']} s/it; camera px "
                            + ", ".join(f"{v} {ce['before'][v]['median_px']}->{ce['after'][v]['median_px']}"
                                        for v in ce["after"]))
-                print(f"seed {seed} {name} camera_lr {lr:g}: {msg}", flush=True)
+                print(f"seed {seed} {name} camera_lr {lr:g} warmup {warm}: {msg}", flush=True)
 
 
 def main():
@@ -438,6 +444,10 @@ def main():
     ap.add_argument("--camera-diag", action="store_true",
                     help="--sem-diag setting with the joint camera refinement off vs on (camera_diag)")
     ap.add_argument("--camera-lr", type=float, default=0.05, help="--camera-diag: [weights] camera_lr")
+    ap.add_argument("--camera-warmup", type=int, default=0,
+                    help="--camera-diag: [weights] camera_warmup of the camera_lr > 0 runs")
+    ap.add_argument("--camera-only", action="store_true",
+                    help="--camera-diag: only the camera_lr > 0 runs (the off runs already measured)")
     a = ap.parse_args()
     if a.camera_diag:
         if a.diag_variants == ",".join(DIAG_VARIANTS):
