@@ -95,7 +95,9 @@ class Weights:
     camera_lr: Adam step (px per iteration, roughly) of the per-view rigid camera corrections
     q_k (:func:`camera_correction`; 0 = cameras fixed, the default); camera_prior: weight of the
     prior E_cam = camera_prior · Σ_k ‖q_k‖² (q in px, so E_cam is in px² like L_sem; 1e-5 is 1 %
-    of w_sem = 1e-3: it only settles directions the losses leave free).
+    of w_sem = 1e-3: it only settles directions the losses leave free); camera_warmup: the first
+    camera_warmup iterations of every :func:`refine_views` call move only the cameras (v held at
+    v^k), so a camera that is many px off is corrected before the geometry bends to it.
     """
 
     photo: float = 1.0
@@ -108,6 +110,7 @@ class Weights:
     sem_min_cos: float = 0.0
     camera_lr: float = 0.0
     camera_prior: float = 1e-5
+    camera_warmup: int = 0
 
 
 #: The best configuration measured by benchmarks/refine_multiview.py (truth cameras, template
@@ -519,7 +522,8 @@ def refine_views(mesh: Mesh, views, iters: int, weights: Weights = Weights(), sp
     Joint camera refinement (``weights.camera_lr > 0``): every view k but ``camera_fixed`` gets
     6 parameters q_k (zero at the start; :func:`camera_correction`: X_c' = ΔR(ω_k) X_c + τ_k in
     its camera frame), optimised by a second Adam (step ``camera_lr``, px) on the same E plus
-    E_cam = camera_prior · Σ_k ‖q_k‖² (history ``L_camera`` = Σ_k ‖q_k‖², px²). L_sem projects
+    E_cam = camera_prior · Σ_k ‖q_k‖² (history ``L_camera`` = Σ_k ‖q_k‖², px²), the first
+    ``weights.camera_warmup`` iterations with v held (cameras only). L_sem projects
     with the corrected camera (:func:`project_dr`); L_photo renders the view's mesh moved by the
     inverse correction (:func:`_world_points_for_camera`, equivalent to moving the sensor).
     Gauge: moving v and *every* camera by one rigid motion changes no term (L_edge and
@@ -542,6 +546,8 @@ def refine_views(mesh: Mesh, views, iters: int, weights: Weights = Weights(), sp
     if camera_fixed is not None and not 0 <= camera_fixed < len(views):
         raise ValueError(f"refine_views(): camera_fixed {camera_fixed} is not a view index "
                          f"(0..{len(views) - 1})")
+    if weights.camera_warmup < 0:
+        raise ValueError(f"refine_views(): camera_warmup must be >= 0, got {weights.camera_warmup}")
     if not (np.isfinite(weights.camera_lr) and weights.camera_lr >= 0
             and np.isfinite(weights.camera_prior) and weights.camera_prior >= 0):
         raise ValueError(f"refine_views(): camera_lr and camera_prior must be finite and >= 0, "
@@ -582,7 +588,7 @@ def refine_views(mesh: Mesh, views, iters: int, weights: Weights = Weights(), sp
         hist["L_camera"] = []
     for it in range(iters):
         t0 = time.perf_counter()
-        v = positions()
+        v = positions() if not (moving and it < weights.camera_warmup) else dr.detach(positions())
         pos = dr.gather(mi.Float, v, idx)
         photo_sum, sem_sum, cam_sum = mi.Float(0.0), mi.Float(0.0), mi.Float(0.0)
         for k, (vw, sc, pr) in enumerate(zip(views, scenes, params)):
@@ -605,7 +611,8 @@ def refine_views(mesh: Mesh, views, iters: int, weights: Weights = Weights(), sp
             terms["L_camera"] = cam_sum
             E = E + weights.camera_prior * cam_sum
         dr.backward(E)
-        opt.step()
+        if not (moving and it < weights.camera_warmup):
+            opt.step()
         if opt_cam is not None:
             opt_cam.step()
         for k, x in terms.items():

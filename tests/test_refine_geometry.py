@@ -517,6 +517,21 @@ def test_joint_camera_refinement_recovers_a_known_rigid_offset():
     assert len(on.history["L_camera"]) == 150
 
 
+def test_camera_warmup_moves_only_the_cameras():
+    from mitsuface.refine_geometry import Weights, camera_error, refine_views
+    q_true = _rigid_offset_q(Camera.orbit(-70, 15, 0.45, fov_deg=35, width=64, height=64))
+    mesh, views, truth_cams = _perturbed_camera_toy(q_true)
+    P = mesh.vertices.astype(np.float64)
+    w = Weights(photo=0.0, sem=1.0, lr=1e-3, largesteps=10.0, camera_lr=0.05, camera_warmup=40)
+    warm = refine_views(mesh, views, 40, w)
+    start = refine_views(mesh, views, 0, w).mesh.vertices  # v⁰ through the Large Steps round trip
+    assert np.array_equal(warm.mesh.vertices, start)
+    assert (camera_error(warm.cameras[2], truth_cams[2], P)["median_px"]
+            < 0.5 * camera_error(views[2].camera, truth_cams[2], P)["median_px"])
+    more = refine_views(mesh, views, 45, w)  # after the warm-up the vertices move again
+    assert np.abs(more.mesh.vertices - start).max() > 1e-5
+
+
 def test_refine_views_camera_arguments_are_checked():
     from mitsuface.refine_geometry import Weights, refine_views
     mesh, views, _ = _perturbed_camera_toy(np.zeros(6))
@@ -524,3 +539,5 @@ def test_refine_views_camera_arguments_are_checked():
         refine_views(mesh, views, 1, Weights(photo=0.0, camera_lr=0.1), camera_fixed=4)
     with pytest.raises(ValueError, match="camera_lr and camera_prior"):
         refine_views(mesh, views, 1, Weights(photo=0.0, camera_lr=-1.0))
+    with pytest.raises(ValueError, match="camera_warmup must be >= 0"):
+        refine_views(mesh, views, 1, Weights(photo=0.0, camera_lr=0.1, camera_warmup=-1))
