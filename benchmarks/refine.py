@@ -158,6 +158,7 @@ DIAG_VARIANTS = {"aligned": ("aligned", "photo", None, None),
                  "truth_cams": ("truth", "photo", 0, None),
                  "truth_cams_truth_seg": ("truth", "truth", 0, None),
                  "aligned_truth_seg": ("aligned", "truth", None, None),
+                 "aligned_truth_seg_norealign": ("aligned", "truth", 0, None),
                  "aligned_truth_seg_no90": ("aligned", "truth", None, ["front", "left45", "right45"]),
                  "aligned_no90": ("aligned", "photo", None, ["front", "left45", "right45"]),
                  "truth_cams_no90": ("truth", "photo", 0, ["front", "left45", "right45"])}
