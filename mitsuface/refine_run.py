@@ -40,7 +40,7 @@ import shutil
 import sys
 import time
 import tomllib
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -69,7 +69,11 @@ class RefineConfig:
     does not sample (:func:`~mitsuface.refine_geometry.sem_mask`; the band and the exclusion are
     recomputed on v^k in every outer iteration);
     front_first: outer iteration 0 with the front view only (§4.4; False = all views from the
-    start); weights: {Weights field: value} (from the paper names L_photo, L_sem, L_edge,
+    start); resolve_intersections: after every refine_k, move the internal parts (eyeballs,
+    teeth, tongue, mouth bag) rigidly with the skin around them until v^{k+1} has no
+    self-intersecting triangle pair v⁰ lacks and no flipped triangle
+    (:func:`mitsuface.resolve_intersections.resolve_intersections`; its counts before and after
+    go to ``history.json`` as ``repair``); weights: {Weights field: value} (from the paper names L_photo, L_sem, L_edge,
     L_laplace, plus lr and the other :class:`~mitsuface.refine_geometry.Weights` fields);
     warp / sem / front_only: ablation switches (no warp: textures from the unwarped photos;
     no L_sem; every outer iteration with the front view only).
@@ -90,6 +94,7 @@ class RefineConfig:
     sem_band_px: float = 0.0
     sem_exclude: tuple = ()
     front_first: bool = True
+    resolve_intersections: bool = True
     weights: dict = field(default_factory=dict)
     warp: bool = True
     sem: bool = True
@@ -105,7 +110,8 @@ class RefineConfig:
 _TABLES = {
     "run": {"outer": int, "iters": int, "size": int, "spp": int, "texture_size": int,
             "views": list, "front": str, "seed": int, "template": str, "render_spp": int,
-            "sem_band_px": float, "sem_exclude": list, "front_first": bool},
+            "sem_band_px": float, "sem_exclude": list, "front_first": bool,
+            "resolve_intersections": bool},
     "align": {"realign_iters": int, "dense_align": bool},
     "ablation": {"warp": bool, "sem": bool, "front_only": bool},
 }
@@ -547,6 +553,11 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
                                seed=cfg.seed + 100000 * k, camera_fixed=used.index(cfg.front)
                                if cfg.front in used else 0)
             refine_s = time.perf_counter() - t1
+            repair = None
+            if cfg.resolve_intersections:
+                from mitsuface.resolve_intersections import resolve_intersections
+                fixed, repair = resolve_intersections(res.mesh, mesh0, t, pairs0)
+                res = replace(res, mesh=fixed)
             _mesh_files(res.mesh, part)
             # the jointly refined extrinsics (= the prepared cameras when camera_lr = 0), full size
             (part / "cameras").mkdir()
@@ -578,7 +589,7 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
                 "s_per_iter_median": round(float(np.median(sec[1:] or sec)), 4) if sec else None,
                 "max_vertex_move_mm": round(float(1e3 * np.linalg.norm(
                     res.mesh.vertices - mesh.vertices, axis=1).max()), 4),
-                "validity": validity, "peak_rss_mib": peak_rss_mib(),
+                "validity": validity, "repair": repair, "peak_rss_mib": peak_rss_mib(),
                 "camera_correction": cam_info})
             run.finish(stage, time.perf_counter() - t0)
         bar.update()

@@ -81,6 +81,12 @@ def test_run_writes_meshes_renders_and_log(run):
         h = json.loads((d / "history.json").read_text())
         assert h["views"] == views and len(h["history"]["L_photo"]) == 2
         assert all(np.isfinite(h["history"][n]).all() for n in ("L_photo", "L_edge", "E"))
+        # resolve_intersections ran on v^{k+1}; the validity counted is that of the repaired mesh
+        rep = h["repair"]
+        assert rep is not None and rep["new_pairs_after"] == 0 and rep["flipped_after"] == 0
+        assert rep["new_pairs_before"] >= rep["new_pairs_after"]
+        assert h["validity"]["new_self_intersecting_pairs"] == 0
+        assert h["validity"]["flipped_triangles"] == 0
     # the head moved (refinement happened) but stayed within a few mm
     v0, v1 = np.load(out / "start/vertices.npy"), np.load(out / "refine_1/vertices.npy")
     assert 1e-6 < np.abs(v1 - v0).max() < 5e-3
