@@ -32,6 +32,10 @@ group of its own or its partner's vertices (w = 1, with the falloff); a pair wit
 way more towards v⁰ + the pair's mean displacement. Triangles flipped against v⁰ (by the
 refinement or by the repair) are repaired the same way, as a pair of the face with itself.
 Skin therefore moves only near the eyelid margins and where an intersection or a flip asks.
+If problems remain after ``max_iters`` rounds (skin folded through skin, as refinement with
+poor inputs produces), their neighbourhoods are blended back to v⁰ (smooth falloff), growing
+until none is left (``reverted_vertices`` in the info; at worst the whole mesh is v⁰): the result never has a
+new pair or a flip.
 Units: metres (``blend_radius``), vertices (V, 3), faces (F, 3).
 """
 from __future__ import annotations
@@ -45,6 +49,10 @@ from mitsuface.types import Mesh
 
 #: Template regions of the main surface that photos do not constrain (moved with the mouth).
 BAG_REGIONS = ("mouth_interior",)
+#: Rounds of the last-resort revert (neighbourhoods of 2·skin_blend · 2^r) before the whole mesh
+#: goes back to v⁰.
+REVERT_ROUNDS = 12
+REVERT_GROWTH = 1.5
 
 
 def _components(faces: np.ndarray, n_vertices: int) -> np.ndarray:
@@ -108,7 +116,8 @@ def resolve_intersections(mesh: Mesh, start: Mesh, template, start_pairs: np.nda
         38k-face MakeHuman head).
     A mesh without new pairs (and, with ``repair_flips``, without flips) is returned unchanged
     (the same object). info (JSON-ready):
-    new_pairs_before/after, flipped_before/after (vs ``start``), iterations, moved_vertices,
+    new_pairs_before/after, flipped_before/after (vs ``start``), iterations, reverted_vertices and
+    revert_rounds (the last resort), moved_vertices,
     moved_skin_vertices, max_move_skin_mm, max_move_internal_mm, seconds, groups (per group:
     anchors, rotation_deg, translation_mm, anchor_rms_mm = rigid-fit residual of the anchors).
     """
@@ -149,7 +158,7 @@ def resolve_intersections(mesh: Mesh, start: Mesh, template, start_pairs: np.nda
             "flipped_before": int(len(flipped_triangles(mesh, start))), "groups": {}}
     if len(new) == 0 and not (repair_flips and info["flipped_before"]):
         info.update(new_pairs_after=0, flipped_after=info["flipped_before"], iterations=0,
-                    moved_vertices=0, moved_skin_vertices=0, max_move_skin_mm=0.0,
+                    reverted_vertices=0, revert_rounds=0, moved_vertices=0, moved_skin_vertices=0, max_move_skin_mm=0.0,
                     max_move_internal_mm=0.0, seconds=round(time.perf_counter() - t0, 3))
         return mesh, info
 
@@ -328,8 +337,39 @@ def resolve_intersections(mesh: Mesh, start: Mesh, template, start_pairs: np.nda
                 join(b, a)
         cur = mesh.with_vertices(place())
         bad = problems(cur)
+    # last resort (the repair rounds did not converge, e.g. skin folded through skin): the
+    # neighbourhood of every remaining problem face goes back to v⁰ — v⁰ itself has no new pair
+    # and no flip — fully within r of a problem vertex, with a smoothstep falloff out to 2r, r
+    # growing ×REVERT_GROWTH per round from skin_blend; one weight per shell (its
+    # largest). After REVERT_ROUNDS rounds the whole mesh is v⁰: this always ends clean.
+    reverted = np.zeros(V, bool)
+    rounds = 0
+    if len(bad):
+        shell_of = np.full(V, -1)
+        for c, idx in enumerate(shell_v):
+            shell_of[idx] = c
+        vcur = np.asarray(cur.vertices, np.float64).copy()
+        rad = max(skin_blend, 0.001)
+        while len(bad):
+            rounds += 1
+            w = np.zeros(V)
+            if rounds > REVERT_ROUNDS:
+                w[:] = 1.0
+            else:
+                vx = np.unique(f[bad.ravel()])
+                d = cKDTree(v0[vx]).query(v0, distance_upper_bound=2.0 * rad)[0]
+                w = np.where(np.isfinite(d), _smoothstep(2.0 - d / rad), 0.0)   # 1 within rad
+                w[vx] = 1.0
+                for c in np.unique(shell_of[w > 0][shell_of[w > 0] >= 0]):
+                    w[shell_v[c]] = w[shell_v[c]].max()
+                rad *= REVERT_GROWTH
+            vcur += w[:, None] * (v0 - vcur)
+            reverted |= w > 0
+            cur = mesh.with_vertices(vcur)
+            bad = problems(cur)
     new = _new_pairs(cur, old)
     d = np.linalg.norm(np.asarray(cur.vertices, np.float64) - vk, axis=1)
+    info.update(reverted_vertices=int(reverted.sum()), revert_rounds=rounds)
     info.update(new_pairs_after=int(len(new)),
                 flipped_after=int(len(flipped_triangles(cur, start))), iterations=it,
                 moved_vertices=int((d > 0).sum()), moved_skin_vertices=int((d[skin_v] > 0).sum()),

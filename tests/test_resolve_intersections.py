@@ -114,3 +114,25 @@ def test_flipped_skin_triangle_is_repaired():
     # unchanged when flips are left alone and nothing intersects anew
     same, _ = resolve_intersections(mesh, start, t, repair_flips=False)
     assert same is mesh
+
+
+def test_last_resort_reverts_only_near_the_problem():
+    """With no repair rounds (max_iters = 0) the flipped skin triangle of the dragged vertex is
+    left to the last resort: its neighbourhood goes back to v⁰ and the result is valid; skin far
+    from it keeps the refined positions."""
+    start, t, n_sheet = _scene()
+    v = start.vertices.astype(np.float64).copy()
+    v[:n_sheet, 2] += 0.002
+    k = int(np.argmin(np.linalg.norm(v[:n_sheet, :2] - [0.02, 0.02], axis=1)))
+    v[k, 0] += 0.003
+    mesh = start.with_vertices(v)
+    assert validity_report(mesh, start)["flipped_triangles"] > 0
+    out, info = resolve_intersections(mesh, start, t, max_iters=0)
+    after = validity_report(out, start)
+    assert after["flipped_triangles"] == 0 and after["new_self_intersecting_pairs"] == 0
+    assert info["iterations"] == 0 and info["revert_rounds"] >= 1
+    assert 0 < info["reverted_vertices"] < n_sheet // 4
+    ov = out.vertices.astype(np.float64)
+    assert np.allclose(ov[k], start.vertices[k])                     # the dragged vertex: v⁰
+    far = np.linalg.norm(start.vertices[:n_sheet, :2] - start.vertices[k, :2], axis=1) > 0.02
+    assert np.allclose(ov[:n_sheet][far], v[:n_sheet][far])           # far skin: as refined
