@@ -184,12 +184,12 @@ def diag_align_run(src: Path, capture: Path, dst: Path, cams: str, seg: str) -> 
         shutil.rmtree(dst)
     shutil.copytree(src, dst)
     from mitsuface.evaluate import geometry_errors, load_mesh_file
-    from mitsuface.project_photons import _run_mesh
+    from mitsuface.project_photons import fitted_head
     truth = capture / "truth"
     views = json.loads((truth / "views.json").read_text())
     t = load_template("makehuman")
     names = t.region_names
-    v0 = _run_mesh(src, t)
+    v0 = fitted_head(src, t)
     ge = geometry_errors(v0, load_mesh_file(truth / "mesh.ply"))
     R, tt = np.asarray(ge.R, np.float64), np.asarray(ge.t, np.float64)
     diag = {"v0_to_truth": {"R": R.tolist(), "t": tt.tolist(), "s": ge.s}, "camera_px": {}}

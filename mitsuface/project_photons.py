@@ -340,8 +340,6 @@ def fitted_head(run: Path, t) -> Mesh:
     return t.mesh.with_vertices(t.shape(identity=wid).astype(np.float32))
 
 
-_run_mesh = fitted_head   # the former private name (refine_run, benchmarks/refine.py)
-
 
 def render_segmentation(t, mesh: Mesh, camera: Camera, hit: dict | None = None) -> np.ndarray:
     """Seg(I^S): ray-cast face id → template region → :func:`~mitsuface.segment_face.truth_to_seg`.

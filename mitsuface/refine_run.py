@@ -475,8 +475,8 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
     if not run.done("start"):
         t0 = time.perf_counter()
         part = run.partial("start")
-        from mitsuface.project_photons import _run_mesh
-        mesh0 = _run_mesh(align_dir, t)
+        from mitsuface.project_photons import fitted_head
+        mesh0 = fitted_head(align_dir, t)
         _mesh_files(mesh0, part)
         np.save(part / "self_intersecting_pairs.npy", self_intersecting_pairs(mesh0))
         run.finish("start", time.perf_counter() - t0)
