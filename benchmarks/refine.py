@@ -218,18 +218,56 @@ def diag_align_run(src: Path, capture: Path, dst: Path, cams: str, seg: str) -> 
     return dst
 
 
+def _diag_base(a):
+    """(the preset's tables, the [run] overrides of the diagnoses) from the CLI arguments."""
+    import tomllib
+    base = tomllib.loads((REPO / "scenes" / "refine_sem_largesteps.toml").read_text())
+    run_over = {"size": a.refine_size or 192, "texture_size": a.texture_size, "render_spp": 4}
+    if a.outer_diag:
+        run_over["outer"] = a.outer_diag
+    return base, run_over
+
+
+def _diag_subjects(a):
+    """(seed, capture, alignment run) for every --seeds subject with a finished alignment under
+    ``RUNS/<--align-tag>/full/seedNNNN/align`` (the --sem-diag / --camera-diag inputs)."""
+    from mitsuface.cli import _parse_seeds
+    for seed in _parse_seeds(a.seeds):
+        capture = CAPTURES / f"seed{seed:04d}_{a.size}"
+        src = RUNS / a.align_tag / "full" / f"seed{seed:04d}" / "align"
+        if not (src / "summary.json").is_file():
+            print(f"seed {seed}: no finished alignment run at {src}; skipped", flush=True)
+            continue
+        yield seed, capture, src
+
+
+def _diag_config(base: dict, run_over: dict, views, realign, weights: dict | None = None) -> dict:
+    """A copy of the preset's tables with the diagnosis overrides ([run], views, realign, weights)."""
+    cfgd = json.loads(json.dumps(base))
+    cfgd["run"].update(run_over)
+    cfgd["weights"].update(weights or {})
+    if views is not None:
+        cfgd["run"]["views"] = views
+    if realign is not None:
+        cfgd["align"]["realign_iters"] = realign
+    return cfgd
+
+
+def _write_toml(path: Path, cfgd: dict) -> Path:
+    """Write the tables ``cfgd`` ({table: {key: value}}) as a stage config TOML at ``path``."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n".join(f"[{t}]\n" + "\n".join(f"{k} = {_toml_value(v)}" for k, v in b.items())
+                              for t, b in cfgd.items()) + "\n")
+    return path
+
+
 def sem_diag(a) -> None:
     """Why SEM_LARGESTEPS helps with truth cameras + truth segmentations
     (benchmarks/refine_multiview.py) but not in ``mitsuface refine``: the preset
     (scenes/refine_sem_largesteps.toml) at a small setting from each subject's existing alignment
     run, with the cameras and/or the photo segmentations replaced by the truth
     (:func:`diag_align_run`). Written to refine.json under DIAG_KEY (the rest of the file kept)."""
-    import tomllib
-    from mitsuface.cli import _parse_seeds
-    base = tomllib.loads((REPO / "scenes" / "refine_sem_largesteps.toml").read_text())
-    run_over = {"size": a.refine_size or 192, "texture_size": a.texture_size, "render_spp": 4}
-    if a.outer_diag:
-        run_over["outer"] = a.outer_diag
+    base, run_over = _diag_base(a)
     root = RUNS / "sem_diag"
     data = json.loads(OUT.read_text()) if OUT.is_file() else {}
     res = data.get(DIAG_KEY) or {"runs": []}
@@ -239,27 +277,11 @@ def sem_diag(a) -> None:
                 "note": "diagnostic only: truth cameras / truth segmentations are substituted in a "
                         "copy of the alignment run (benchmarks/refine.py diag_align_run); the start "
                         "mesh (identity fit of the alignment) is the same for every variant"})
-    for seed in _parse_seeds(a.seeds):
-        capture = CAPTURES / f"seed{seed:04d}_{a.size}"
-        src = RUNS / a.align_tag / "full" / f"seed{seed:04d}" / "align"
-        if not (src / "summary.json").is_file():
-            print(f"seed {seed}: no finished alignment run at {src}; skipped", flush=True)
-            continue
+    for seed, capture, src in _diag_subjects(a):
         for name in a.diag_variants.split(","):
             cams, seg, realign, views = DIAG_VARIANTS[name]
-            cfgd = json.loads(json.dumps(base))
-            cfgd["run"].update(run_over)
-            if views is not None:
-                cfgd["run"]["views"] = views
-            if realign is not None:
-                cfgd["align"]["realign_iters"] = realign
-            lines = []
-            for table, body in cfgd.items():
-                lines.append(f"[{table}]")
-                lines += [f"{k} = {_toml_value(v)}" for k, v in body.items()]
-            cfg = root / name / "refine.toml"
-            cfg.parent.mkdir(parents=True, exist_ok=True)
-            cfg.write_text("\n".join(lines) + "\n")
+            cfgd = _diag_config(base, run_over, views, realign)
+            cfg = _write_toml(root / name / "refine.toml", cfgd)
             align = src if (cams, seg) == ("aligned", "photo") else diag_align_run(
                 src, capture, root / "align" / f"seed{seed:04d}_{cams}_{seg}", cams, seg)
             run = root / name / f"seed{seed:04d}"
@@ -348,12 +370,7 @@ def camera_diag(a) -> None:
     with camera_lr = 0 and once with ``--camera-lr``, from the existing alignment runs (no
     re-alignment of the capture); face-crop errors, flipped triangles, seconds, and the camera
     error vs the truth before / after (:func:`camera_errors`). Written to refine.json CAM_KEY."""
-    import tomllib
-    from mitsuface.cli import _parse_seeds
-    base = tomllib.loads((REPO / "scenes" / "refine_sem_largesteps.toml").read_text())
-    run_over = {"size": a.refine_size or 192, "texture_size": a.texture_size, "render_spp": 4}
-    if a.outer_diag:
-        run_over["outer"] = a.outer_diag
+    base, run_over = _diag_base(a)
     root = RUNS / "camera_diag"
     data = json.loads(OUT.read_text()) if OUT.is_file() else {}
     res = data.get(CAM_KEY) or {"runs": []}
@@ -364,31 +381,15 @@ def camera_diag(a) -> None:
                         "the capture size (256), truth cameras moved into each mesh's frame by the "
                         "evaluation's ICP map (benchmarks/refine.py camera_errors); timings under "
                         "load (2 cores shared with other agents; loadavg per run)"})
-    for seed in _parse_seeds(a.seeds):
-        capture = CAPTURES / f"seed{seed:04d}_{a.size}"
-        src = RUNS / a.align_tag / "full" / f"seed{seed:04d}" / "align"
-        if not (src / "summary.json").is_file():
-            print(f"seed {seed}: no finished alignment run at {src}; skipped", flush=True)
-            continue
+    for seed, capture, src in _diag_subjects(a):
         for name in a.diag_variants.split(","):
             cams, seg, realign, views = DIAG_VARIANTS[name]
             for lr in ((a.camera_lr,) if a.camera_only else (0.0, a.camera_lr)):
                 warm = a.camera_warmup if lr > 0 else 0
-                cfgd = json.loads(json.dumps(base))
-                cfgd["run"].update(run_over)
-                cfgd["weights"]["camera_lr"] = lr
-                if warm:
-                    cfgd["weights"]["camera_warmup"] = warm
-                if views is not None:
-                    cfgd["run"]["views"] = views
-                if realign is not None:
-                    cfgd["align"]["realign_iters"] = realign
+                weights = {"camera_lr": lr, **({"camera_warmup": warm} if warm else {})}
+                cfgd = _diag_config(base, run_over, views, realign, weights)
                 tag = f"{name}_cam{lr:g}" + (f"_w{warm}" if warm else "")
-                cfg = root / tag / "refine.toml"
-                cfg.parent.mkdir(parents=True, exist_ok=True)
-                cfg.write_text("\n".join(f"[{t}]\n" + "\n".join(f"{k} = {_toml_value(v)}"
-                                                                  for k, v in b.items())
-                                         for t, b in cfgd.items()) + "\n")
+                cfg = _write_toml(root / tag / "refine.toml", cfgd)
                 align = src if (cams, seg) == ("aligned", "photo") else diag_align_run(
                     src, capture, RUNS / "sem_diag" / "align" / f"seed{seed:04d}_{cams}_{seg}", cams, seg)
                 run = root / tag / f"seed{seed:04d}"
