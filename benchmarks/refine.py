@@ -436,6 +436,8 @@ def main():
     ap.add_argument("--texture-size", type=int, default=1024)
     ap.add_argument("--variants", default=",".join(VARIANTS))
     ap.add_argument("--smoke", action="store_true", help="mark the results as a smoke run")
+    ap.add_argument("--out", default=str(OUT), help="results JSON of the benchmark mode (its "
+                    "diagnosis and timing_* entries are kept)")
     ap.add_argument("--tag", default=None, help="runs/bench/refine/<tag>/ (default from sizes)")
     ap.add_argument("--sem-diag", action="store_true",
                     help="diagnostic of scenes/refine_sem_largesteps.toml (see sem_diag) instead")
@@ -472,8 +474,11 @@ def main():
               "code": _code_state(),
               "timing_note": "one run per subject and variant (no repetitions); full includes the "
                              "alignment, the ablations reuse it", "runs": []}
-    if OUT.is_file():
-        old = json.loads(OUT.read_text())
+    out = Path(a.out)
+    keep = {}                       # the diagnoses and timing probes in the same file are kept
+    if out.is_file():
+        old = json.loads(out.read_text())
+        keep = {k: v for k, v in old.items() if k in (DIAG_KEY, CAM_KEY) or k.startswith("timing_")}
         if old.get("tag") == tag:
             result["runs"] = old.get("runs", [])
     for seed in seeds:
@@ -495,8 +500,8 @@ def main():
             result["runs"].append(rec)
             result["summary"] = summarize(result["runs"])
             result["loadavg_end"] = [round(x, 2) for x in os.getloadavg()]
-            OUT.parent.mkdir(parents=True, exist_ok=True)
-            OUT.write_text(json.dumps(result, indent=1))
+            out.parent.mkdir(parents=True, exist_ok=True)
+            out.write_text(json.dumps({**result, **keep}, indent=1))
             msg = rec.get("error") or (f"median {rec['before']['median_mm']} -> {rec['after']['median_mm']} mm, "
                                        f"{rec['seconds_total']} s, {rec['s_per_iter_median']} s/iter, "
                                        f"{rec['peak_rss_mib']} MiB, flipped {rec['validity']['flipped_triangles']}")
