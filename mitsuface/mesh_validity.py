@@ -97,13 +97,20 @@ def self_intersecting_pairs(mesh: Mesh) -> np.ndarray:
     return out[np.lexsort((out[:, 1], out[:, 0]))]
 
 
+def new_pairs(pairs: np.ndarray, start_pairs: np.ndarray) -> np.ndarray:
+    """(P, 2) int64 rows of ``pairs`` (sorted face-index pairs, :func:`self_intersecting_pairs`)
+    that are not in ``start_pairs`` (the same for v⁰)."""
+    old = {tuple(p) for p in np.asarray(start_pairs, np.int64).reshape(-1, 2).tolist()}
+    keep = [p for p in np.asarray(pairs, np.int64).reshape(-1, 2).tolist() if tuple(p) not in old]
+    return np.asarray(keep, np.int64).reshape(-1, 2)
+
+
 def validity_report(mesh: Mesh, start: Mesh, start_pairs: np.ndarray | None = None) -> dict:
     """Counts for the log: flipped triangles vs ``start`` (v⁰), self-intersecting pairs of
     ``mesh`` and of ``start`` and the pairs that are new (in ``mesh`` but not in ``start``)."""
     pairs = self_intersecting_pairs(mesh)
     p0 = self_intersecting_pairs(start) if start_pairs is None else np.asarray(start_pairs)
-    old = {tuple(p) for p in p0.tolist()}
-    new = [p for p in pairs.tolist() if tuple(p) not in old]
+    new = new_pairs(pairs, p0)
     return {"flipped_triangles": int(len(flipped_triangles(mesh, start))),
             "self_intersecting_pairs": int(len(pairs)),
             "self_intersecting_pairs_start": int(len(p0)),

@@ -70,22 +70,6 @@ def _components(faces: np.ndarray, n_vertices: int) -> np.ndarray:
     return lab.astype(np.int64)
 
 
-def _kabsch(p: np.ndarray, q: np.ndarray):
-    """Rigid least-squares fit q ≈ p @ R.T + t; p, q (N, 3) metres. Returns R (3, 3), t (3,)."""
-    cp, cq = p.mean(0), q.mean(0)
-    u, _, vt = np.linalg.svd((p - cp).T @ (q - cq))
-    d = 1.0 if np.linalg.det(vt.T @ u.T) >= 0 else -1.0
-    r = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
-    return r, cq - cp @ r.T
-
-
-def _new_pairs(mesh: Mesh, old: set) -> np.ndarray:
-    """(P, 2) int64 self-intersecting pairs of ``mesh`` that are not in ``old``."""
-    from mitsuface.mesh_validity import self_intersecting_pairs
-    keep = [q for q in self_intersecting_pairs(mesh).tolist() if tuple(q) not in old]
-    return np.asarray(keep, np.int64).reshape(-1, 2)
-
-
 def _smoothstep(x):
     x = np.clip(x, 0.0, 1.0)
     return x * x * (3 - 2 * x)
@@ -122,7 +106,8 @@ def resolve_intersections(mesh: Mesh, start: Mesh, template, start_pairs: np.nda
     anchors, rotation_deg, translation_mm, anchor_rms_mm = rigid-fit residual of the anchors).
     """
     from scipy.spatial import cKDTree
-    from mitsuface.mesh_validity import flipped_triangles, self_intersecting_pairs
+    from mitsuface.evaluate import align_rigid_landmarks
+    from mitsuface.mesh_validity import flipped_triangles, new_pairs, self_intersecting_pairs
     t0 = time.perf_counter()
     for name, m in (("mesh", mesh), ("start", start)):
         if not isinstance(m, Mesh):
@@ -151,9 +136,9 @@ def resolve_intersections(mesh: Mesh, start: Mesh, template, start_pairs: np.nda
     vk = np.asarray(mesh.vertices, np.float64)
     p0 = self_intersecting_pairs(start) if start_pairs is None else \
         np.asarray(start_pairs, np.int64).reshape(-1, 2)
-    old = {tuple(sorted(p)) for p in p0.tolist()}
+    old = np.sort(p0, axis=1)
 
-    new = _new_pairs(mesh, old)
+    new = new_pairs(self_intersecting_pairs(mesh), old)
     info = {"new_pairs_before": int(len(new)),
             "flipped_before": int(len(flipped_triangles(mesh, start))), "groups": {}}
     if len(new) == 0 and not (repair_flips and info["flipped_before"]):
@@ -216,10 +201,10 @@ def resolve_intersections(mesh: Mesh, start: Mesh, template, start_pairs: np.nda
         anchors[mouth] = np.nonzero((group == mouth) & (weight >= 1))[0]
     motions = []
     for g, a in enumerate(anchors):
-        if len(a) >= 3:
-            R, tr = _kabsch(v0[a], vk[a])
-        else:                                           # no anchors: keep the mean shell motion
-            idx = group == g
+        try:                                            # Umeyama: vk[a] ≈ v0[a] @ R.T + tr
+            R, tr = align_rigid_landmarks(v0[a], vk[a])
+        except InputError:                              # < 3 or collinear anchors: keep the
+            idx = group == g                            # mean shell motion
             R, tr = np.eye(3), (vk[idx] - v0[idx]).mean(0)
         motions.append((R, tr))
         res = v0[a] @ R.T + tr - vk[a] if len(a) else np.zeros((0, 3))
@@ -283,7 +268,7 @@ def resolve_intersections(mesh: Mesh, start: Mesh, template, start_pairs: np.nda
         """New pairs (P, 2) and flipped faces as (x, x) pairs (without ``repair_flips``: only
         the faces that the repair flipped)."""
         fl = [x for x in flipped_triangles(m, start).tolist() if x not in flip_k]
-        return np.concatenate([_new_pairs(m, old), np.asarray(fl, np.int64).reshape(-1, 1)
+        return np.concatenate([new_pairs(self_intersecting_pairs(m), old), np.asarray(fl, np.int64).reshape(-1, 1)
                                .repeat(2, 1)])
 
     def join(x, y) -> bool:
@@ -367,7 +352,7 @@ def resolve_intersections(mesh: Mesh, start: Mesh, template, start_pairs: np.nda
             reverted |= w > 0
             cur = mesh.with_vertices(vcur)
             bad = problems(cur)
-    new = _new_pairs(cur, old)
+    new = new_pairs(self_intersecting_pairs(cur), old)
     d = np.linalg.norm(np.asarray(cur.vertices, np.float64) - vk, axis=1)
     info.update(reverted_vertices=int(reverted.sum()), revert_rounds=rounds)
     info.update(new_pairs_after=int(len(new)),
