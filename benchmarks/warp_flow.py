@@ -54,7 +54,6 @@ def boundary_band(labels: np.ndarray, r: int) -> np.ndarray:
 
 
 def known_warps(size: int, n: int, max_px: float, params) -> dict:
-    from dataclasses import replace
     from mitsuface import warp_flow as wf
     out = {}
     for kind in ("harmonic", "bumps"):

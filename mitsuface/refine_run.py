@@ -435,12 +435,11 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
         raise InputError(f"sem_exclude: unknown template region(s) {', '.join(bad)} (known: "
                          f"{', '.join(t.region_names)})")
     run = _Run(out, capture, cfg, resume)
-    t_start = time.perf_counter()
     stages = ["align", "start"] + [s for k in range(cfg.outer) for s in (f"prepare_{k}", f"refine_{k}")] + ["report"]
     if stop_after is not None and stop_after not in stages:
         raise ValueError(f"refine_capture(): stop_after {stop_after!r} is not a stage ({', '.join(stages)})")
     bar = tqdm(stages, desc="refine stages", unit="stage", disable=not progress)
-    photos, used_views = None, None
+    photos = None
 
     def stopped(stage):
         return stop_after is not None and stage == stop_after
