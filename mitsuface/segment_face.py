@@ -19,7 +19,10 @@ Method (:func:`segment_face`), the same for photos and renders so that the two a
    snapped to the nearest template vertex). The region boundaries in a photo are therefore the
    template's boundaries carried by the landmarks, exactly what the aligned template's render
    gives. The eye openings and the mouth opening (holes of the tessellation) are filled from the
-   eyelid contours (eye) and the inner lip contour (inner mouth). Occlusion (45° views): painter's
+   eyelid contours (eye) and the inner lip contour (inner mouth; an opening thinner than
+   :func:`merge_thin_mouth` allows is a closed mouth's lip line and goes to the lips). The
+   landmarks of a face larger than :data:`LANDMARK_FACE_PX` are detected on the photo reduced
+   to that size (MediaPipe's inner lip contour opens on large faces). Occlusion (45° views): painter's
    order by MediaPipe's relative depth ``z``, far triangles first.
 2. **Template projection** (:func:`template_projection`): the neutral template posed by PnP on
    the template landmark points (focal length: best of :data:`PNP_FOCALS`) and ray-cast. It has
@@ -303,16 +306,62 @@ def _mirror_table() -> np.ndarray:
     return np.load(Path(__file__).parent / "data" / "mediapipe_mirror.npy").astype(np.int64)
 
 
-def mirror_landmarks(image_rgb8: np.ndarray):
+#: Landmarks are detected with the face at most this size (√ of the face-oval area, px): a
+#: larger photo is first reduced (area average) to it and the landmarks scaled back. MediaPipe
+#: resamples its face crop to the model's 256² input without a low-pass filter; on a large
+#: face that samples the path-traced pixel noise and fine detail, and its inner lip contour
+#: opens: seeds 1–8, frontal closed mouths, ambient 16 spp: the 13–14 gap is 0.0036–0.0118
+#: face sizes at 512² (√oval 245–296 px) but 0.0056–0.0158 at 1024², 0.0040–0.0150 after
+#: the reduction to 512² (subject 1: 2.4 px at 512², 7.6 px at 1024², a 7-px false
+#: ``inner_mouth`` that merge_thin_mouth's 5 px does not remove). 320 = the top of the 512²
+#: range the segmentation was developed on, so 512² captures are detected as they are.
+LANDMARK_FACE_PX = 320.0
+
+
+def landmark_face_px(lm) -> float:
+    """√(area of the MediaPipe face oval) of ``lm``, px (the face size the landmarker saw)."""
+    import cv2
+    return float(np.sqrt(abs(cv2.contourArea(np.asarray(lm.xy[list(FACE_OVAL)], np.float32)))))
+
+
+def detect_at_face_size(image_rgb8: np.ndarray, face_px: float, mirror: bool = False,
+                        max_face_px: float = LANDMARK_FACE_PX):
+    """MediaPipe landmarks of ``image_rgb8`` with the face reduced to ≤ ``max_face_px`` (None if no face).
+
+    face_px: the face size √(oval area) in ``image_rgb8``, px (:func:`landmark_face_px` of a
+    first detection). When larger than ``max_face_px`` the image is reduced by
+    f = max_face_px / face_px (``cv2.INTER_AREA``) before detection and the landmarks mapped
+    back: u = (u_f + ½) / f − ½ (pixel centres), z = z_f / f; else detected as it is.
+    ``mirror``: detect on the mirror image (x not mapped back; see :func:`mirror_landmarks`).
+    Returns :class:`~mitsuface.types.Landmarks` on the (H, W) grid of ``image_rgb8``.
+    """
+    import cv2
+    from mitsuface.detect_landmarks import detect_landmarks
+    from mitsuface.types import Landmarks
+    img = np.ascontiguousarray(image_rgb8[:, ::-1]) if mirror else image_rgb8
+    h, w = img.shape[:2]
+    f = max_face_px / face_px if face_px > 0 else 1.0
+    if f >= 1.0:
+        return detect_landmarks(img)
+    small = cv2.resize(img, (max(1, round(w * f)), max(1, round(h * f))), interpolation=cv2.INTER_AREA)
+    lm = detect_landmarks(small)
+    if lm is None:
+        return None
+    fx, fy = small.shape[1] / w, small.shape[0] / h
+    xy = np.stack([(lm.xy[:, 0] + 0.5) / fx - 0.5, (lm.xy[:, 1] + 0.5) / fy - 0.5], axis=1)
+    return Landmarks(xy=xy, z=lm.z / fx, width=w, height=h, tracker=lm.tracker)
+
+
+def mirror_landmarks(image_rgb8: np.ndarray, face_px: float = 0.0):
     """Landmarks of ``image_rgb8`` detected on its mirror image and mapped back (None if no face).
 
     x → W − 1 − x, and landmark i takes the mirrored detection of its mirror partner
     (:func:`_mirror_table`), so that index i means the same face point as in a direct detection.
+    face_px: the face size (px) for :func:`detect_at_face_size` (0: the photo as it is).
     """
-    from mitsuface.detect_landmarks import detect_landmarks
     from mitsuface.types import Landmarks
     h, w = image_rgb8.shape[:2]
-    lm = detect_landmarks(np.ascontiguousarray(image_rgb8[:, ::-1]))
+    lm = detect_at_face_size(image_rgb8, face_px, mirror=True)
     if lm is None or len(lm.xy) < 478:
         return None
     mir = _mirror_table()
@@ -335,7 +384,7 @@ def mirror_check_landmarks(image_rgb8: np.ndarray, lm):
     yaw = landmark_yaw_deg(shape, lm)
     if yaw is None or abs(yaw) > PROFILE_YAW_DEG:
         return None
-    m = mirror_landmarks(image_rgb8)
+    m = mirror_landmarks(image_rgb8, landmark_face_px(lm))
     if m is None:
         return None
     yaw_m = landmark_yaw_deg(shape, m)
@@ -524,7 +573,9 @@ def segment_face(image_rgb8: np.ndarray, landmarks=None, prior: np.ndarray | Non
     """§4.2 segmentation of a photo or render (see the module docstring for the method).
 
     image_rgb8: (H, W, 3) uint8 sRGB (or (H, W) grey).
-    landmarks:  :class:`~mitsuface.types.Landmarks` (478 MediaPipe points, OpenCV pixels) or None.
+    landmarks:  :class:`~mitsuface.types.Landmarks` (478 MediaPipe points, OpenCV pixels) or None;
+                when their face is larger than :data:`LANDMARK_FACE_PX` they are detected
+                again on the photo reduced to that face size (:func:`detect_at_face_size`).
     prior:      (H, W) uint8 SEG labels (e.g. the aligned template render's segmentation) or None;
                 required when ``landmarks`` is None.
     register:   prior path only: first move the prior onto the photo's head outline
@@ -538,6 +589,12 @@ def segment_face(image_rgb8: np.ndarray, landmarks=None, prior: np.ndarray | Non
     """
     img, prior = _check(image_rgb8, landmarks, prior)
     h, w = img.shape[:2]
+    if landmarks is not None and landmark_face_px(landmarks) > LANDMARK_FACE_PX:
+        # a large face: the landmarks again, detected at the face size MediaPipe resolves
+        # (:data:`LANDMARK_FACE_PX`), so that they do not depend on the photo's resolution
+        small = detect_at_face_size(img, landmark_face_px(landmarks))
+        if small is not None and len(small.xy) >= 468:
+            landmarks = small
     if landmarks is not None and mirror_check:
         better = mirror_check_landmarks(img, landmarks)
         if better is not None:
@@ -550,7 +607,9 @@ def segment_face(image_rgb8: np.ndarray, landmarks=None, prior: np.ndarray | Non
             landmarks = None   # a near-profile: the landmarker's points are unreliable there
     if landmarks is not None:
         import cv2
-        inner = _landmark_labels((h, w), landmarks)
+        # a mouth opening thinner than the class allows is the lip line of a closed mouth
+        # (merge_thin_mouth): lips before the fusion, so that it does not steer align_lips
+        inner = merge_thin_mouth(_landmark_labels((h, w), landmarks))
         mesh = inner > 0
         scale = np.sqrt(max(mesh.sum(), 1))            # ~ face size, px
         if prior is None:

@@ -242,3 +242,31 @@ def test_prior_path_bands_front_and_back():
     assert back[25:49, 22:30].all()                    # behind, above the nose's lowest row (49)
     assert not back[50:].any() and not back[:, 58:].any()
     assert not _head_front(np.where(prior == 2, 1, prior).astype(np.uint8), head).any()  # no nose
+
+
+def test_closed_mouth_at_1024_has_no_inner_mouth():
+    """Subject 1 (closed mouth) frontal at 1024², as benchmarks/surrogate.py segments it
+    (ambient render, 16 spp, prior = the template ray-cast): no ``inner_mouth`` and the lips
+    where the truth has them. MediaPipe on the full 1024² photo opens the inner lip contour
+    (7.6 px: a 238-px false mouth, lips 0.39/0.35 IoU); with the landmarks detected at
+    LANDMARK_FACE_PX and the thin opening merged before the fusion: 0.74/0.81 (0.70/0.79 for
+    the same subject at 512²)."""
+    from mitsuface.detect_landmarks import detect_landmarks
+    from mitsuface.imageio import linear_to_srgb8
+    from mitsuface.project_photons import render_segmentation
+    from mitsuface.render import render
+    from mitsuface.segment_face import LANDMARK_FACE_PX, landmark_face_px
+    from mitsuface.synth import label_map, make_subject, view_camera
+    from mitsuface.template import load_template
+    t = load_template("makehuman")
+    s = make_subject(t, 1, albedo_size=1024)
+    _, cam = view_camera("front", 1, 1024)
+    photo = linear_to_srgb8(render(s.mesh, s.albedo, cam, "ambient", spp=16))
+    truth = truth_to_seg(label_map(t, s.mesh, cam), t.region_names)
+    assert not (truth == 5).any()
+    lm = detect_landmarks(photo)
+    assert landmark_face_px(lm) > 1.4 * LANDMARK_FACE_PX     # the reduction is exercised
+    seg = segment_face(photo, lm, render_segmentation(t, t.mesh, cam))
+    assert (seg == 5).sum() == 0
+    for c in (3, 4):
+        assert _iou(seg == c, truth == c) > 0.65, (SEG_CLASSES[c], _iou(seg == c, truth == c))
