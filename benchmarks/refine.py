@@ -28,6 +28,11 @@ alignment runs, with truth cameras and/or truth segmentations substituted (DIAGN
 refinement off vs on
 (:func:`camera_diag`; variants "aligned_truth_seg" and "aligned") → refine.json
 "camera_refine_diag".
+
+``python benchmarks/refine.py --anchor-diag --seeds 21,22 --size 256 --texture-size 512
+[--diag-variants truth_cams_truth_seg,aligned]``: the same setting with the regularizers anchored
+at the outer iteration's start v^k ([run] regularize_to = "outer", the default) vs at the
+landmark-fitted start v⁰ ("start") (:func:`anchor_diag`) → refine.json "regularize_to_diag".
 """
 from __future__ import annotations
 
@@ -310,6 +315,49 @@ def sem_diag(a) -> None:
 
 
 CAM_KEY = "camera_refine_diag"
+ANCHOR_KEY = "regularize_to_diag"
+
+
+def anchor_diag(a) -> None:
+    """[run] regularize_to "outer" vs "start" in the --sem-diag setting (SEM_LARGESTEPS preset,
+    small sizes, from the existing alignment runs; ``--diag-variants`` picks the truth
+    substitutions, DIAGNOSTIC ONLY for the truth ones). Written to refine.json under
+    :data:`ANCHOR_KEY` (the rest of the file kept); runs under runs/bench/refine/anchor_diag/."""
+    base, run_over = _diag_base(a)
+    root = RUNS / "anchor_diag"
+    data = json.loads(OUT.read_text()) if OUT.is_file() else {}
+    res = data.get(ANCHOR_KEY) or {"runs": []}
+    res.update({"config": "scenes/refine_sem_largesteps.toml", "run_overrides": run_over,
+                "capture_size": a.size, "code": _code_state(), "align_source": a.align_tag})
+    for seed, capture, src in _diag_subjects(a):
+        for name in a.diag_variants.split(","):
+            cams, seg, realign, views = DIAG_VARIANTS[name]
+            align = src if (cams, seg) == ("aligned", "photo") else diag_align_run(
+                src, capture, RUNS / "sem_diag" / "align" / f"seed{seed:04d}_{cams}_{seg}", cams, seg)
+            for reg in a.regularize_to.split(","):
+                cfgd = _diag_config(base, {**run_over, "regularize_to": reg}, views, realign)
+                cfg = _write_toml(root / f"{name}_{reg}" / "refine.toml", cfgd)
+                run = root / f"{name}_{reg}" / f"seed{seed:04d}"
+                load0 = os.getloadavg()
+                rec = run_variant(capture, run, cfg, align)
+                rec.update({"seed": seed, "variant": name, "regularize_to": reg,
+                            "cameras": cams, "seg_photo": seg,
+                            "realign_iters": cfgd["align"]["realign_iters"],
+                            "views": cfgd["run"]["views"], "run": str(run.relative_to(REPO)),
+                            "loadavg_before": [round(x, 2) for x in load0],
+                            "loadavg_after": [round(x, 2) for x in os.getloadavg()]})
+                res["runs"] = [r for r in res["runs"] if not (
+                    r["seed"] == seed and r["variant"] == name and r["regularize_to"] == reg)]
+                res["runs"].append(rec)
+                data = json.loads(OUT.read_text()) if OUT.is_file() else {}
+                data[ANCHOR_KEY] = res
+                OUT.write_text(json.dumps(data, indent=1))
+                msg = rec.get("error") or (
+                    f"median {rec['before']['median_mm']} -> "
+                    + " -> ".join(str(o["geometry"]["median_mm"]) for o in rec["outer"])
+                    + f" mm, regions {rec['after']['regions_median_mm']}, flipped "
+                    f"{rec['validity']['flipped_triangles']}, {rec['seconds_total']} s")
+                print(f"seed {seed} {name} regularize_to={reg}: {msg}", flush=True)
 
 
 def camera_errors(run: Path, capture: Path) -> dict:
@@ -450,9 +498,17 @@ def main():
     ap.add_argument("--camera-lr", type=float, default=0.05, help="--camera-diag: [weights] camera_lr")
     ap.add_argument("--camera-warmup", type=int, default=0,
                     help="--camera-diag: [weights] camera_warmup of the camera_lr > 0 runs")
+    ap.add_argument("--anchor-diag", action="store_true",
+                    help="--sem-diag setting with [run] regularize_to outer vs start (anchor_diag)")
+    ap.add_argument("--regularize-to", default="outer,start",
+                    help="--anchor-diag: the [run] regularize_to values to run")
     ap.add_argument("--camera-only", action="store_true",
                     help="--camera-diag: only the camera_lr > 0 runs (the off runs already measured)")
     a = ap.parse_args()
+    if a.anchor_diag:
+        if a.diag_variants == ",".join(DIAG_VARIANTS):
+            a.diag_variants = "truth_cams_truth_seg,aligned"
+        return anchor_diag(a)
     if a.camera_diag:
         if a.diag_variants == ",".join(DIAG_VARIANTS):
             a.diag_variants = "aligned_truth_seg,aligned"

@@ -506,7 +506,7 @@ def _check_view(view: RefineView, k: int) -> None:
 
 
 def refine_views(mesh: Mesh, views, iters: int, weights: Weights = Weights(), spp: int = 8,
-                 seed: int = 0, camera_fixed: int | None = 0) -> RefineResult:
+                 seed: int = 0, camera_fixed: int | None = 0, rest: Mesh | None = None) -> RefineResult:
     """§4.4 multi-view optimization of one welded geometry v with Adam:
 
         E(v) = Σ_views [w_photo L_photo + w_sem L_sem^k] + s (w_edge L_edge + w_laplace L_laplace)
@@ -532,6 +532,11 @@ def refine_views(mesh: Mesh, views, iters: int, weights: Weights = Weights(), sp
     frame (None: every camera moves and only the prior pins the frame). A common scale of v and
     the other cameras' distances is left only to L_edge (edge lengths). Returns the cameras in
     :attr:`RefineResult.cameras` (the inputs when camera_lr = 0) and q in ``camera_q``.
+
+    rest: the mesh L_edge and L_laplace compare v with (same topology as ``mesh``; None = ``mesh``
+    itself, the pre-optimization mesh v^k of this call). The outer schedule may pass the start
+    mesh v⁰ instead, so the regularizers hold the accumulated deformation of all outer
+    iterations rather than only this one's (:attr:`mitsuface.refine_run.RefineConfig.regularize_to`).
     """
     import drjit as dr
     from mitsuface.scene import build_refine_scene
@@ -566,9 +571,14 @@ def refine_views(mesh: Mesh, views, iters: int, weights: Weights = Weights(), sp
     idx = mi.UInt32(render_index(mesh))
     edges = mesh_edges(mesh.faces)
     ring = one_ring(mesh.faces, mesh.n_vertices)
-    scale = mean_edge_length(mesh.vertices, edges)
+    if rest is not None and np.asarray(rest.vertices).shape != np.asarray(mesh.vertices).shape:
+        raise ValueError(f"refine_views(): rest mesh has {np.asarray(rest.vertices).shape} "
+                         f"vertices, expected {np.asarray(mesh.vertices).shape}")
+    v_rest = np.asarray((mesh if rest is None else rest).vertices, np.float32)
+    scale = mean_edge_length(v_rest, edges)
     s_reg = len(views) if weights.views_scale_regularizers else 1.0
     v0 = mi.Float(mesh.vertices.astype(np.float32).ravel())
+    vr = v0 if rest is None else mi.Float(v_rest.ravel())
     if weights.largesteps > 0:
         ls = mi.ad.LargeSteps(v0, mi.UInt32(np.asarray(mesh.faces, np.uint32).ravel()),
                               weights.largesteps)
@@ -603,8 +613,8 @@ def refine_views(mesh: Mesh, views, iters: int, weights: Weights = Weights(), sp
                 photo_sum += L_photo(img, vw.photo, vw.mask)
             if sem[k] is not None:
                 sem_sum += L_sem(v, mesh.faces, sem[k][0], vw.camera, sem[k][1], q)
-        terms = {"L_photo": photo_sum, "L_sem": sem_sum, "L_edge": L_edge(v, v0, edges, scale),
-                 "L_laplace": L_laplace(v, v0, ring, scale)}
+        terms = {"L_photo": photo_sum, "L_sem": sem_sum, "L_edge": L_edge(v, vr, edges, scale),
+                 "L_laplace": L_laplace(v, vr, ring, scale)}
         E = (weights.photo * photo_sum + weights.sem * sem_sum
              + s_reg * (weights.edge * terms["L_edge"] + weights.laplace * terms["L_laplace"]))
         if moving:

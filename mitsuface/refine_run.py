@@ -73,7 +73,10 @@ class RefineConfig:
     teeth, tongue, mouth bag) rigidly with the skin around them until v^{k+1} has no
     self-intersecting triangle pair v⁰ lacks and no flipped triangle
     (:func:`mitsuface.resolve_intersections.resolve_intersections`; its counts before and after
-    go to ``history.json`` as ``repair``); weights: {Weights field: value} (from the paper names L_photo, L_sem, L_edge,
+    go to ``history.json`` as ``repair``); regularize_to: the mesh L_edge and L_laplace compare
+    v with in outer iteration k — "outer" = v^k, the mesh that iteration starts from (each outer
+    iteration may deform the head as far again), "start" = v⁰, the landmark-fitted start (the
+    regularizers bound the total deformation); weights: {Weights field: value} (from the paper names L_photo, L_sem, L_edge,
     L_laplace, plus lr and the other :class:`~mitsuface.refine_geometry.Weights` fields);
     warp / sem / front_only: ablation switches (no warp: textures from the unwarped photos;
     no L_sem; every outer iteration with the front view only).
@@ -95,6 +98,7 @@ class RefineConfig:
     sem_exclude: tuple = ()
     front_first: bool = True
     resolve_intersections: bool = True
+    regularize_to: str = "outer"
     weights: dict = field(default_factory=dict)
     warp: bool = True
     sem: bool = True
@@ -111,7 +115,7 @@ _TABLES = {
     "run": {"outer": int, "iters": int, "size": int, "spp": int, "texture_size": int,
             "views": list, "front": str, "seed": int, "template": str, "render_spp": int,
             "sem_band_px": float, "sem_exclude": list, "front_first": bool,
-            "resolve_intersections": bool},
+            "resolve_intersections": bool, "regularize_to": str},
     "align": {"realign_iters": int, "dense_align": bool},
     "ablation": {"warp": bool, "sem": bool, "front_only": bool},
 }
@@ -186,6 +190,8 @@ def _check_config(c: RefineConfig, path) -> None:
         raise InputError(f"{where}: sem_exclude must be a list of template region names")
     if c.front not in c.views:
         raise InputError(f"{where}: front view '{c.front}' is not in views {list(c.views)}")
+    if c.regularize_to not in ("outer", "start"):
+        raise InputError(f"{where}: regularize_to must be \"outer\" or \"start\", got {c.regularize_to!r}")
 
 
 def _same_weights(a, b) -> bool:
@@ -550,7 +556,8 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
             t1 = time.perf_counter()
             res = refine_views(mesh, rviews, cfg.iters, weights_of(cfg), spp=cfg.spp,
                                seed=cfg.seed + 100000 * k, camera_fixed=used.index(cfg.front)
-                               if cfg.front in used else 0)
+                               if cfg.front in used else 0,
+                               rest=mesh0 if cfg.regularize_to == "start" else None)
             refine_s = time.perf_counter() - t1
             repair = None
             if cfg.resolve_intersections:

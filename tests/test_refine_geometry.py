@@ -279,6 +279,26 @@ def test_refine_views_bad_input():
         refine_views(mesh, [views[0], replace(views[1], flow=np.zeros((96, 96), np.float32))], 1)
 
 
+def test_refine_views_rest_mesh_anchors_the_regularizers():
+    """With only L_edge + L_laplace (no photo, no flow) v^k is a stationary point when the
+    regularizers compare with v^k itself (rest=None); with rest = v⁰ ≠ v^k they pull v back
+    towards v⁰'s shape (the accumulated deformation of earlier outer iterations is not free)."""
+    from mitsuface.refine_geometry import Weights, refine_views
+    mesh, views, _ = _two_view_toy()
+    V = mesh.vertices.astype(np.float64)
+    bumped = mesh.with_vertices((V * (1.0 + 0.15 * np.clip(V[:, 2:3], 0, None) / 0.1)).astype(np.float32))
+    w = Weights(photo=0.0, sem=0.0, edge=1.0, laplace=10.0, lr=2e-4)
+    same = refine_views(bumped, views, 30, w)
+    assert same.history["L_edge"][0] == 0.0 and same.history["L_laplace"][0] == 0.0
+    assert np.abs(same.mesh.vertices - bumped.vertices).max() < 1e-6
+    anchored = refine_views(bumped, views, 30, w, rest=mesh)
+    h = anchored.history
+    assert h["L_edge"][0] > 0 and h["L_laplace"][0] > 0
+    assert h["L_edge"][-1] + 10 * h["L_laplace"][-1] < 0.5 * (h["L_edge"][0] + 10 * h["L_laplace"][0])
+    with pytest.raises(ValueError, match="rest mesh"):
+        refine_views(bumped, views, 1, w, rest=uv_sphere(6, 8, 0.1))
+
+
 def test_refine_schedule_front_first_then_all_views_with_updates():
     """Outer schedule with stand-in re-align/re-flow/re-project callables (no heavy stages)."""
     from mitsuface.refine_geometry import Weights, refine_schedule

@@ -148,6 +148,7 @@ def test_stopped_run_resumes_from_the_last_finished_stage(run, tmp_path):
     ("[weights]\ncamera_lr = -0.02\n", ["bad.toml", "camera_lr", ">= 0"]),
     ("[weights]\ncamera_lr = \"fast\"\n", ["bad.toml", "camera_lr", "wrong type"]),
     ("[weights]\ncamera_prior = nan\n", ["bad.toml", "camera_prior", "finite"]),
+    ("[run]\nregularize_to = \"template\"\n", ["bad.toml", "regularize_to", "start"]),
 ])
 def test_bad_config_is_one_line_exit_2(tmp_path, text, words):
     cfg = tmp_path / "bad.toml"
