@@ -996,9 +996,18 @@ def refine_features(image_rgb8: np.ndarray, seg: np.ndarray, groups=REFINE_GROUP
     return out
 
 
-#: :func:`align_lips`: largest vertical shift (× √face area), the half-height (px) of the
+#: :func:`align_lips`: largest vertical shift (× √face area), the least half-height (px) of the
 #: dark-line detector, and the score penalty per px of shift.
 LIPS_SHIFT, LIPS_RIDGE_OFF, LIPS_PENALTY = 0.06, 2, 0.02
+#: The detector's half-height scales with the face: max(LIPS_RIDGE_OFF, LIPS_RIDGE_FRAC × √face
+#: area) (2 px for the 512² faces, √area 250–330 px; 3–4 px at 1024²).
+LIPS_RIDGE_FRAC = 0.007
+#: Where a column has a mouth opening (class 5) of height n, the detector's half-height is
+#: that + ⌈n/2⌉: it compares the opening's centre with the lips above and below it, not with
+#: the dark opening itself (an open mouth, seeds 1–4 with jawOpen 0.3, frontal, ambient,
+#: template prior: inner_mouth 0.44 → 0.78 mean IoU at 512², 0.30 → 0.79 at 1024²; closed
+#: mouths unchanged).
+LIPS_RIDGE_SPAN = True
 
 
 def align_lips(image_rgb8: np.ndarray, seg: np.ndarray, max_shift: float = LIPS_SHIFT) -> np.ndarray:
@@ -1010,8 +1019,10 @@ def align_lips(image_rgb8: np.ndarray, seg: np.ndarray, max_shift: float = LIPS_
     upper lip (3) and lower lip or mouth opening (4, 5) of ``seg`` is traced per column (the
     central 80 % of the columns); the lip group is shifted rigidly by the integer dy within
     ± ``max_shift`` √area that maximises the mean dark-line response
-    r = ½ (L(y − o) + L(y + o)) − L(y) (CIELab lightness, σ = 1 px, o = :data:`LIPS_RIDGE_OFF`)
-    along the shifted split, minus :data:`LIPS_PENALTY` |dy|. Pixels it leaves become skin; it
+    r = ½ (L(y − o) + L(y + o)) − L(y) (CIELab lightness, σ = 1 px)
+    along the shifted split, minus :data:`LIPS_PENALTY` |dy|; o per column: at least
+    :data:`LIPS_RIDGE_OFF` px, :data:`LIPS_RIDGE_FRAC` √area, plus half the opening
+    (:data:`LIPS_RIDGE_SPAN`). Pixels it leaves become skin; it
     takes pixels only from skin. (The landmarks' inner lip contour on a 45° view is often a few
     px, once 15 px, off the mouth line; measured on seeds 1–10 at +45°/−45°, pipeline prior:
     upper lip 0.68/0.66 → 0.76/0.68, lower lip 0.73/0.70 → 0.81/0.72 mean IoU, front
@@ -1027,10 +1038,8 @@ def align_lips(image_rgb8: np.ndarray, seg: np.ndarray, max_shift: float = LIPS_
     k = max(2, int(round(max_shift * np.sqrt((seg > 0).sum()))))
     L = cv2.GaussianBlur(cv2.cvtColor(image_rgb8, cv2.COLOR_RGB2LAB)[..., 0].astype(np.float32),
                          (0, 0), 1.0)
-    o = LIPS_RIDGE_OFF
-    ridge = np.zeros_like(L)
-    ridge[o:h - o] = 0.5 * (L[:h - 2 * o] + L[2 * o:]) - L[o:h - o]
-    cols, rows = [], []
+    o = max(LIPS_RIDGE_OFF, int(round(LIPS_RIDGE_FRAC * np.sqrt((seg > 0).sum()))))
+    cols, rows, offs = [], [], []
     for x in np.nonzero(R.any(0))[0]:
         c = seg[:, x]
         y3, y45, y5 = np.nonzero(c == 3)[0], np.nonzero((c == 4) | (c == 5))[0], np.nonzero(c == 5)[0]
@@ -1038,15 +1047,17 @@ def align_lips(image_rgb8: np.ndarray, seg: np.ndarray, max_shift: float = LIPS_
             continue
         cols.append(x)
         rows.append(y5.mean() if len(y5) else 0.5 * (y3.max() + y45.min()))
+        offs.append(o + (len(y5) + 1) // 2 if LIPS_RIDGE_SPAN else o)
     n = len(cols)
     if n < 6:
         return out
     a, b = int(0.1 * n), max(int(0.9 * n), int(0.1 * n) + 1)
-    cols, rows = np.array(cols[a:b]), np.array(rows[a:b])
+    cols, rows, offs = np.array(cols[a:b]), np.array(rows[a:b]), np.array(offs[a:b])
     best, bdy = -np.inf, 0
     for dy in range(-k, k + 1):
         yy = np.clip(np.round(rows + dy).astype(int), 0, h - 1)
-        sc = ridge[yy, cols].mean() - LIPS_PENALTY * abs(dy)
+        ya, yb = np.clip(yy - offs, 0, h - 1), np.clip(yy + offs, 0, h - 1)
+        sc = (0.5 * (L[ya, cols] + L[yb, cols]) - L[yy, cols]).mean() - LIPS_PENALTY * abs(dy)
         if sc > best:
             best, bdy = sc, dy
     if bdy == 0:

@@ -270,3 +270,22 @@ def test_closed_mouth_at_1024_has_no_inner_mouth():
     assert (seg == 5).sum() == 0
     for c in (3, 4):
         assert _iou(seg == c, truth == c) > 0.65, (SEG_CLASSES[c], _iou(seg == c, truth == c))
+
+
+def test_align_lips_moves_open_mouth_onto_opening():
+    """An open mouth (8-px dark opening) drawn 6 px too high is moved onto the photo's opening:
+    the dark-line detector spans the opening (LIPS_RIDGE_SPAN); a 2-px one sees no contrast
+    inside the uniform opening and is drawn to its edges."""
+    from mitsuface import segment_face as sf
+    h = w = 200
+    img = np.full((h, w, 3), (200, 150, 120), np.uint8)
+    img[112:126, 60:140] = (180, 110, 100)             # lips (lighter than the opening)
+    img[115:123, 60:140] = (60, 30, 30)                # opening, rows 115-122
+    seg = np.ones((h, w), np.uint8)
+    seg[100:109, 60:140] = 3
+    seg[109:117, 60:140] = 5                           # drawn 6 px too high
+    seg[117:126, 60:140] = 4
+    out = sf.align_lips(img, seg)
+    ys5 = np.nonzero(out == 5)[0]
+    assert abs((ys5.min() + ys5.max()) / 2 - 118.5) <= 1, (ys5.min(), ys5.max())   # was 6 px off
+    assert (out == 5).sum() == (seg == 5).sum()
