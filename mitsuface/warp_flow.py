@@ -74,6 +74,13 @@ class FlowParams:
                      this many pixels (Chebyshev) of them; 0 = exactly the paper's set
                      (default). 1 gains +0.003 mean IoU but costs 0.04 px of boundary EPE.
     no_laplace:      ablation: skip the Laplace post-process.
+    refit_mu:        > 0: after the pyramid, replace f by the smooth normal-constrained fit of
+                     :func:`smooth_normal_fit` (weight μ of the normal-component term, per
+                     Dirichlet pixel, relative to Σ|Δ₅ₓ₅ f|² with weight 1), then run
+                     ``refit_iters`` more Adam steps at the finest level; 0 = off.
+    refit_spacing:   node spacing (px) of the bilinear grid on which that fit is solved.
+    refit_iters:     Adam iterations at the finest level after each fit.
+    refit_cycles:    how many (fit, Adam) rounds.
     """
 
     lambda_n: float = 1e-6
@@ -86,6 +93,10 @@ class FlowParams:
     blur_fine: float = 0.7
     dirichlet_band: int = 0
     no_laplace: bool = False
+    refit_mu: float = 0.0
+    refit_spacing: int = 4
+    refit_iters: int = 100
+    refit_cycles: int = 1
 
     def lambda_lap_at(self, level: int, n_levels: int) -> float:
         """λ_Δ of pyramid level ``level`` (0 = coarsest) of ``n_levels``."""
@@ -360,6 +371,136 @@ def laplace_postprocess(f: np.ndarray, seg_photo: np.ndarray, band: int = 0) -> 
     return out.reshape(h, w, 2).astype(np.float32)
 
 
+# ---------------------------------------------------------------------------- smooth normal fit
+def boundary_normals(labels: np.ndarray, sigma: float = 1.0) -> np.ndarray:
+    """(H, W, 2) float64 unit normals of the label boundaries: at each pixel the gradient (x, y)
+    of the Gaussian-smoothed (σ px) signed distance of that pixel's own class (negative inside,
+    so n points out of the pixel's region). Meaningful near boundaries (the Dirichlet set)."""
+    from scipy import ndimage as ndi
+    labels = check_labels(labels, "boundary_normals()")
+    n = np.zeros(labels.shape + (2,))
+    for c in np.unique(labels):
+        m = labels == c
+        if m.all():
+            continue
+        sd = ndi.gaussian_filter(ndi.distance_transform_edt(~m) - ndi.distance_transform_edt(m), sigma)
+        gy, gx = np.gradient(sd)
+        n[m, 0], n[m, 1] = gx[m], gy[m]
+    return n / np.maximum(np.linalg.norm(n, axis=2, keepdims=True), 1e-12)
+
+
+def _interp_matrix_1d(n: int, spacing: int):
+    """(n, m) scipy CSR linear interpolation from nodes at 0, s, 2s, … (m = ⌈(n−1)/s⌉ + 1)."""
+    import scipy.sparse as sp
+    m = max(2, -(-(n - 1) // spacing) + 1)
+    x = np.arange(n) / spacing
+    i0 = np.minimum(np.floor(x).astype(np.int64), m - 2)
+    t = x - i0
+    r = np.arange(n)
+    return sp.csr_matrix((np.concatenate([1 - t, t]), (np.concatenate([r, r]), np.concatenate([i0, i0 + 1]))),
+                         shape=(n, m))
+
+
+def laplace5x5_matrix(h: int, w: int):
+    """((H − 4)(W − 4), H·W) scipy CSR matrix of Δ₅ₓ₅ at the interior pixels (:func:`laplacian5x5`)."""
+    import scipy.sparse as sp
+    rows, cols = np.mgrid[2:h - 2, 2:w - 2]
+    centre = (rows * w + cols).ravel()
+    m = centre.size
+    i = np.tile(np.arange(m), 10)
+    j = np.concatenate([centre + k * step for step in (1, w) for k in range(-2, 3)])
+    v = np.concatenate([np.full(m, c) for _ in (1, w) for c in LAPLACE_TAPS])
+    return sp.csr_matrix((v, (i, j)), shape=(m, h * w))
+
+
+_FIT_CACHE: dict = {}
+
+
+def hessian_matrices(h: int, w: int):
+    """[(weight, D)]: central second differences ∂xx, ∂xy, ∂yy as ((H − 2)(W − 2), H·W) scipy
+    CSR matrices at the interior pixels, weights (1, 2, 1): Σ w ‖D u‖² is the thin-plate energy."""
+    import scipy.sparse as sp
+    rows, cols = np.mgrid[1:h - 1, 1:w - 1]
+    c = (rows * w + cols).ravel()
+    m = c.size
+    def op(offsets):
+        i = np.tile(np.arange(m), len(offsets))
+        j = np.concatenate([c + dy * w + dx for dx, dy, _ in offsets])
+        v = np.concatenate([np.full(m, k) for _, _, k in offsets])
+        return sp.csr_matrix((v, (i, j)), shape=(m, h * w))
+    dxx = op([(-1, 0, 1.0), (0, 0, -2.0), (1, 0, 1.0)])
+    dyy = op([(0, -1, 1.0), (0, 0, -2.0), (0, 1, 1.0)])
+    dxy = op([(1, 1, 0.25), (-1, -1, 0.25), (1, -1, -0.25), (-1, 1, -0.25)])
+    return [(1.0, dxx), (2.0, dxy), (1.0, dyy)]
+
+
+FIT_PRIOR = "lap5"
+
+
+def _fit_basis(h: int, w: int, spacing: int, prior: str = None):
+    """(B, BᵀEB): bilinear basis (H·W, M) on nodes ``spacing`` px apart and the prior energy E
+    on it (M × M), cached per (h, w, spacing, prior)."""
+    import scipy.sparse as sp
+    prior = prior or FIT_PRIOR
+    key = (h, w, spacing, prior)
+    if key not in _FIT_CACHE:
+        if len(_FIT_CACHE) > 4:
+            _FIT_CACHE.clear()
+        b = sp.kron(_interp_matrix_1d(h, spacing), _interp_matrix_1d(w, spacing)).tocsr()
+        ops = [(1.0, laplace5x5_matrix(h, w))] if prior == "lap5" else hessian_matrices(h, w)
+        e = None
+        for wt, d in ops:
+            db = (d @ b).tocsr()
+            e = wt * (db.T @ db) if e is None else e + wt * (db.T @ db)
+        _FIT_CACHE[key] = (b, e.tocsr())
+    return _FIT_CACHE[key]
+
+
+def smooth_normal_fit(f: np.ndarray, normals: np.ndarray, mask: np.ndarray, mu: float,
+                      spacing: int = 4) -> np.ndarray:
+    """Smoothest field with f's normal components on the label boundaries (aperture problem).
+
+    Label maps observe only the component of f normal to a label boundary; along a contour f is
+    set by the prior alone, and the Adam optimum leaves it off by ~0.5 px at the boundaries of
+    Gaussian-bump fields (tangential error 0.57 vs normal 0.18 px at 256², max |g| 12.5 px). The
+    smoothest field with the exact normal components recovers the tangential ones (0.002 px),
+    so this takes the normal components from f and the rest from the prior:
+
+        f_s = argmin_u  Σ_x |Δ₅ₓ₅ u(x)|²  +  μ Σ_{x ∈ mask} (n(x)·(u(x) − f(x)))²
+
+    with u bilinear on a grid of nodes ``spacing`` px apart (a 1e-9 ridge keeps nodes without
+    data regular). A soft μ averages the per-pixel noise of f's normal components along the
+    contours (a hard constraint turns it into tangential error).
+
+    f: (H, W, 2) px; normals: (H, W, 2) unit (:func:`boundary_normals`); mask: (H, W) bool
+    (the Dirichlet set); mu: weight (1/px² per pixel, same units as Σ|Δ₅ₓ₅ u|²); returns
+    (H, W, 2) float32 px.
+    """
+    import scipy.sparse as sp
+    from scipy.sparse.linalg import splu
+    f = check_flow(f, None, "smooth_normal_fit()")
+    h, w = f.shape[:2]
+    if normals.shape != f.shape or mask.shape != (h, w):
+        raise ValueError(f"smooth_normal_fit(): normals {normals.shape} / mask {mask.shape} do not "
+                         f"match f {f.shape}")
+    if not mu > 0 or spacing < 1 or h < 8 or w < 8:
+        raise ValueError(f"smooth_normal_fit(): need mu > 0, spacing ≥ 1, f ≥ 8×8 (got {mu}, "
+                         f"{spacing}, {f.shape})")
+    idx = np.flatnonzero(mask.ravel())
+    if idx.size == 0:
+        return f.copy()
+    b, ltl = _fit_basis(h, w, spacing)
+    m = b.shape[1]
+    nv = normals.reshape(-1, 2)[idx].astype(np.float64)
+    bd = b[idx]
+    c = sp.hstack([sp.diags(nv[:, 0]) @ bd, sp.diags(nv[:, 1]) @ bd]).tocsr()
+    d = np.sum(nv * f.reshape(-1, 2)[idx], axis=1)
+    k = (sp.block_diag([ltl, ltl]) + mu * (c.T @ c) + 1e-9 * sp.identity(2 * m)).tocsc()
+    lu = splu(k, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+    x = lu.solve(mu * (c.T @ d))
+    return np.stack([(b @ x[:m]).reshape(h, w), (b @ x[m:]).reshape(h, w)], 2).astype(np.float32)
+
+
 # ---------------------------------------------------------------------------- end to end
 def _seg_flow_adapter():
     """``plugins/mf_seg_flow.py``'s :class:`MfSegFlow` (``plugins/`` is not a package)."""
@@ -414,6 +555,19 @@ def optimise_flow(seg_photo: np.ndarray, seg_render: np.ndarray,
         opt = mi.ad.Adam(lr=params.lr[min(lvl, len(params.lr) - 1)])
         opt["f"] = flow.f
         for _ in range(params.iters[k]):
+            flow.f = opt["f"]
+            dr.backward(flow.loss())
+            opt.step()
+        f = flow.numpy()
+    normals = boundary_normals(seg_render) if params.refit_mu > 0 else None
+    for _ in range(params.refit_cycles if params.refit_mu > 0 else 0):
+        d = dirichlet_mask(warp_labels(seg_photo, f))
+        f = smooth_normal_fit(f, normals, d, params.refit_mu, params.refit_spacing)
+        flow.f = mi.TensorXf(f)
+        dr.enable_grad(flow.f)
+        opt = mi.ad.Adam(lr=params.lr[min(len(shapes) - 1, len(params.lr) - 1)])
+        opt["f"] = flow.f
+        for _ in range(params.refit_iters):
             flow.f = opt["f"]
             dr.backward(flow.loss())
             opt.step()

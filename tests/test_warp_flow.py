@@ -170,3 +170,24 @@ def test_laplace_reg_gradient_equals_plain_ad():
     scale = np.abs(out[1][1]).max()
     assert np.abs(out[0][1] - out[1][1]).max() < 1e-5 * scale
     assert np.abs(out[0][2] - out[1][2]).max() < 1e-5 * scale
+
+
+def test_smooth_normal_fit_recovers_tangential_components():
+    """Given only the normal components n·g of a Gaussian-bump field on the label boundaries
+    (tangential part zeroed: median error 1.6 px there), the smoothest field (Δ₅ₓ₅ energy)
+    with those normal components recovers g on the boundaries to ≤ 0.05 px median."""
+    size = 128
+    g = wf.smooth_flow(size, 6.25, seed=3, kind="bumps")
+    render = wf.synthetic_labels(size, g)
+    n = wf.boundary_normals(render)
+    d = wf.dirichlet_mask(render)
+    assert np.allclose(np.linalg.norm(n[d], axis=1), 1.0)
+    f_normal = (np.sum(g * n, axis=2, keepdims=True) * n).astype(np.float32)
+    assert np.median(np.linalg.norm(f_normal - g, axis=2)[d]) > 1.0
+    fit = wf.smooth_normal_fit(f_normal, n, d, mu=0.1, spacing=4)
+    assert fit.shape == g.shape and fit.dtype == np.float32
+    assert np.median(np.linalg.norm(fit - g, axis=2)[d]) <= 0.05
+    with pytest.raises(ValueError, match="mu > 0"):
+        wf.smooth_normal_fit(f_normal, n, d, mu=0.0)
+    with pytest.raises(ValueError, match="do not match"):
+        wf.smooth_normal_fit(f_normal, n[:64], d, mu=0.1)
