@@ -30,9 +30,12 @@ refinement off vs on
 "camera_refine_diag".
 
 ``python benchmarks/refine.py --anchor-diag --seeds 21,22 --size 256 --texture-size 512
-[--diag-variants truth_cams_truth_seg,aligned]``: the same setting with the regularizers anchored
-at the outer iteration's start v^k ([run] regularize_to = "outer", the default) vs at the
-landmark-fitted start v⁰ ("start") (:func:`anchor_diag`) → refine.json "regularize_to_diag".
+[--diag-variants truth_cams_truth_seg,aligned] [--regularize-to outer,start]
+[--anchor-camera-lr 0,0.05 --camera-warmup 100]``: the same setting with the current code (the
+diagnoses above predate resolve_intersections), the regularizers anchored at the outer
+iteration's start v^k ([run] regularize_to = "outer", the default) and/or at the landmark-fitted
+start v⁰ ("start"), optionally with the joint camera refinement (:func:`anchor_diag`) →
+refine.json "current_code_diag".
 """
 from __future__ import annotations
 
@@ -315,7 +318,7 @@ def sem_diag(a) -> None:
 
 
 CAM_KEY = "camera_refine_diag"
-ANCHOR_KEY = "regularize_to_diag"
+ANCHOR_KEY = "current_code_diag"
 
 
 def anchor_diag(a) -> None:
@@ -334,20 +337,26 @@ def anchor_diag(a) -> None:
             cams, seg, realign, views = DIAG_VARIANTS[name]
             align = src if (cams, seg) == ("aligned", "photo") else diag_align_run(
                 src, capture, RUNS / "sem_diag" / "align" / f"seed{seed:04d}_{cams}_{seg}", cams, seg)
-            for reg in a.regularize_to.split(","):
-                cfgd = _diag_config(base, {**run_over, "regularize_to": reg}, views, realign)
-                cfg = _write_toml(root / f"{name}_{reg}" / "refine.toml", cfgd)
-                run = root / f"{name}_{reg}" / f"seed{seed:04d}"
+            for reg, cam_lr in [(r, float(c)) for r in a.regularize_to.split(",")
+                                for c in a.anchor_camera_lr.split(",")]:
+                wts = {"camera_lr": cam_lr, "camera_warmup": a.camera_warmup} if cam_lr > 0 else None
+                cfgd = _diag_config(base, {**run_over, "regularize_to": reg}, views, realign, wts)
+                tag = f"{name}_{reg}" + (f"_cam{cam_lr:g}_w{a.camera_warmup}" if cam_lr > 0 else "")
+                cfg = _write_toml(root / tag / "refine.toml", cfgd)
+                run = root / tag / f"seed{seed:04d}"
                 load0 = os.getloadavg()
                 rec = run_variant(capture, run, cfg, align)
                 rec.update({"seed": seed, "variant": name, "regularize_to": reg,
+                            "camera_lr": cam_lr, "camera_warmup": a.camera_warmup if cam_lr > 0 else 0,
                             "cameras": cams, "seg_photo": seg,
                             "realign_iters": cfgd["align"]["realign_iters"],
                             "views": cfgd["run"]["views"], "run": str(run.relative_to(REPO)),
                             "loadavg_before": [round(x, 2) for x in load0],
                             "loadavg_after": [round(x, 2) for x in os.getloadavg()]})
                 res["runs"] = [r for r in res["runs"] if not (
-                    r["seed"] == seed and r["variant"] == name and r["regularize_to"] == reg)]
+                    r["seed"] == seed and r["variant"] == name and r["regularize_to"] == reg
+                    and r.get("camera_lr", 0.0) == cam_lr
+                    and r.get("camera_warmup", 0) == rec["camera_warmup"])]
                 res["runs"].append(rec)
                 data = json.loads(OUT.read_text()) if OUT.is_file() else {}
                 data[ANCHOR_KEY] = res
@@ -357,7 +366,7 @@ def anchor_diag(a) -> None:
                     + " -> ".join(str(o["geometry"]["median_mm"]) for o in rec["outer"])
                     + f" mm, regions {rec['after']['regions_median_mm']}, flipped "
                     f"{rec['validity']['flipped_triangles']}, {rec['seconds_total']} s")
-                print(f"seed {seed} {name} regularize_to={reg}: {msg}", flush=True)
+                print(f"seed {seed} {tag}: {msg}", flush=True)
 
 
 def camera_errors(run: Path, capture: Path) -> dict:
@@ -502,6 +511,8 @@ def main():
                     help="--sem-diag setting with [run] regularize_to outer vs start (anchor_diag)")
     ap.add_argument("--regularize-to", default="outer,start",
                     help="--anchor-diag: the [run] regularize_to values to run")
+    ap.add_argument("--anchor-camera-lr", default="0",
+                    help="--anchor-diag: [weights] camera_lr values to run (with --camera-warmup)")
     ap.add_argument("--camera-only", action="store_true",
                     help="--camera-diag: only the camera_lr > 0 runs (the off runs already measured)")
     a = ap.parse_args()
