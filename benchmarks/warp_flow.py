@@ -113,10 +113,19 @@ PIPELINE = "photo_raycast__render_raycast"
 
 def param_sets() -> dict:
     """{name: FlowParams}: "previous" = the settings before the λ_Δ schedule / Dirichlet band
-    (λ_Δ 0.1 at every level, blur 0.7 px at the finest level, the paper's Dirichlet set)."""
+    (λ_Δ 0.1 at every level, blur 0.7 px at the finest level, the paper's Dirichlet set);
+    "refit" / "refit_tangential" = the opt-in smooth normal-constrained refit
+    (warp_flow.smooth_normal_fit, μ 1e-3, 8-px grid, 2 rounds × 50 Adam steps after a 50-step
+    finest level; f replaced by the fit, or only its component along the label boundaries).
+    The benchmark runs --sets (default: previous, default)."""
+    from dataclasses import replace
     from mitsuface.warp_flow import FlowParams
+    d = FlowParams()
+    refit = replace(d, iters=d.iters[:-1] + (50,), refit_mu=1e-3, refit_spacing=8,
+                    refit_cycles=2, refit_iters=50)
     return {"previous": FlowParams(lambda_lap_fine=(), blur_fine=0.7, dirichlet_band=0),
-            "default": FlowParams()}
+            "default": d, "refit": refit,
+            "refit_tangential": replace(refit, refit_tangential_only=True)}
 
 
 def photo_vs_render(seeds, size: int, spp: int, work: str, params: dict,
@@ -220,23 +229,30 @@ def main(argv=None) -> int:
     ap.add_argument("--work", default="runs/bench/segment_captures")
     ap.add_argument("--variants", default=PIPELINE, help=f"comma list of {sorted(VARIANTS)}")
     ap.add_argument("--out", default="benchmarks/results/warp_flow.json")
+    ap.add_argument("--sets", default="previous,default", help=f"comma list of {sorted(param_sets())}")
+    ap.add_argument("--photo-key", default="photo_vs_template_render",
+                    help="JSON key of part (b) (another key keeps the main entry)")
     args = ap.parse_args(argv)
     import os
-    sets = param_sets()
+    sets = {k: v for k, v in param_sets().items() if k in args.sets.split(",")}
     out = Path(args.out)
     res = json.loads(out.read_text()) if args.skip and out.is_file() else {}
     res.update({"machine": machine(), "size": args.size,
-                "params": {n: {k: v for k, v in p.__dict__.items()} for n, p in sets.items()},
                 "load_average_start": os.getloadavg()})
+    res.setdefault("params", {}).update({n: dict(p.__dict__) for n, p in sets.items()})
     if args.skip != "known":
+        la = os.getloadavg()
         res["known_warps"] = {"max_px": args.max_px,
                               **{n: known_warps(args.size, args.fields, args.max_px, p)
-                                 for n, p in sets.items()}}
+                                 for n, p in sets.items()},
+                              "load_average_start_end": [la, os.getloadavg()],
+                              "timing_note": "times under load (2 cores shared with other jobs)"}
     if args.skip != "photo":
-        res["photo_vs_template_render"] = {"seeds": args.seeds, "spp": args.spp,
-                                           **photo_vs_render(_parse_seeds(args.seeds), args.size,
-                                                             args.spp, args.work, sets,
-                                                             tuple(args.variants.split(",")))}
+        la = os.getloadavg()
+        res[args.photo_key] = {"seeds": args.seeds, "spp": args.spp,
+                               **photo_vs_render(_parse_seeds(args.seeds), args.size, args.spp,
+                                                 args.work, sets, tuple(args.variants.split(","))),
+                               "load_average_start_end": [la, os.getloadavg()]}
     res["load_average_end"] = os.getloadavg()
     res["peak_rss_mib"] = peak_rss_mib()
     print(f"wrote {write_json(args.out, res)}")

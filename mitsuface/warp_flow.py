@@ -81,6 +81,9 @@ class FlowParams:
     refit_spacing:   node spacing (px) of the bilinear grid on which that fit is solved.
     refit_iters:     Adam iterations at the finest level after each fit.
     refit_cycles:    how many (fit, Adam) rounds.
+    refit_tangential_only: take only the component along the label boundaries (t = n rotated
+                     by 90°, n = :func:`boundary_normals` of the render) from the fit, keep f's
+                     normal component.
     """
 
     lambda_n: float = 1e-6
@@ -97,6 +100,8 @@ class FlowParams:
     refit_spacing: int = 4
     refit_iters: int = 100
     refit_cycles: int = 1
+    refit_tangential_only: bool = False
+    refit_prior: str = "lap5"
 
     def lambda_lap_at(self, level: int, n_levels: int) -> float:
         """λ_Δ of pyramid level ``level`` (0 = coarsest) of ``n_levels``."""
@@ -434,14 +439,14 @@ def hessian_matrices(h: int, w: int):
     return [(1.0, dxx), (2.0, dxy), (1.0, dyy)]
 
 
-FIT_PRIOR = "lap5"
+#: Priors of :func:`smooth_normal_fit`: Σ|Δ₅ₓ₅ u|² (the §4.2 prior) or the thin-plate energy.
+FIT_PRIORS = ("lap5", "thinplate")
 
 
-def _fit_basis(h: int, w: int, spacing: int, prior: str = None):
+def _fit_basis(h: int, w: int, spacing: int, prior: str = "lap5"):
     """(B, BᵀEB): bilinear basis (H·W, M) on nodes ``spacing`` px apart and the prior energy E
     on it (M × M), cached per (h, w, spacing, prior)."""
     import scipy.sparse as sp
-    prior = prior or FIT_PRIOR
     key = (h, w, spacing, prior)
     if key not in _FIT_CACHE:
         if len(_FIT_CACHE) > 4:
@@ -457,7 +462,7 @@ def _fit_basis(h: int, w: int, spacing: int, prior: str = None):
 
 
 def smooth_normal_fit(f: np.ndarray, normals: np.ndarray, mask: np.ndarray, mu: float,
-                      spacing: int = 4) -> np.ndarray:
+                      spacing: int = 4, prior: str = "lap5") -> np.ndarray:
     """Smoothest field with f's normal components on the label boundaries (aperture problem).
 
     Label maps observe only the component of f normal to a label boundary; along a contour f is
@@ -486,10 +491,12 @@ def smooth_normal_fit(f: np.ndarray, normals: np.ndarray, mask: np.ndarray, mu: 
     if not mu > 0 or spacing < 1 or h < 8 or w < 8:
         raise ValueError(f"smooth_normal_fit(): need mu > 0, spacing ≥ 1, f ≥ 8×8 (got {mu}, "
                          f"{spacing}, {f.shape})")
+    if prior not in FIT_PRIORS:
+        raise ValueError(f"smooth_normal_fit(): prior {prior!r}: expected one of {FIT_PRIORS}")
     idx = np.flatnonzero(mask.ravel())
     if idx.size == 0:
         return f.copy()
-    b, ltl = _fit_basis(h, w, spacing)
+    b, ltl = _fit_basis(h, w, spacing, prior)
     m = b.shape[1]
     nv = normals.reshape(-1, 2)[idx].astype(np.float64)
     bd = b[idx]
@@ -562,7 +569,13 @@ def optimise_flow(seg_photo: np.ndarray, seg_render: np.ndarray,
     normals = boundary_normals(seg_render) if params.refit_mu > 0 else None
     for _ in range(params.refit_cycles if params.refit_mu > 0 else 0):
         d = dirichlet_mask(warp_labels(seg_photo, f))
-        f = smooth_normal_fit(f, normals, d, params.refit_mu, params.refit_spacing)
+        fs = smooth_normal_fit(f, normals, d, params.refit_mu, params.refit_spacing,
+                               params.refit_prior)
+        if params.refit_tangential_only:
+            t = np.stack([-normals[..., 1], normals[..., 0]], axis=2)
+            f = (f + t * np.sum(t * (fs - f), axis=2, keepdims=True)).astype(np.float32)
+        else:
+            f = fs
         flow.f = mi.TensorXf(f)
         dr.enable_grad(flow.f)
         opt = mi.ad.Adam(lr=params.lr[min(len(shapes) - 1, len(params.lr) - 1)])
