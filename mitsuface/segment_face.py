@@ -489,6 +489,14 @@ READD_BROW_SKIN = True
 #: ring holds the head hair, as dark as brow hair): far brow at +45° 0.703 → 0.717, −45°
 #: 0.678 → 0.681, far eye at −45° −0.004 (0.04 and 0.06 within 0.004 of this).
 READD_LOCAL = 0.1
+#: The brow candidates (brow and skin pixels near a brow) are compared with the background
+#: colours only where neither the landmark mesh nor the prior has face (labels 0), when ≥ 20
+#: such ring pixels: the ring just outside the GrabCut cut can hold the face's own outer strip
+#: that GrabCut dropped (dark at grazing angles, next to the far brow), as dark as brow hair
+#: (seed 6 at −45°: 87 px of the far brow's outer end put back, all face, brow 0.583 → 0.768;
+#: seeds 1–10 pipeline far brow −45° 0.689 → 0.699, +45° 0.715 → 0.713 (a few px changing the
+#: common brow shift), the other classes unchanged).
+READD_RING_OUTSIDE = True
 
 
 def _readd_features(image_rgb8, fg, labels, scale) -> np.ndarray:
@@ -499,7 +507,10 @@ def _readd_features(image_rgb8, fg, labels, scale) -> np.ndarray:
     background. A feature pixel (and, :data:`READD_BROW_SKIN`, a skin pixel near a brow)
     within the band outside ``fg`` is put back when its colour is farther than
     :data:`READD_DIST` from every cluster (k-means, 3) of the background in a ring around
-    ``fg``, near the candidates (:data:`READD_LOCAL`); only pixels connected to ``fg``.
+    ``fg``, near the candidates (:data:`READD_LOCAL`); for the brow candidates that ring
+    only where ``labels`` is 0 (:data:`READD_RING_OUTSIDE`); only pixels connected to ``fg``.
+    image_rgb8: (H, W, 3) uint8; fg: (H, W) bool; labels: (H, W) uint8 fused SEG labels;
+    scale: √(face area), px. Returns (H, W) bool.
     """
     import cv2
     band = cv2.dilate(fg.astype(np.uint8), _disk(READD_BAND * scale)).astype(bool) & ~fg
@@ -517,12 +528,19 @@ def _readd_features(image_rgb8, fg, labels, scale) -> np.ndarray:
     if ring.sum() < 20:
         return fg
     lab = cv2.cvtColor(image_rgb8, cv2.COLOR_RGB2LAB).astype(np.float32)
-    cv2.setRNGSeed(0)
-    _, _, centres = cv2.kmeans(lab[ring], 3, None, (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER,
-                                                     20, 0.5), 2, cv2.KMEANS_PP_CENTERS)
-    d = np.min(np.linalg.norm(lab[cand][:, None] - centres[None], axis=2), axis=1)
+
+    def dist(pixels, ring):     # CIELab distance of ``pixels`` from the nearest ring cluster
+        cv2.setRNGSeed(0)
+        _, _, centres = cv2.kmeans(lab[ring], 3, None, (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER,
+                                                         20, 0.5), 2, cv2.KMEANS_PP_CENTERS)
+        return np.min(np.linalg.norm(lab[pixels][:, None] - centres[None], axis=2), axis=1)
     add = np.zeros_like(fg)
-    add[cand] = d > READD_DIST
+    add[cand] = dist(cand, ring) > READD_DIST
+    if READD_RING_OUTSIDE and READD_BROW_SKIN:
+        bc = cand & brow & np.isin(labels, (1, 6, 7))
+        outside = ring & (labels == 0)
+        if bc.any() and outside.sum() >= 20:
+            add[bc] = dist(bc, outside) > READD_DIST
     return _largest_component(fg | add)
 
 
@@ -837,6 +855,26 @@ BROW_SHIFT, BROW_PENALTY = 0.035, 0.02
 BROW_LOCAL, BROW_LOCAL_PENALTY = 1, 0.5
 
 
+#: The brow scores of :func:`_refine_brows_joint` are means over the pixels inside the face
+#: only, the part of a shifted brow that is kept (a far-side brow on the outline moved partly
+#: over it: the pixels outside, d = 0, pulled the mean down and held it back from the outline;
+#: seeds 1–10 pipeline, on top of :data:`READD_RING_OUTSIDE`: far brow +45° 0.713 → 0.719,
+#: −45° 0.699 → 0.721; the near brows, through the common shift, 0.818 → 0.812 at +45°, 0.837
+#: unchanged at −45°; front unchanged; standalone far brows 0.679/0.699 → 0.700/0.702).
+BROW_SCORE_INSIDE = True
+
+
+def _brow_score(d, face, py, px, sy, sx) -> float:
+    """Contrast term of :func:`_refine_brows_joint` for one brow: mean d over its shifted
+    pixels (py, px) minus mean d over its shifted ring (sy, sx), each over the pixels inside
+    ``face`` ((H, W) bool) only when :data:`BROW_SCORE_INSIDE`. d: (H, W) float darkness."""
+    if not BROW_SCORE_INSIDE:
+        return float(d[py, px].mean() - d[sy, sx].mean())
+    fi, fr = face[py, px], face[sy, sx]
+    return float((d[py[fi], px[fi]].mean() if fi.any() else 0.0)
+                 - (d[sy[fr], sx[fr]].mean() if fr.any() else 0.0))
+
+
 def _refine_brows_joint(lab: np.ndarray, seg: np.ndarray, max_shift: float = BROW_SHIFT) -> np.ndarray:
     """(H, W) uint8 ``seg`` with both brows (6, 7) moved by one common integer shift (dy, dx).
 
@@ -846,7 +884,7 @@ def _refine_brows_joint(lab: np.ndarray, seg: np.ndarray, max_shift: float = BRO
     map d_b = max(L_ref,b − L, 0) (CIELab lightness below the median of the skin in a ring
     around b; brow hair is darker than skin, the background may be lighter or darker and is
     excluded as outside the face); the shift maximises Σ_b (mean d_b inside b − mean d_b in a
-    2-px ring around b) − :data:`BROW_PENALTY` |(dy, dx)| within ± ``max_shift`` √area, each
+    2-px ring around b, both over the pixels inside the face, :data:`BROW_SCORE_INSIDE`) − :data:`BROW_PENALTY` |(dy, dx)| within ± ``max_shift`` √area, each
     brow keeping ≥ :data:`REFINE_INSIDE` of itself inside the face; then each brow alone
     maximises its own term within ± :data:`BROW_LOCAL` px of that shift (penalty
     :data:`BROW_LOCAL_PENALTY` per px). Pixels a brow leaves become skin; it takes pixels only
@@ -883,7 +921,7 @@ def _refine_brows_joint(lab: np.ndarray, seg: np.ndarray, max_shift: float = BRO
                     ok_all = False
                     break
                 sy, sx = np.clip(qy + dy, 0, h - 1), np.clip(qx + dx, 0, w - 1)
-                sc += d[py[ok], px[ok]].mean() - d[sy, sx].mean()
+                sc += _brow_score(d, face, py[ok], px[ok], sy, sx)
             if ok_all and sc > best:
                 best, bd = sc, (dy, dx)
     per = {}
@@ -897,7 +935,7 @@ def _refine_brows_joint(lab: np.ndarray, seg: np.ndarray, max_shift: float = BRO
                     continue
                 sy = np.clip(qy + bd[0] + ey, 0, h - 1)
                 sx = np.clip(qx + bd[1] + ex, 0, w - 1)
-                sc = d[py[ok], px[ok]].mean() - d[sy, sx].mean() - BROW_LOCAL_PENALTY * np.hypot(ey, ex)
+                sc = _brow_score(d, face, py[ok], px[ok], sy, sx) - BROW_LOCAL_PENALTY * np.hypot(ey, ex)
                 if sc > bb:
                     bb, per[c] = sc, (bd[0] + ey, bd[1] + ex)
     if all(v == (0, 0) for v in per.values()):

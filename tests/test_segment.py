@@ -289,3 +289,24 @@ def test_align_lips_moves_open_mouth_onto_opening():
     ys5 = np.nonzero(out == 5)[0]
     assert abs((ys5.min() + ys5.max()) / 2 - 118.5) <= 1, (ys5.min(), ys5.max())   # was 6 px off
     assert (out == 5).sum() == (seg == 5).sum()
+
+
+def test_far_brow_scored_inside_face_moves_onto_outline():
+    """A far-side brow (16 px wide) drawn 12 px inward of its hair (8 px, ending on the face
+    outline) is moved onto the hair and partly over the outline (the part outside dropped):
+    its score counts only the pixels inside the face (BROW_SCORE_INSIDE). Counting the
+    dropped pixels as d = 0 held it at the outline with 8 skin pixels (x 184-199)."""
+    from mitsuface.segment_face import _refine_brows_joint
+    h = w = 240
+    img = np.full((h, w, 3), (200, 150, 120), np.uint8)
+    img[:, 200:] = (120, 160, 200)                     # background beyond the outline (x = 200)
+    img[80:88, 192:200] = (70, 45, 35)                 # brow hair, x 192-199
+    seg = np.zeros((h, w), np.uint8)
+    seg[30:220, 30:200] = 1
+    seg[80:88, 180:196] = 6
+    lab = cv2.cvtColor(cv2.GaussianBlur(img, (0, 0), 1.0), cv2.COLOR_RGB2LAB).astype(np.float32)
+    out = _refine_brows_joint(lab, seg)
+    ys, xs = np.nonzero(out == 6)
+    assert xs.max() == 199 and xs.min() >= 187, (xs.min(), xs.max())
+    assert (ys.min(), ys.max()) == (80, 87)
+    assert (out[seg == 6] != 6).sum() > 0 and (out[(seg == 6) & (out != 6)] == 1).all()
