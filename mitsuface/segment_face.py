@@ -310,11 +310,12 @@ def _mirror_table() -> np.ndarray:
 #: larger photo is first reduced (area average) to it and the landmarks scaled back. MediaPipe
 #: resamples its face crop to the model's 256² input without a low-pass filter; on a large
 #: face that samples the path-traced pixel noise and fine detail, and its inner lip contour
-#: opens: seeds 1–8, frontal closed mouths, ambient 16 spp: the 13–14 gap is 0.0036–0.0118
-#: face sizes at 512² (√oval 245–296 px) but 0.0056–0.0158 at 1024², 0.0040–0.0150 after
-#: the reduction to 512² (subject 1: 2.4 px at 512², 7.6 px at 1024², a 7-px false
-#: ``inner_mouth`` that merge_thin_mouth's 5 px does not remove). 320 = the top of the 512²
-#: range the segmentation was developed on, so 512² captures are detected as they are.
+#: opens: seeds 1–8, frontal, ambient 16 spp, landmark 13–14 gap in units of √(face area):
+#: mean 0.0072 at 512² (√oval 245–296 px), 0.0090 at 1024² (larger for 6 of the 8), 0.0075
+#: on the 1024² photo reduced to 512² (subject 1, closed mouth: 2.4 px at 512², 7.6 px at
+#: 1024², a 7-px false ``inner_mouth`` that merge_thin_mouth's 5 px does not remove; 2.5 px
+#: ×2 after the reduction). 320 = the top of the 512² range the segmentation was developed
+#: on, so 512² captures are detected as they are.
 LANDMARK_FACE_PX = 320.0
 
 
@@ -884,7 +885,8 @@ def _refine_brows_joint(lab: np.ndarray, seg: np.ndarray, max_shift: float = BRO
     map d_b = max(L_ref,b − L, 0) (CIELab lightness below the median of the skin in a ring
     around b; brow hair is darker than skin, the background may be lighter or darker and is
     excluded as outside the face); the shift maximises Σ_b (mean d_b inside b − mean d_b in a
-    2-px ring around b, both over the pixels inside the face, :data:`BROW_SCORE_INSIDE`) − :data:`BROW_PENALTY` |(dy, dx)| within ± ``max_shift`` √area, each
+    2-px ring around b, both over the pixels inside the face, :data:`BROW_SCORE_INSIDE`)
+    − :data:`BROW_PENALTY` |(dy, dx)| within ± ``max_shift`` √area, each
     brow keeping ≥ :data:`REFINE_INSIDE` of itself inside the face; then each brow alone
     maximises its own term within ± :data:`BROW_LOCAL` px of that shift (penalty
     :data:`BROW_LOCAL_PENALTY` per px). Pixels a brow leaves become skin; it takes pixels only
@@ -1038,7 +1040,7 @@ def refine_features(image_rgb8: np.ndarray, seg: np.ndarray, groups=REFINE_GROUP
 #: dark-line detector, and the score penalty per px of shift.
 LIPS_SHIFT, LIPS_RIDGE_OFF, LIPS_PENALTY = 0.06, 2, 0.02
 #: The detector's half-height scales with the face: max(LIPS_RIDGE_OFF, LIPS_RIDGE_FRAC × √face
-#: area) (2 px for the 512² faces, √area 250–330 px; 3–4 px at 1024²).
+#: area) (2 px for the 512² faces, √area 250–330 px; 4–5 px at 1024²).
 LIPS_RIDGE_FRAC = 0.007
 #: Where a column has a mouth opening (class 5) of height n, the detector's half-height is
 #: that + ⌈n/2⌉: it compares the opening's centre with the lips above and below it, not with

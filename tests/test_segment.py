@@ -310,3 +310,23 @@ def test_far_brow_scored_inside_face_moves_onto_outline():
     assert xs.max() == 199 and xs.min() >= 187, (xs.min(), xs.max())
     assert (ys.min(), ys.max()) == (80, 87)
     assert (out[seg == 6] != 6).sum() > 0 and (out[(seg == 6) & (out != 6)] == 1).all()
+
+
+def test_readd_far_brow_next_to_dark_face_strip():
+    """The far brow's outer end cut by GrabCut together with the face's dark outer strip is put
+    back: its colour is judged against the background outside both face estimates
+    (READD_RING_OUTSIDE), not against that strip (as dark as brow hair: nothing came back)."""
+    from mitsuface.segment_face import _readd_features
+    h = w = 200
+    img = np.full((h, w, 3), (120, 160, 200), np.uint8)
+    img[30:170, 30:170] = (200, 150, 120)
+    img[30:170, 170:175] = (80, 55, 45)                # the face's dark outer strip, cut off
+    img[80:88, 160:175] = (60, 40, 30)                 # far brow hair running onto it
+    fg = np.zeros((h, w), bool)
+    fg[30:170, 30:170] = True
+    labels = np.zeros((h, w), np.uint8)
+    labels[30:170, 30:175] = 1
+    labels[80:88, 150:175] = 7
+    out = _readd_features(img, fg, labels, float(np.sqrt(fg.sum())))
+    assert out[80:88, 170:174].all()                   # the brow within the re-add band
+    assert not (out & (labels == 0)).any() and (out & fg).sum() == fg.sum()
