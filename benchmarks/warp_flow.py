@@ -13,10 +13,17 @@
     warp_labels(seg_photo, f) vs seg_render before/after, the mean over
     project_photons.scored_classes and over all classes, and the time per flow.
     Captures are shared with benchmarks/segmentation.py (--work).
-Both parts run every FlowParams set of param_sets(): "previous" (before the λ_Δ schedule) and
-"default". segment_face is developed concurrently: the "before" IoU depends on its version.
+Both parts run the FlowParams sets of param_sets() named by --sets (default "previous", before
+the λ_Δ schedule, and "default"; "refit*" = the opt-in smooth normal-constrained refit of
+warp_flow.smooth_normal_fit). Part (a) merges into the sets already in --out; part (b) writes
+--photo-key ("photo_refit_check": seeds 1-2, default vs the refit sets). segment_face is
+developed concurrently: the "before" IoU depends on its version.
 
     .venv/bin/python benchmarks/warp_flow.py --seeds 1-5 --fields 3
+    .venv/bin/python benchmarks/warp_flow.py --skip photo --fields 3 \
+        --sets refit,refit_tangential,refit_tangential_1x150
+    .venv/bin/python benchmarks/warp_flow.py --skip known --seeds 1-2 --photo-key photo_refit_check \
+        --sets default,refit,refit_tangential,refit_tangential_1x150
 """
 from __future__ import annotations
 
@@ -116,7 +123,8 @@ def param_sets() -> dict:
     (λ_Δ 0.1 at every level, blur 0.7 px at the finest level, the paper's Dirichlet set);
     "refit" / "refit_tangential" = the opt-in smooth normal-constrained refit
     (warp_flow.smooth_normal_fit, μ 1e-3, 8-px grid, 2 rounds × 50 Adam steps after a 50-step
-    finest level; f replaced by the fit, or only its component along the label boundaries).
+    finest level; f replaced by the fit, or only its component along the label boundaries);
+    "refit_tangential_1x150": one round, tangential component only, 150 Adam steps after it.
     The benchmark runs --sets (default: previous, default)."""
     from dataclasses import replace
     from mitsuface.warp_flow import FlowParams
@@ -125,7 +133,9 @@ def param_sets() -> dict:
                     refit_cycles=2, refit_iters=50)
     return {"previous": FlowParams(lambda_lap_fine=(), blur_fine=0.7, dirichlet_band=0),
             "default": d, "refit": refit,
-            "refit_tangential": replace(refit, refit_tangential_only=True)}
+            "refit_tangential": replace(refit, refit_tangential_only=True),
+            "refit_tangential_1x150": replace(refit, refit_tangential_only=True, refit_cycles=1,
+                                              refit_iters=150)}
 
 
 def photo_vs_render(seeds, size: int, spp: int, work: str, params: dict,
@@ -242,11 +252,13 @@ def main(argv=None) -> int:
     res.setdefault("params", {}).update({n: dict(p.__dict__) for n, p in sets.items()})
     if args.skip != "known":
         la = os.getloadavg()
-        res["known_warps"] = {"max_px": args.max_px,
-                              **{n: known_warps(args.size, args.fields, args.max_px, p)
-                                 for n, p in sets.items()},
-                              "load_average_start_end": [la, os.getloadavg()],
-                              "timing_note": "times under load (2 cores shared with other jobs)"}
+        kw = res.setdefault("known_warps", {})      # sets not run this time are kept (--skip)
+        if kw.get("max_px", args.max_px) != args.max_px:
+            kw.clear()
+        kw.update({"max_px": args.max_px,
+                   **{n: known_warps(args.size, args.fields, args.max_px, p) for n, p in sets.items()},
+                   "timing_note": "times under load (2 cores shared with other jobs)"})
+        kw.setdefault("load_average_start_end", {}).update({n: [la, os.getloadavg()] for n in sets})
     if args.skip != "photo":
         la = os.getloadavg()
         res[args.photo_key] = {"seeds": args.seeds, "spp": args.spp,

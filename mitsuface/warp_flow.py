@@ -31,6 +31,25 @@ gradients reach across offsets of several pixels; λ_Δ is ``lambda_lap`` at the
 ``lambda_lap_fine`` at the finest; f is optimised with Adam (Dr.Jit AD through
 explicit bilinear gathers, :func:`loss_seg_dr`), then upsampled ×2 (values ×2) to the next level.
 The optimisation state lives in the :class:`MfSegFlow` adapter (``plugins/mf_seg_flow.py``).
+
+Accuracy on known warps (benchmarks/warp_flow.py, procedural face, max |g| 25 px at 512², seeds
+0–2; benchmarks/results/warp_flow.json): median EPE in the face 0.27 px for harmonic fields,
+1.61 px for Gaussian-bump fields. The bump-field loss is the flow *along* the label contours,
+which label maps do not observe (aperture problem): at 256² (12.5 px, seed 0) the error on the
+render's label boundaries is 0.18 px normal vs 0.57 px tangential (normal = gradient of the
+signed distance of the render labels), at 512² 7.6 px tangential (median) on the outer face
+contour, which has no feature nearby. It is not slow convergence: 3–5× the Adam steps at the
+fine levels, all levels ×3, lr ×2 or ×½, one more level, or a Gauss–Newton step of L_seg on an
+8- or 4-px bilinear grid all leave it within ±0.05 px. The Δ₅ₓ₅ prior itself is not the limit:
+the smoothest field with the *true* normal components on the boundaries has 0.002 px tangential
+error (Laplace-filled EPE 0.155 px = the oracle with the true f on the Dirichlet set), but it
+amplifies normal errors (iid 0.1 / 0.2 px → 0.17 / 0.38 px tangential), and L_seg has several
+minima along the nearly flat tangential mode: started at the truth, Adam stays within ~0.2 px
+of it, at a lower L_seg than the coarse-to-fine result, whose normal components on the outer
+contour are off by a correlated ~0.2–0.4 px. The optional refit (``FlowParams.refit_*``,
+:func:`smooth_normal_fit`: normal components from f, the rest from the smoothest field, then
+Adam again) brings bump fields to 0.60–0.70 px and harmonic ones to 0.20–0.24 px, but it costs
+photo→render IoU or 1.4–1.7× the optimisation time (see :class:`FlowParams`), so it is off.
 """
 from __future__ import annotations
 
@@ -77,7 +96,14 @@ class FlowParams:
     refit_mu:        > 0: after the pyramid, replace f by the smooth normal-constrained fit of
                      :func:`smooth_normal_fit` (weight μ of the normal-component term, per
                      Dirichlet pixel, relative to Σ|Δ₅ₓ₅ f|² with weight 1), then run
-                     ``refit_iters`` more Adam steps at the finest level; 0 = off.
+                     ``refit_iters`` more Adam steps at the finest level; 0 = off (default).
+                     Measured (512², μ 1e-3, 8-px grid; benchmarks/warp_flow.py sets "refit*"):
+                     2 rounds × 50 steps after a 50-step finest level: known-warp median EPE
+                     bumps 1.61 → 0.62 px (full fit) / 0.60 px (tangential only), harmonic
+                     0.27 → 0.21 / 0.20 px, but photo→render mean IoU on seeds 1–2 0.950 →
+                     0.887 / 0.940; 1 round × 150 steps, tangential only: bumps 0.70 px,
+                     harmonic 0.24 px, IoU 0.948 (default 0.950), optimisation time 1.4–1.7×
+                     (under load).
     refit_spacing:   node spacing (px) of the bilinear grid on which that fit is solved.
     refit_iters:     Adam iterations at the finest level after each fit.
     refit_cycles:    how many (fit, Adam) rounds.
@@ -469,13 +495,16 @@ def smooth_normal_fit(f: np.ndarray, normals: np.ndarray, mask: np.ndarray, mu: 
     set by the prior alone, and the Adam optimum leaves it off by ~0.5 px at the boundaries of
     Gaussian-bump fields (tangential error 0.57 vs normal 0.18 px at 256², max |g| 12.5 px). The
     smoothest field with the exact normal components recovers the tangential ones (0.002 px),
-    so this takes the normal components from f and the rest from the prior:
+    so this takes the normal components from f and the rest from the prior (``prior`` "lap5":
+    Σ|Δ₅ₓ₅ u|², or "thinplate": Σ|u_xx|² + 2|u_xy|² + |u_yy|²):
 
         f_s = argmin_u  Σ_x |Δ₅ₓ₅ u(x)|²  +  μ Σ_{x ∈ mask} (n(x)·(u(x) − f(x)))²
 
     with u bilinear on a grid of nodes ``spacing`` px apart (a 1e-9 ridge keeps nodes without
     data regular). A soft μ averages the per-pixel noise of f's normal components along the
-    contours (a hard constraint turns it into tangential error).
+    contours (a hard constraint turns it into tangential error), but also biases the fit: with
+    the true normals at 512² μ 1e-3 leaves 0.09 px normal / 1.1 px tangential error on the outer
+    face contour (μ 0.1: 0.007 / 0.11 px). Cost at 512², 8-px grid: ≈ 1–2 s.
 
     f: (H, W, 2) px; normals: (H, W, 2) unit (:func:`boundary_normals`); mask: (H, W) bool
     (the Dirichlet set); mu: weight (1/px² per pixel, same units as Σ|Δ₅ₓ₅ u|²); returns
