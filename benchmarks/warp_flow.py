@@ -124,7 +124,9 @@ def param_sets() -> dict:
     "refit" / "refit_tangential" = the opt-in smooth normal-constrained refit
     (warp_flow.smooth_normal_fit, μ 1e-3, 8-px grid, 2 rounds × 50 Adam steps after a 50-step
     finest level; f replaced by the fit, or only its component along the label boundaries);
-    "refit_tangential_1x150": one round, tangential component only, 150 Adam steps after it.
+    "refit_tangential_1x150": one round, tangential component only, 150 Adam steps after it;
+    "refit_pyramid": μ 1e-2, tangential component only, inside the pyramid at every level with
+    short side ≥ 64 (half the level's steps, fit, max(50, other half) steps).
     The benchmark runs --sets (default: previous, default)."""
     from dataclasses import replace
     from mitsuface.warp_flow import FlowParams
@@ -135,7 +137,9 @@ def param_sets() -> dict:
             "default": d, "refit": refit,
             "refit_tangential": replace(refit, refit_tangential_only=True),
             "refit_tangential_1x150": replace(refit, refit_tangential_only=True, refit_cycles=1,
-                                              refit_iters=150)}
+                                              refit_iters=150),
+            "refit_pyramid": replace(d, refit_mu=1e-2, refit_spacing=8, refit_iters=50,
+                                     refit_min_size=64, refit_tangential_only=True)}
 
 
 def photo_vs_render(seeds, size: int, spp: int, work: str, params: dict,

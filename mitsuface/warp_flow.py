@@ -48,8 +48,10 @@ minima along the nearly flat tangential mode: started at the truth, Adam stays w
 of it, at a lower L_seg than the coarse-to-fine result, whose normal components on the outer
 contour are off by a correlated ~0.2–0.4 px. The optional refit (``FlowParams.refit_*``,
 :func:`smooth_normal_fit`: normal components from f, the rest from the smoothest field, then
-Adam again) brings bump fields to 0.60–0.70 px and harmonic ones to 0.20–0.24 px, but it costs
-photo→render IoU or 1.4–1.7× the optimisation time (see :class:`FlowParams`), so it is off.
+Adam again) brings bump fields to 0.56–0.70 px (boundary band 0.25–0.41 px) and harmonic ones
+to 0.20–0.24 px, still short of 0.5 px for bumps (the outer face contour keeps ~1–2 px of
+tangential error), and every variant lowers the photo→render IoU (seeds 1–2: 0.887–0.948 vs
+0.950) or needs 1.4–1.7× the optimisation time (see :class:`FlowParams`), so it is off.
 """
 from __future__ import annotations
 
@@ -103,10 +105,13 @@ class FlowParams:
                      0.27 → 0.21 / 0.20 px, but photo→render mean IoU on seeds 1–2 0.950 →
                      0.887 / 0.940; 1 round × 150 steps, tangential only: bumps 0.70 px,
                      harmonic 0.24 px, IoU 0.948 (default 0.950), optimisation time 1.4–1.7×
-                     (under load).
+                     (under load). In the pyramid (``refit_min_size`` 64, μ 1e-2, tangential
+                     only): bumps 0.56 px (boundary band 0.25 px), harmonic 0.24 px, IoU 0.943.
     refit_spacing:   node spacing (px) of the bilinear grid on which that fit is solved.
     refit_iters:     Adam iterations at the finest level after each fit.
     refit_cycles:    how many (fit, Adam) rounds.
+    refit_min_size:  > 0: refit inside the pyramid, at every level with short side ≥ this
+                     (:func:`optimise_flow`); 0: after the pyramid only.
     refit_tangential_only: take only the component along the label boundaries (t = n rotated
                      by 90°, n = :func:`boundary_normals` of the render) from the fit, keep f's
                      normal component.
@@ -128,6 +133,7 @@ class FlowParams:
     refit_cycles: int = 1
     refit_tangential_only: bool = False
     refit_prior: str = "lap5"
+    refit_min_size: int = 0
 
     def lambda_lap_at(self, level: int, n_levels: int) -> float:
         """λ_Δ of pyramid level ``level`` (0 = coarsest) of ``n_levels``."""
@@ -571,49 +577,75 @@ def _level_maps(onehot: np.ndarray, shape, sigma: float) -> np.ndarray:
     return np.ascontiguousarray(m, np.float32)
 
 
+def _refit(f: np.ndarray, seg_photo: np.ndarray, normals: np.ndarray, params: FlowParams,
+           spacing: int) -> np.ndarray:
+    """One :func:`smooth_normal_fit` of f (its Dirichlet set on ``seg_photo``'s grid), whole or
+    (``refit_tangential_only``) only its component along the boundaries. (H, W, 2) float32."""
+    d = dirichlet_mask(warp_labels(seg_photo, f))
+    fs = smooth_normal_fit(f, normals, d, params.refit_mu, spacing, params.refit_prior)
+    if not params.refit_tangential_only:
+        return fs
+    t = np.stack([-normals[..., 1], normals[..., 0]], axis=2)
+    return (f + t * np.sum(t * (fs - f), axis=2, keepdims=True)).astype(np.float32)
+
+
 def optimise_flow(seg_photo: np.ndarray, seg_render: np.ndarray,
                   params: FlowParams = FlowParams()) -> np.ndarray:
-    """Coarse-to-fine Adam minimisation of L_seg (no post-process). (H, W, 2) float32 px."""
+    """Coarse-to-fine Adam minimisation of L_seg (no post-process). (H, W, 2) float32 px.
+
+    With ``params.refit_mu`` > 0 and ``refit_min_size`` > 0, every level whose short side is ≥
+    ``refit_min_size`` runs half its Adam steps, :func:`_refit` on that level's (nearest-
+    downsampled) labels (grid spacing ``refit_spacing`` scaled to the level, ≥ 2 px), then
+    max(``refit_iters``, the other half) steps; with ``refit_min_size`` = 0 the refit runs
+    ``refit_cycles`` times after the pyramid, each followed by ``refit_iters`` steps.
+    """
     import cv2
     MfSegFlow = _seg_flow_adapter()
     n_ch = max(len(SEG_CLASSES), int(seg_photo.max()) + 1, int(seg_render.max()) + 1)
     a_full, b_full = one_hot(seg_photo, n_ch), one_hot(seg_render, n_ch)
     shapes = pyramid_shapes(*seg_photo.shape, params.min_size)
+    refit = params.refit_mu > 0
+    in_pyramid = refit and params.refit_min_size > 0
     f = np.zeros(shapes[0] + (2,), np.float32)
+
+    def adam(flow, lr, steps):
+        opt = mi.ad.Adam(lr=lr)
+        opt["f"] = flow.f
+        for _ in range(steps):
+            flow.f = opt["f"]
+            dr.backward(flow.loss())
+            opt.step()
+        return flow.numpy()
+
     for lvl, shape in enumerate(shapes):
         if f.shape[:2] != shape:
             f = 2.0 * cv2.resize(f, (shape[1], shape[0]), interpolation=cv2.INTER_LINEAR)
         sigma = params.blur_fine if lvl == len(shapes) - 1 else params.blur_coarse
         k = min(lvl, len(params.iters) - 1)
+        lr = params.lr[min(lvl, len(params.lr) - 1)]
         flow = MfSegFlow(_level_maps(a_full, shape, sigma), _level_maps(b_full, shape, sigma), f,
                          lambda_n=params.lambda_n,
                          lambda_lap=params.lambda_lap_at(lvl, len(shapes)))
-        opt = mi.ad.Adam(lr=params.lr[min(lvl, len(params.lr) - 1)])
-        opt["f"] = flow.f
-        for _ in range(params.iters[k]):
-            flow.f = opt["f"]
-            dr.backward(flow.loss())
-            opt.step()
-        f = flow.numpy()
-    normals = boundary_normals(seg_render) if params.refit_mu > 0 else None
-    for _ in range(params.refit_cycles if params.refit_mu > 0 else 0):
-        d = dirichlet_mask(warp_labels(seg_photo, f))
-        fs = smooth_normal_fit(f, normals, d, params.refit_mu, params.refit_spacing,
-                               params.refit_prior)
-        if params.refit_tangential_only:
-            t = np.stack([-normals[..., 1], normals[..., 0]], axis=2)
-            f = (f + t * np.sum(t * (fs - f), axis=2, keepdims=True)).astype(np.float32)
+        if in_pyramid and min(shape) >= params.refit_min_size:
+            first = params.iters[k] // 2
+            f = adam(flow, lr, first)
+            if shape == seg_photo.shape:
+                ph, re = seg_photo, seg_render
+            else:
+                ph, re = (cv2.resize(x, (shape[1], shape[0]), interpolation=cv2.INTER_NEAREST)
+                          for x in (seg_photo, seg_render))
+            spacing = max(2, round(params.refit_spacing * shape[0] / seg_photo.shape[0]))
+            flow.f = mi.TensorXf(_refit(f, ph, boundary_normals(re), params, spacing))
+            dr.enable_grad(flow.f)
+            f = adam(flow, lr, max(params.refit_iters, params.iters[k] - first))
         else:
-            f = fs
-        flow.f = mi.TensorXf(f)
-        dr.enable_grad(flow.f)
-        opt = mi.ad.Adam(lr=params.lr[min(len(shapes) - 1, len(params.lr) - 1)])
-        opt["f"] = flow.f
-        for _ in range(params.refit_iters):
-            flow.f = opt["f"]
-            dr.backward(flow.loss())
-            opt.step()
-        f = flow.numpy()
+            f = adam(flow, lr, params.iters[k])
+    if refit and not in_pyramid:
+        normals = boundary_normals(seg_render)
+        for _ in range(params.refit_cycles):
+            flow.f = mi.TensorXf(_refit(f, seg_photo, normals, params, params.refit_spacing))
+            dr.enable_grad(flow.f)
+            f = adam(flow, lr, params.refit_iters)
     return f
 
 
