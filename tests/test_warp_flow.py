@@ -191,3 +191,17 @@ def test_smooth_normal_fit_recovers_tangential_components():
         wf.smooth_normal_fit(f_normal, n, d, mu=0.0)
     with pytest.raises(ValueError, match="do not match"):
         wf.smooth_normal_fit(f_normal, n[:64], d, mu=0.1)
+
+
+def test_refit_in_pyramid_recovers_bump_field():
+    """Opt-in refit (FlowParams.refit_*): a Gaussian-bump warp, max 8 px at 128², median EPE in
+    the face ≤ 0.35 px (measured 0.24; default settings 0.54), labels still reproduced."""
+    size = 128
+    g = wf.smooth_flow(size, 8.0, seed=1, kind="bumps")
+    photo, render = wf.synthetic_labels(size), wf.synthetic_labels(size, g)
+    prm = wf.FlowParams(refit_mu=1e-2, refit_spacing=8, refit_iters=50, refit_min_size=32,
+                        refit_tangential_only=True)
+    f = wf.compute_flow(photo, render, prm)
+    face = render > 0
+    assert np.median(np.linalg.norm(f - g, axis=2)[face]) <= 0.35
+    assert (wf.warp_labels(photo, f) == render).mean() > 0.99
