@@ -33,28 +33,27 @@ explicit bilinear gathers, :func:`loss_seg_dr`), then upsampled ×2 (values ×2)
 The optimisation state lives in the :class:`MfSegFlow` adapter (``plugins/mf_seg_flow.py``).
 
 Accuracy on known warps (benchmarks/warp_flow.py, procedural face, max |g| 25 px at 512², seeds
-0–2; benchmarks/results/warp_flow.json): median EPE in the face 0.27 px for harmonic fields,
-1.61 px for Gaussian-bump fields. The bump-field loss is the flow *along* the label contours,
-which label maps do not observe (aperture problem): at 256² (12.5 px, seed 0) the error on the
-render's label boundaries is 0.18 px normal vs 0.57 px tangential (normal = gradient of the
-signed distance of the render labels), at 512² 7.6 px tangential (median) on the outer face
-contour, which has no feature nearby. More steps do not fix it: 3–5× the Adam steps at the
-fine levels, all levels ×3, lr ×2 or ×½, or one more level change the face EPE by −0.17 to
-+0.26 px (256², seeds 0–1) and leave the tangential boundary error at 0.40–0.65 px; Gauss–Newton
-steps of L_seg on an 8- or 4-px bilinear grid change it by < 0.03 px. The Δ₅ₓ₅ prior itself is
-not the limit:
-the smoothest field with the *true* normal components on the boundaries has 0.002 px tangential
-error (Laplace-filled EPE 0.155 px = the oracle with the true f on the Dirichlet set), but it
-amplifies normal errors (iid 0.1 / 0.2 px → 0.17 / 0.38 px tangential), and L_seg has several
-minima along the nearly flat tangential mode: started at the truth (512², 200 steps), Adam stays
-within ~0.2 px (median tangential) of it, and at 256² at a lower L_seg than the coarse-to-fine
-result, whose normal components on the outer
-contour are off by a correlated ~0.2–0.4 px. The optional refit (``FlowParams.refit_*``,
-:func:`smooth_normal_fit`: normal components from f, the rest from the smoothest field, then
-Adam again) brings bump fields to 0.56–0.70 px (boundary band 0.25–0.41 px) and harmonic ones
-to 0.20–0.24 px, still short of 0.5 px for bumps (on seed 0 the outer face contour keeps 1.2–2.7 px of
-tangential error), and every variant lowers the photo→render IoU (seeds 1–2: 0.887–0.948 vs
-0.950) or needs 1.4–1.7× the optimisation time (see :class:`FlowParams`), so it is off.
+0–2; benchmarks/results/warp_flow.json): median EPE in the face 0.27 px for harmonic fields, 1.61
+px for Gaussian-bump fields. The bump-field loss is the flow *along* the label contours, which
+label maps do not observe (aperture problem): at 256² (12.5 px, seed 0) the error on the render's
+label boundaries is 0.18 px normal vs 0.57 px tangential (normal = gradient of the signed distance
+of the render labels), at 512² 7.6 px tangential (median) on the outer face contour, which has no
+feature nearby. More steps do not fix it: 3–5× the Adam steps at the fine levels, all levels ×3, lr
+×2 or ×½, or one more level change the face EPE by −0.17 to +0.26 px (256², seeds 0–1) and leave
+the tangential boundary error at 0.40–0.65 px; Gauss–Newton steps of L_seg on an 8- or 4-px
+bilinear grid change it by < 0.03 px. The Δ₅ₓ₅ prior itself is not the limit: the smoothest field
+with the *true* normal components on the boundaries has 0.002 px tangential error (Laplace-filled
+EPE 0.155 px = the oracle with the true f on the Dirichlet set), but it amplifies normal errors
+(iid 0.1 / 0.2 px → 0.17 / 0.38 px tangential), and L_seg has several minima along the nearly flat
+tangential mode: started at the truth (512², 200 steps), Adam stays within ~0.2 px (median
+tangential) of it, and at 256² at a lower L_seg than the coarse-to-fine result, whose normal
+components on the outer contour are off by a correlated ~0.2–0.4 px. The optional refit
+(``FlowParams.refit_*``, :func:`smooth_normal_fit`: normal components from f, the rest from the
+smoothest field, then Adam again) brings bump fields to 0.56–0.70 px (boundary band 0.25–0.41 px)
+and harmonic ones to 0.20–0.24 px, still short of 0.5 px for bumps (on seed 0 the outer face
+contour keeps 1.2–2.7 px of tangential error), and every variant lowers the photo→render IoU (seeds
+1–2: 0.887–0.948 vs 0.950) or needs 1.4–1.7× the optimisation time (see :class:`FlowParams`), so it
+is off.
 """
 from __future__ import annotations
 
