@@ -422,7 +422,8 @@ def boundary_normals(labels: np.ndarray, sigma: float = 1.0) -> np.ndarray:
         m = labels == c
         if m.all():
             continue
-        sd = ndi.gaussian_filter(ndi.distance_transform_edt(~m) - ndi.distance_transform_edt(m), sigma)
+        sd = ndi.distance_transform_edt(~m) - ndi.distance_transform_edt(m)
+        sd = ndi.gaussian_filter(sd, sigma)
         gy, gx = np.gradient(sd)
         n[m, 0], n[m, 1] = gx[m], gy[m]
     return n / np.maximum(np.linalg.norm(n, axis=2, keepdims=True), 1e-12)
@@ -436,12 +437,14 @@ def _interp_matrix_1d(n: int, spacing: int):
     i0 = np.minimum(np.floor(x).astype(np.int64), m - 2)
     t = x - i0
     r = np.arange(n)
-    return sp.csr_matrix((np.concatenate([1 - t, t]), (np.concatenate([r, r]), np.concatenate([i0, i0 + 1]))),
+    return sp.csr_matrix((np.concatenate([1 - t, t]),
+                          (np.concatenate([r, r]), np.concatenate([i0, i0 + 1]))),
                          shape=(n, m))
 
 
 def laplace5x5_matrix(h: int, w: int):
-    """((H − 4)(W − 4), H·W) scipy CSR matrix of Δ₅ₓ₅ at the interior pixels (:func:`laplacian5x5`)."""
+    """((H − 4)(W − 4), H·W) scipy CSR matrix of Δ₅ₓ₅ at the interior pixels
+    (:func:`laplacian5x5`)."""
     import scipy.sparse as sp
     rows, cols = np.mgrid[2:h - 2, 2:w - 2]
     centre = (rows * w + cols).ravel()
