@@ -22,6 +22,18 @@ not re-aligned (``run_made_utc`` says when each was made). Writes benchmarks/res
 per method medians over the non-held-out seeds (``median``) and over the held-out ones
 (``median_held_out``), per seed errors, seconds per capture (the whole `align_capture`,
 segmentation and lighting included) and the load average (timings "under load" when > 2.5).
+
+``--diag`` (no alignment, existing runs only) writes benchmarks/results/align_front_diag.json:
+per seed and view the pose error decomposed in the camera frame (rotation vector of
+R_est R_trueᵀ: x = pitch, y = yaw, z = roll, degrees; Δt = t_est − t_true, mm) for the PnP start
+(``initial_pnp``), the joint landmark fit (``joint``) and the final (``dense``) pose, raw, in the
+rigid head gauge (`evaluate.head_gauge`) and in a similarity gauge (the same map with the fitted
+head's scale s: t ← s·t − R₂ t_g, i.e. the fitted head rescaled to the truth's size); PnP of the
+photo's landmarks on the subject's true surface (the tracker's floor); the photo segmentation's
+silhouette against the truth (IoU, mean outline offset at the top / bottom over the central half
+of the columns and at the left / right over the rows between brows and mouth, px; false-positive
+pixels by truth region: scalp, neck, background) and the same for the final render; the fitted
+head's scale on the face crop; and, over seeds, correlations of the front errors with those.
 """
 import argparse
 import json
@@ -53,6 +65,164 @@ def medians(per_seed: dict, seeds) -> dict:
     return med
 
 
+def _rotvec_deg(Ra, Rb) -> list:
+    """Rotation vector (degrees) of Ra Rbᵀ, in the camera frame: (x pitch, y yaw, z roll)."""
+    from scipy.spatial.transform import Rotation
+    return np.round(Rotation.from_matrix(np.asarray(Ra) @ np.asarray(Rb).T).as_rotvec()
+                    * 180 / np.pi, 3).tolist()
+
+
+def _outline_offsets(mask, cols, rows) -> tuple:
+    """Mean (top, bottom) row of ``mask`` over ``cols`` and mean (left, right) column over ``rows``."""
+    top, bot, lef, rig = [], [], [], []
+    for c in cols:
+        r = np.nonzero(mask[:, c])[0]
+        if len(r):
+            top.append(r.min())
+            bot.append(r.max())
+    for r in rows:
+        c = np.nonzero(mask[r])[0]
+        if len(c):
+            lef.append(c.min())
+            rig.append(c.max())
+    return tuple(float(np.mean(a)) if a else float("nan") for a in (top, bot, lef, rig))
+
+
+def diag_view(run: Path, subj: Path, view: str, t, gauges: dict, truth_views: dict) -> dict:
+    """Decomposed pose errors and silhouette diagnostics of one view (see the module docstring)."""
+    import cv2
+    from mitsuface.align_rigid import _solve_pnp
+    from mitsuface.camera import Camera
+    from mitsuface.detect_landmarks import template_landmark_points
+    from mitsuface.evaluate import gauge_camera, load_mesh_file
+    from mitsuface.segment_face import truth_to_seg
+    tc = Camera.from_json(truth_views[view]["camera"])
+    info = json.loads((run / "poses" / f"{view}.info.json").read_text())
+    cams = {"dense": Camera.from_json((run / "poses" / f"{view}.json").read_text())}
+    for k, src in (("joint", "joint_fit"), ("initial_pnp", "initial")):
+        if info.get(src):
+            cams[k] = Camera.from_json(info[src])
+    rec = {"source": info.get("source")}
+    for k, c in cams.items():
+        for g, (R, tg, sc) in gauges.items():
+            cc = c if R is None else gauge_camera(c, R, tg)
+            # similarity gauge X_truth ≈ s R X_fit + t_g: x ∝ R₂ X_truth + (s t − R₂ t_g)
+            tv = cc.t if R is None else sc * c.t - cc.R @ np.asarray(tg)
+            rec[f"{k}_{g}"] = {"rot_xyz_deg": _rotvec_deg(cc.R, tc.R),
+                               "rot_deg": round(float(np.linalg.norm(_rotvec_deg(cc.R, tc.R))), 3),
+                               "t_xyz_mm": np.round((tv - tc.t) * 1e3, 3).tolist(),
+                               "t_mm": round(float(np.linalg.norm(tv - tc.t) * 1e3), 3)}
+    lj = json.loads((subj / "truth" / "labels.json").read_text())
+    names = [lj[str(i)] for i in range(len(lj) - 1)]
+    lab = cv2.imread(str(subj / "truth" / f"labels_{view}.png"), cv2.IMREAD_UNCHANGED)
+    ref = truth_to_seg(lab, names)
+    photo = cv2.imread(str(run / "segmentation" / f"{view}_photo.png"), cv2.IMREAD_UNCHANGED)
+    render = cv2.imread(str(run / "segmentation" / f"{view}_render.png"), cv2.IMREAD_UNCHANGED)
+    P, T, Rm = photo > 0, ref > 0, render > 0
+    iou = lambda a, b: round(float((a & b).sum() / max((a | b).sum(), 1)), 4)  # noqa: E731
+    rec.update(iou_face_photo_vs_truth=iou(P, T), iou_face_render_vs_truth=iou(Rm, T),
+               iou_face_render_vs_photo=iou(Rm, P))
+    for cls, lbl in (("nose", (2,)), ("lips", (3, 4)), ("eye_left", (8,)), ("eye_right", (9,))):
+        rec[f"iou_{cls}_photo_vs_truth"] = iou(np.isin(photo, lbl), np.isin(ref, lbl))
+    ys, xs = np.nonzero(T)
+    cx, w, h = np.median(xs), np.ptp(xs), np.ptp(ys)
+    cols = range(int(cx - w / 4), int(cx + w / 4) + 1)
+    rows = range(int(ys.min() + 0.35 * h), int(ys.min() + 0.75 * h))
+    et, ep, er = (_outline_offsets(m, cols, rows) for m in (T, P, Rm))
+    part = ("top", "bottom", "left", "right")
+    rec["outline_photo_minus_truth_px"] = {k: round(a - b, 2) for k, a, b in zip(part, ep, et)}
+    rec["outline_render_minus_truth_px"] = {k: round(a - b, 2) for k, a, b in zip(part, er, et)}
+    inv = {int(k): v for k, v in lj.items()}
+    for nm, m in (("photo_fp_px_by_truth_region", P & ~T), ("photo_fn_px_by_truth_region", T & ~P)):
+        rec[nm] = {inv.get(int(k), str(k)): int((m & (lab == k)).sum()) for k in np.unique(lab[m])}
+    lf = run / "landmarks" / f"{view}.json"
+    if lf.is_file():
+        xy = np.asarray(json.loads(lf.read_text())["xy"], float)
+        vt = np.asarray(load_mesh_file(subj / "truth" / "mesh.ply").vertices, np.float64)
+        idx, X = template_landmark_points(t, vt)
+        ok = np.all(np.isfinite(xy[idx]), 1)
+        R, tv = _solve_pnp(X[ok], xy[idx][ok], tc.K)
+        rec["pnp_truth_surface"] = {"rot_xyz_deg": _rotvec_deg(R, tc.R),
+                                    "t_xyz_mm": np.round((tv - tc.t) * 1e3, 3).tolist()}
+    return rec
+
+
+def front_diag(seeds, runs_fmt: str, subj_fmt: str) -> dict:
+    """:func:`diag_view` for every view of every seed's run, the head gauges, and over-seed
+    summaries (median |·| and mean of each component) and correlations for the front view."""
+    from mitsuface.evaluate import CROP_RADIUS, align_rigid_landmarks, face_crop, load_mesh_file
+    from mitsuface.project_photons import fitted_head
+    from mitsuface.template import load_template
+    t = load_template("makehuman")
+    per = {}
+    for s in seeds:
+        run, subj = Path(runs_fmt.format(seed=s)), Path(subj_fmt.format(seed=s))
+        tv = json.loads((subj / "truth" / "views.json").read_text())
+        fit = np.asarray(fitted_head(run, t).vertices, np.float64)
+        vt = np.asarray(load_mesh_file(subj / "truth" / "mesh.ply").vertices, np.float64)
+        crop = face_crop(vt, vt[np.argmax(vt[:, 2])], CROP_RADIUS)
+        R, tg = align_rigid_landmarks(fit[crop], vt[crop])          # = evaluate.head_gauge
+        Rs, tgs, sc = align_rigid_landmarks(fit[crop], vt[crop], scale=True)
+        gauges = {"raw": (None, None, 1.0), "head_aligned": (R, tg, 1.0),
+                  "similarity": (Rs, tgs, sc)}
+        per[s] = {"head_gauge_rot_xyz_deg": _rotvec_deg(R, np.eye(3)),
+                  "head_gauge_t_xyz_mm": np.round(tg * 1e3, 3).tolist(),
+                  "fit_scale_face_crop": round(float(sc), 5),
+                  "views": {v: diag_view(run, subj, v, t, gauges, tv) for v in VIEWS
+                            if (run / "poses" / f"{v}.json").is_file()}}
+        print("diag", s, json.dumps({k: per[s]["views"]["front"].get(k) for k in
+                                     ("dense_raw", "dense_head_aligned", "dense_similarity")}), flush=True)
+    summ = {}
+    for v in VIEWS:
+        rs = [per[s]["views"][v] for s in seeds if v in per[s]["views"]]
+        sv = {"n": len(rs)}
+        for k in rs[0]:
+            if isinstance(rs[0][k], dict) and "rot_xyz_deg" in rs[0][k] and all(k in r for r in rs):
+                a = np.array([r[k]["rot_xyz_deg"] for r in rs])
+                b = np.array([r[k]["t_xyz_mm"] for r in rs])
+                sv[k] = {"rot_xyz_deg_median_abs": np.round(np.median(np.abs(a), 0), 3).tolist(),
+                         "rot_xyz_deg_mean": np.round(a.mean(0), 3).tolist(),
+                         "t_xyz_mm_median_abs": np.round(np.median(np.abs(b), 0), 3).tolist(),
+                         "t_xyz_mm_mean": np.round(b.mean(0), 3).tolist()}
+                if "t_mm" in rs[0][k]:
+                    sv[k]["rot_deg_median"] = round(float(np.median([r[k]["rot_deg"] for r in rs])), 3)
+                    sv[k]["t_mm_median"] = round(float(np.median([r[k]["t_mm"] for r in rs])), 3)
+        for k in ("outline_photo_minus_truth_px", "outline_render_minus_truth_px"):
+            sv[k + "_mean"] = {q: round(float(np.nanmean([r[k][q] for r in rs])), 2) for q in rs[0][k]}
+        sv["iou_face_photo_vs_truth_median"] = float(np.median([r["iou_face_photo_vs_truth"] for r in rs]))
+        summ[v] = sv
+    f = [per[s]["views"]["front"] for s in seeds]
+    targets = {f"{g}_{c}": np.array([r[f"dense_{g}"][q][i] for r in f])
+               for g in ("raw", "head_aligned") for c, q, i in
+               (("pitch", "rot_xyz_deg", 0), ("ty", "t_xyz_mm", 1), ("tz", "t_xyz_mm", 2))}
+    feats = {"outline_top_px": [r["outline_photo_minus_truth_px"]["top"] for r in f],
+             "outline_bottom_px": [r["outline_photo_minus_truth_px"]["bottom"] for r in f],
+             "render_top_px": [r["outline_render_minus_truth_px"]["top"] for r in f],
+             "render_bottom_px": [r["outline_render_minus_truth_px"]["bottom"] for r in f],
+             "iou_face": [r["iou_face_photo_vs_truth"] for r in f],
+             "fp_scalp_px": [r["photo_fp_px_by_truth_region"].get("scalp", 0) for r in f],
+             "fp_neck_px": [r["photo_fp_px_by_truth_region"].get("neck", 0) for r in f],
+             "fit_scale": [per[s]["fit_scale_face_crop"] for s in seeds],
+             "joint_pitch_deg": [r["joint_raw"]["rot_xyz_deg"][0] for r in f],
+             "pnp_truth_surface_pitch_deg": [r["pnp_truth_surface"]["rot_xyz_deg"][0] for r in f],
+             "head_aligned_pitch_deg": list(targets["head_aligned_pitch"])}
+    corr = {fk: {tk: round(float(np.corrcoef(fv, tv)[0, 1]), 3) for tk, tv in targets.items()}
+            for fk, fv in feats.items()}
+    # the front camera distance z₀ ≈ 0.61 m: a head fitted s⁻¹ times too large sits s⁻¹ times as far
+    z0 = np.array([json.loads(json.loads(Path(subj_fmt.format(seed=s), "truth", "views.json")
+                                         .read_text())["front"]["camera"])["t"][2] for s in seeds])
+    pred = (1.0 / np.array(feats["fit_scale"]) - 1.0) * z0 * 1e3
+    slope = float(np.polyfit(targets["head_aligned_pitch"], targets["head_aligned_ty"], 1)[0])
+    return {"seeds": list(seeds), "runs": runs_fmt, "subjects": subj_fmt, "per_seed": per,
+            "summary": summ, "front_correlations": corr,
+            "front_scale_depth": {"tz_head_aligned_predicted_mm": np.round(pred, 3).tolist(),
+                                  "corr_with_tz_head_aligned": round(float(np.corrcoef(
+                                      pred, targets["head_aligned_tz"])[0, 1]), 3)},
+            "front_pitch_ty_coupling": {"slope_mm_per_deg": round(slope, 3),
+                                        "lever_arm_mm": round(slope / np.radians(1.0), 1),
+                                        "corr": corr["head_aligned_pitch_deg"]["head_aligned_ty"]}}
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--seeds", default="1-10")
@@ -64,7 +234,18 @@ def main():
     ap.add_argument("--spp", type=int, default=32)
     ap.add_argument("--method", nargs="+", choices=tuple(METHODS), default=["joint", "dense"])
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "align.json"))
+    ap.add_argument("--diag", action="store_true",
+                    help="decompose the errors of existing runs (no alignment); writes --out "
+                         "(default benchmarks/results/align_front_diag.json)")
     a = ap.parse_args()
+    if a.diag:
+        from mitsuface.cli import _parse_seeds
+        runs = a.runs or a.data[0]
+        out = a.out if "--out" in sys.argv else str(Path(__file__).parent / "results" / "align_front_diag.json")
+        res = front_diag(_parse_seeds(a.seeds), str(Path(runs) / f"align{{seed:04d}}-{a.method[-1]}"),
+                         str(Path(a.data[0]) / a.pattern))
+        write_json(out, {"machine": machine(), "loadavg_1min": os.getloadavg()[0], **res})
+        return
     from mitsuface.cli import _parse_seeds
     from mitsuface.evaluate import evaluate_run
     from mitsuface.pipeline import align_capture
