@@ -669,8 +669,17 @@ def segment_face(image_rgb8: np.ndarray, landmarks=None, prior: np.ndarray | Non
             outer |= _head_front(prior, head_mask(img, pm > 0))
         if PRIOR_BACK and scale >= 8:
             outer |= _behind_prior(prior, PRIOR_BACK * scale)
+        work = img
+        if PRIOR_NECK and scale >= 8:
+            # below the jaw: the skin-coloured neck, sure background painted with the
+            # background's colour (as the landmark path does with the template's neck)
+            neck = _below_prior(prior) & outer
+            outer &= ~neck
+            if neck.any() and (~outer & ~neck).any():
+                work = img.copy()
+                work[neck] = np.median(img[~outer & ~neck], axis=0)
         probable = outer & ~sure_fg
-        fg = _grabcut(img, sure_fg, probable, ~outer)
+        fg = _grabcut(work, sure_fg, probable, ~outer)
         inner = np.where(fg, prior, 0).astype(np.uint8)
     out = np.where(fg, np.maximum(inner, 1), 0).astype(np.uint8)
     out[fg & (inner > 1)] = inner[fg & (inner > 1)]
@@ -734,6 +743,43 @@ def _behind_prior(prior: np.ndarray, r: float) -> np.ndarray:
     d &= back
     d[ny.max():] = False
     return d
+
+
+#: Prior path: the band pixels below the (registered) prior (:func:`_below_prior`: the neck
+#: side of the jaw and chin) are sure background, painted with the background's median colour
+#: for GrabCut's colour models. The neck is skin-coloured: GrabCut, given the band there as
+#: probable foreground, took it to the band's edge (≈ 1000–1400 px of false face below the jaw
+#: on the well-registered profiles, seeds 1–10); the face/neck boundary is the template's,
+#: which the prior carries (the landmark path uses the template projection's neck the same
+#: way). As sure background unpainted it taught the background model skin and cut the face
+#: (+90° 0.950 → 0.946); the whole 45° cone without the lip-row limit took the upper lip in
+#: front of the mouth (+90° upper lip 0.339 → 0.325). Seeds 1–10 pipeline silhouette at
+#: +90°/−90° 0.950/0.961 → 0.954/0.966 (8 of 10 seeds up at each; seeds 1, 5, 8 at +90°,
+#: whose registered prior is too small, 0.92/0.884/0.909 → 0.914/0.878/0.904: the jaw line
+#: of a too-small prior is too high); lower lip −0.004/−0.007, skin +0.005/+0.004; 0°/±45°
+#: (landmark path) unchanged; held-out 11–12 0.904/0.893 → 0.916/0.900.
+PRIOR_NECK = True
+
+
+def _below_prior(prior: np.ndarray) -> np.ndarray:
+    """(H, W) bool: the pixels outside ``prior``'s face ((H, W) uint8 SEG labels) that lie
+    below it, under the mouth: the direction from their nearest prior face pixel is within 45°
+    of straight down (image +y) — beneath the chin and the jaw line, not behind or in front of
+    the face — and their row is below the prior's lowest lip pixel (classes 3–5; else its
+    lowest nose pixel), so that the profile's concavities under the nose and the lower lip,
+    face in front of the mouth, are not included. Empty when the prior has neither."""
+    from scipy.ndimage import distance_transform_edt
+    pm = prior > 0
+    mouth = np.isin(prior, (3, 4, 5))
+    if not mouth.any():
+        mouth = prior == SEG_CLASSES.index("nose")
+    if not mouth.any():
+        return np.zeros(pm.shape, bool)
+    dist, (iy, _) = distance_transform_edt(~pm, return_indices=True)
+    yy = np.arange(pm.shape[0])[:, None]
+    out = ~pm & ((yy - iy) > np.cos(np.radians(45.0)) * dist)
+    out[: np.nonzero(mouth.any(1))[0].max() + 1] = False
+    return out
 
 
 def head_mask(image_rgb8: np.ndarray, face: np.ndarray, margin: float = 0.45) -> np.ndarray:

@@ -244,6 +244,26 @@ def test_prior_path_bands_front_and_back():
     assert not _head_front(np.where(prior == 2, 1, prior).astype(np.uint8), head).any()  # no nose
 
 
+def test_below_prior_is_the_neck_side():
+    """_below_prior: the pixels beneath a profile prior (within 45° of straight down from the
+    nearest prior pixel) and below its lowest lip row — not in front of it, behind it, or under
+    the nose or lips."""
+    from mitsuface.segment_face import _below_prior
+    prior = np.zeros((100, 100), np.uint8)
+    prior[20:80, 30:60] = 1
+    prior[40:50, 55:60] = 2                            # nose, facing +x
+    prior[55:58, 52:60] = 3
+    prior[58:61, 52:60] = 4                            # lips: lowest row 60
+    below = _below_prior(prior)
+    assert below[80:100, 30:60].all()                  # under the jaw / chin
+    assert below[95, 20] and below[95, 69]             # farther down, widening at 45°
+    assert not below[:61].any()                        # not beside the face or under nose/lips
+    assert not below[62:80, 60:].any() and not below[62:80, :30].any()
+    assert not below[85, 20] and not below[85, 69]     # behind / in front more than below
+    assert not below[prior > 0].any()
+    assert not _below_prior(np.where(prior > 1, 1, prior).astype(np.uint8)).any()  # no mouth, no nose
+
+
 def test_closed_mouth_at_1024_has_no_inner_mouth():
     """Subject 1 (closed mouth) frontal at 1024², as benchmarks/surrogate.py segments it
     (ambient render, 16 spp, prior = the template ray-cast): no ``inner_mouth`` and the lips
