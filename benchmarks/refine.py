@@ -318,6 +318,8 @@ def sem_diag(a) -> None:
 
 
 CAM_KEY = "camera_refine_diag"
+#: The alignment runs the diagnoses start from (runs/bench/refine/<tag>/full/seedNNNN/align).
+DEFAULT_ALIGN_TAG = "s256_r192_o2_i8"
 ANCHOR_KEY = "current_code_diag"
 
 
@@ -327,16 +329,18 @@ def anchor_diag(a) -> None:
     substitutions, DIAGNOSTIC ONLY for the truth ones). Written to refine.json under
     :data:`ANCHOR_KEY` (the rest of the file kept); runs under runs/bench/refine/anchor_diag/."""
     base, run_over = _diag_base(a)
-    root = RUNS / "anchor_diag"
+    fresh = a.align_tag != DEFAULT_ALIGN_TAG
+    root = RUNS / ("anchor_diag" if not fresh else f"anchor_diag_{a.align_tag}")
+    subst = RUNS / "sem_diag" / ("align" if not fresh else f"align_{a.align_tag}")
     data = json.loads(OUT.read_text()) if OUT.is_file() else {}
     res = data.get(ANCHOR_KEY) or {"runs": []}
     res.update({"config": "scenes/refine_sem_largesteps.toml", "run_overrides": run_over,
-                "capture_size": a.size, "code": _code_state(), "align_source": a.align_tag})
+                "capture_size": a.size, "code": _code_state()})
     for seed, capture, src in _diag_subjects(a):
         for name in a.diag_variants.split(","):
             cams, seg, realign, views = DIAG_VARIANTS[name]
             align = src if (cams, seg) == ("aligned", "photo") else diag_align_run(
-                src, capture, RUNS / "sem_diag" / "align" / f"seed{seed:04d}_{cams}_{seg}", cams, seg)
+                src, capture, subst / f"seed{seed:04d}_{cams}_{seg}", cams, seg)
             for reg, cam_lr in [(r, float(c)) for r in a.regularize_to.split(",")
                                 for c in a.anchor_camera_lr.split(",")]:
                 wts = {"camera_lr": cam_lr, "camera_warmup": a.camera_warmup} if cam_lr > 0 else None
@@ -347,7 +351,7 @@ def anchor_diag(a) -> None:
                 load0 = os.getloadavg()
                 rec = run_variant(capture, run, cfg, align)
                 rec.update({"seed": seed, "variant": name, "regularize_to": reg,
-                            "camera_lr": cam_lr, "camera_warmup": a.camera_warmup if cam_lr > 0 else 0,
+                            "align_source": a.align_tag, "camera_lr": cam_lr, "camera_warmup": a.camera_warmup if cam_lr > 0 else 0,
                             "cameras": cams, "seg_photo": seg,
                             "realign_iters": cfgd["align"]["realign_iters"],
                             "views": cfgd["run"]["views"], "run": str(run.relative_to(REPO)),
@@ -355,6 +359,7 @@ def anchor_diag(a) -> None:
                             "loadavg_after": [round(x, 2) for x in os.getloadavg()]})
                 res["runs"] = [r for r in res["runs"] if not (
                     r["seed"] == seed and r["variant"] == name and r["regularize_to"] == reg
+                    and r.get("align_source", DEFAULT_ALIGN_TAG) == a.align_tag
                     and r.get("camera_lr", 0.0) == cam_lr
                     and r.get("camera_warmup", 0) == rec["camera_warmup"])]
                 res["runs"].append(rec)
@@ -499,7 +504,7 @@ def main():
     ap.add_argument("--sem-diag", action="store_true",
                     help="diagnostic of scenes/refine_sem_largesteps.toml (see sem_diag) instead")
     ap.add_argument("--diag-variants", default=",".join(DIAG_VARIANTS))
-    ap.add_argument("--align-tag", default="s256_r192_o2_i8",
+    ap.add_argument("--align-tag", default=DEFAULT_ALIGN_TAG,
                     help="--sem-diag: reuse runs/bench/refine/<tag>/full/seedNNNN/align")
     ap.add_argument("--outer-diag", type=int, default=None, help="--sem-diag: [run] outer")
     ap.add_argument("--camera-diag", action="store_true",
