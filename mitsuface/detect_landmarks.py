@@ -143,21 +143,89 @@ def _close_detectors() -> None:
             pass
 
 
-def detect_landmarks(image, model=None) -> Landmarks | None:
+#: MediaPipe face-oval contour (ordered landmark ids), the outline :func:`landmark_face_px` measures.
+FACE_OVAL = (10, 338, 297, 332, 284, 251, 389, 356, 454, 323, 361, 288, 397, 365, 379, 378, 400,
+             377, 152, 148, 176, 149, 150, 136, 172, 58, 132, 93, 234, 127, 162, 21, 54, 103, 67,
+             109)
+#: Landmarks are detected with the face at most this size (√ of the face-oval area, px): a
+#: larger photo is first reduced (area average) to it and the landmarks scaled back. MediaPipe
+#: resamples its face crop to the model's 256² input without a low-pass filter; on a large
+#: face that samples the path-traced pixel noise and fine detail, and its inner lip contour
+#: opens: seeds 1–8, frontal, ambient 16 spp, landmark 13–14 gap in units of √(face area):
+#: mean 0.0072 at 512² (√oval 245–296 px), 0.0090 at 1024² (larger for 6 of the 8), 0.0075
+#: on the 1024² photo reduced to 512² (subject 1, closed mouth: 2.4 px at 512², 7.6 px at
+#: 1024², a 7-px false ``inner_mouth`` that merge_thin_mouth's 5 px does not remove; 2.5 px
+#: ×2 after the reduction). 320 = the top of the 512² range the segmentation was developed
+#: on, so 512² captures are detected as they are.
+LANDMARK_FACE_PX = 320.0
+
+
+def landmark_face_px(lm: Landmarks) -> float:
+    """√(area of the MediaPipe face oval) of ``lm``, px (the face size the landmarker saw)."""
+    import cv2
+    return float(np.sqrt(abs(cv2.contourArea(np.asarray(lm.xy[list(FACE_OVAL)], np.float32)))))
+
+
+def detect_at_face_size(image_rgb8: np.ndarray, face_px: float, mirror: bool = False,
+                        max_face_px: float = LANDMARK_FACE_PX, model=None) -> Landmarks | None:
+    """MediaPipe landmarks of ``image_rgb8`` with the face reduced to ≤ ``max_face_px`` (None if no face).
+
+    face_px: the face size √(oval area) in ``image_rgb8``, px (:func:`landmark_face_px` of a
+    first detection). When larger than ``max_face_px`` the image is reduced by
+    f = max_face_px / face_px (``cv2.INTER_AREA``) before detection and the landmarks mapped
+    back: u = (u_f + ½) / f − ½ (pixel centres), z = z_f / f; else detected as it is.
+    ``mirror``: detect on the mirror image (x not mapped back; see
+    :func:`mitsuface.segment_face.mirror_landmarks`). model: as for :func:`detect_landmarks`.
+    Returns :class:`Landmarks` on the (H, W) grid of ``image_rgb8``.
+    """
+    import cv2
+    img = as_rgb8(image_rgb8, "detect_at_face_size()")
+    if mirror:
+        img = np.ascontiguousarray(img[:, ::-1])
+    h, w = img.shape[:2]
+    f = max_face_px / face_px if face_px > 0 else 1.0
+    if f >= 1.0:
+        return _detect(img, model)
+    small = cv2.resize(img, (max(1, round(w * f)), max(1, round(h * f))), interpolation=cv2.INTER_AREA)
+    lm = _detect(small, model)
+    if lm is None:
+        return None
+    fx, fy = small.shape[1] / w, small.shape[0] / h
+    xy = np.stack([(lm.xy[:, 0] + 0.5) / fx - 0.5, (lm.xy[:, 1] + 0.5) / fy - 0.5], axis=1)
+    return Landmarks(xy=xy, z=lm.z / fx, width=w, height=h, tracker=lm.tracker)
+
+
+def detect_landmarks(image, model=None, max_face_px: float | None = LANDMARK_FACE_PX) -> Landmarks | None:
     """The 478 FaceLandmarker landmarks of the most prominent face, or None if no face is found.
 
     image: (H, W, 3) uint8 sRGB array (or (H, W) grey), or a path to a photo (EXIF-rotated
            JPEGs, grey and 16-bit PNGs are fine).
     model: None (the pinned ``face_landmarker.task``) or a path to a FaceLandmarker ``.task``.
+    max_face_px: when the face found is larger than this (√ face-oval area, px;
+           :data:`LANDMARK_FACE_PX`), the landmarks are detected again on the photo reduced to
+           that face size and mapped back (:func:`detect_at_face_size`), so that they do not
+           depend on the photo's resolution; None: as detected on the photo as it is.
     Returns :class:`Landmarks` with ``xy`` (478, 2) OpenCV pixels (u = x·W - 0.5, see the module
     docstring) and ``z`` (478,) pixels. Raises InputError naming the file for unreadable input.
     """
-    det = _detector(_model_path(model))
-    import mediapipe as mp
     if isinstance(image, (str, os.PathLike)):
         rgb = load_rgb8(image)
     else:
         rgb = as_rgb8(image)
+    lm = _detect(rgb, model)
+    if lm is None or max_face_px is None:
+        return lm
+    face_px = landmark_face_px(lm)
+    if face_px <= max_face_px:
+        return lm
+    small = detect_at_face_size(rgb, face_px, max_face_px=max_face_px, model=model)
+    return small if small is not None and len(small.xy) >= 468 else lm
+
+
+def _detect(rgb: np.ndarray, model=None) -> Landmarks | None:
+    """One MediaPipe detection on (H, W, 3) uint8 RGB ``rgb`` as it is (None if no face)."""
+    det = _detector(_model_path(model))
+    import mediapipe as mp
     with _quiet_native_stderr():
         res = det.detect(mp.Image(image_format=mp.ImageFormat.SRGB, data=rgb))
     if not res.face_landmarks:

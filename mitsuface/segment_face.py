@@ -22,7 +22,9 @@ Method (:func:`segment_face`), the same for photos and renders so that the two a
    eyelid contours (eye) and the inner lip contour (inner mouth; an opening thinner than
    :func:`merge_thin_mouth` allows is a closed mouth's lip line and goes to the lips). The
    landmarks of a face larger than :data:`LANDMARK_FACE_PX` are detected on the photo reduced
-   to that size (MediaPipe's inner lip contour opens on large faces). Occlusion (45° views): painter's
+   to that size (MediaPipe's inner lip contour opens on large faces;
+   :func:`mitsuface.detect_landmarks.detect_landmarks` does this itself, landmarks from
+   elsewhere are re-detected). Occlusion (45° views): painter's
    order by MediaPipe's relative depth ``z``, far triangles first.
 2. **Template projection** (:func:`template_projection`): the neutral template posed by PnP on
    the template landmark points (focal length: best of :data:`PNP_FOCALS`) and ray-cast. It has
@@ -87,9 +89,8 @@ EYE_LEFT = (263, 249, 390, 373, 374, 380, 381, 382, 362, 398, 384, 385, 386, 387
 EYE_RIGHT = (33, 7, 163, 144, 145, 153, 154, 155, 133, 173, 157, 158, 159, 160, 161, 246)
 LIPS_INNER = (78, 95, 88, 178, 87, 14, 317, 402, 318, 324, 308, 415, 310, 311, 312, 13, 82, 81,
               80, 191)
-FACE_OVAL = (10, 338, 297, 332, 284, 251, 389, 356, 454, 323, 361, 288, 397, 365, 379, 378, 400,
-             377, 152, 148, 176, 149, 150, 136, 172, 58, 132, 93, 234, 127, 162, 21, 54, 103, 67,
-             109)
+from mitsuface.detect_landmarks import (FACE_OVAL, LANDMARK_FACE_PX,  # noqa: E402,F401  (shared)
+                                        detect_at_face_size, landmark_face_px)
 
 
 #: An ``inner_mouth`` region thinner than ``max(MOUTH_MIN_PX, ⌊MOUTH_MIN_FRAC · √(face pixels)⌋)``
@@ -200,7 +201,7 @@ def build_atlas(template, size: int = 768) -> np.ndarray:
     for yaw in ATLAS_YAWS:
         cam = Camera.orbit(yaw, 0.0, 0.55, target=(0.0, 0.0, 0.03), width=size, height=size)
         img = linear_to_srgb8(render(template.mesh, template.albedo, cam, "ambient", spp=16))
-        lm = detect_landmarks(img)
+        lm = detect_landmarks(img, max_face_px=None)   # full size, as the shipped atlas was built
         if lm is None:
             raise RuntimeError(f"build_atlas(): no landmarks on the template render at yaw {yaw}")
         fid = raycast(template.mesh, cam)["face_id"]
@@ -306,51 +307,7 @@ def _mirror_table() -> np.ndarray:
     return np.load(Path(__file__).parent / "data" / "mediapipe_mirror.npy").astype(np.int64)
 
 
-#: Landmarks are detected with the face at most this size (√ of the face-oval area, px): a
-#: larger photo is first reduced (area average) to it and the landmarks scaled back. MediaPipe
-#: resamples its face crop to the model's 256² input without a low-pass filter; on a large
-#: face that samples the path-traced pixel noise and fine detail, and its inner lip contour
-#: opens: seeds 1–8, frontal, ambient 16 spp, landmark 13–14 gap in units of √(face area):
-#: mean 0.0072 at 512² (√oval 245–296 px), 0.0090 at 1024² (larger for 6 of the 8), 0.0075
-#: on the 1024² photo reduced to 512² (subject 1, closed mouth: 2.4 px at 512², 7.6 px at
-#: 1024², a 7-px false ``inner_mouth`` that merge_thin_mouth's 5 px does not remove; 2.5 px
-#: ×2 after the reduction). 320 = the top of the 512² range the segmentation was developed
-#: on, so 512² captures are detected as they are.
-LANDMARK_FACE_PX = 320.0
-
-
-def landmark_face_px(lm) -> float:
-    """√(area of the MediaPipe face oval) of ``lm``, px (the face size the landmarker saw)."""
-    import cv2
-    return float(np.sqrt(abs(cv2.contourArea(np.asarray(lm.xy[list(FACE_OVAL)], np.float32)))))
-
-
-def detect_at_face_size(image_rgb8: np.ndarray, face_px: float, mirror: bool = False,
-                        max_face_px: float = LANDMARK_FACE_PX):
-    """MediaPipe landmarks of ``image_rgb8`` with the face reduced to ≤ ``max_face_px`` (None if no face).
-
-    face_px: the face size √(oval area) in ``image_rgb8``, px (:func:`landmark_face_px` of a
-    first detection). When larger than ``max_face_px`` the image is reduced by
-    f = max_face_px / face_px (``cv2.INTER_AREA``) before detection and the landmarks mapped
-    back: u = (u_f + ½) / f − ½ (pixel centres), z = z_f / f; else detected as it is.
-    ``mirror``: detect on the mirror image (x not mapped back; see :func:`mirror_landmarks`).
-    Returns :class:`~mitsuface.types.Landmarks` on the (H, W) grid of ``image_rgb8``.
-    """
-    import cv2
-    from mitsuface.detect_landmarks import detect_landmarks
-    from mitsuface.types import Landmarks
-    img = np.ascontiguousarray(image_rgb8[:, ::-1]) if mirror else image_rgb8
-    h, w = img.shape[:2]
-    f = max_face_px / face_px if face_px > 0 else 1.0
-    if f >= 1.0:
-        return detect_landmarks(img)
-    small = cv2.resize(img, (max(1, round(w * f)), max(1, round(h * f))), interpolation=cv2.INTER_AREA)
-    lm = detect_landmarks(small)
-    if lm is None:
-        return None
-    fx, fy = small.shape[1] / w, small.shape[0] / h
-    xy = np.stack([(lm.xy[:, 0] + 0.5) / fx - 0.5, (lm.xy[:, 1] + 0.5) / fy - 0.5], axis=1)
-    return Landmarks(xy=xy, z=lm.z / fx, width=w, height=h, tracker=lm.tracker)
+# (LANDMARK_FACE_PX, landmark_face_px, detect_at_face_size: mitsuface.detect_landmarks, imported above)
 
 
 def mirror_landmarks(image_rgb8: np.ndarray, face_px: float = 0.0):
@@ -611,6 +568,7 @@ def segment_face(image_rgb8: np.ndarray, landmarks=None, prior: np.ndarray | Non
     if landmarks is not None and landmark_face_px(landmarks) > LANDMARK_FACE_PX:
         # a large face: the landmarks again, detected at the face size MediaPipe resolves
         # (:data:`LANDMARK_FACE_PX`), so that they do not depend on the photo's resolution
+        # (detect_landmarks already does this; landmarks from elsewhere may be full-size ones)
         small = detect_at_face_size(img, landmark_face_px(landmarks))
         if small is not None and len(small.xy) >= 468:
             landmarks = small

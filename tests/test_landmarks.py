@@ -155,3 +155,37 @@ def test_template_points_reproject_onto_fresh_detections():
     # Deformed vertices move the points with the surface.
     _, moved = template_landmark_points(t, t.mesh.vertices + np.float32([0, 0.01, 0]))
     assert np.allclose(moved - pts, [0, 0.01, 0], atol=1e-6)
+
+
+# ----------------------------------------------------------------- face-size normalisation
+def test_large_face_detected_at_landmark_face_px():
+    """A 1024² synthetic frontal photo (subject 1, closed mouth, ambient, 16 spp): the face
+    (√ oval area ≈ 500 px) is larger than LANDMARK_FACE_PX, so detect_landmarks detects on the
+    photo reduced to that face size. The inner-lip gap 13–14 in face units (÷ √ oval area) is
+    then that of the 512² photo (measured 0.0083 vs 0.0099); detected on the full 1024² photo
+    MediaPipe opens the inner lip contour (0.0155)."""
+    from mitsuface.detect_landmarks import LANDMARK_FACE_PX, landmark_face_px
+    from mitsuface.imageio import linear_to_srgb8
+    from mitsuface.render import render
+    from mitsuface.synth import make_subject, view_camera
+    from mitsuface.template import load_template
+    t = load_template("makehuman")
+    s = make_subject(t, 1, albedo_size=1024)
+
+    def gap(lm):
+        return float(np.linalg.norm(lm.xy[13] - lm.xy[14])) / landmark_face_px(lm)
+    photos = {}
+    for size in (512, 1024):
+        _, cam = view_camera("front", 1, size)
+        photos[size] = linear_to_srgb8(render(s.mesh, s.albedo, cam, "ambient", spp=16))
+    lm512, lm1024 = detect_landmarks(photos[512]), detect_landmarks(photos[1024])
+    full = detect_landmarks(photos[1024], max_face_px=None)
+    assert landmark_face_px(lm512) < LANDMARK_FACE_PX < landmark_face_px(full) / 1.4
+    assert (lm1024.width, lm1024.height) == (1024, 1024)
+    # same face: the reduced detection mapped back lies on the full-size one (≈ 2 px at 1024²)
+    assert np.median(np.linalg.norm(lm1024.xy - full.xy, axis=1)) < 3.0
+    g512, g1024, gfull = gap(lm512), gap(lm1024), gap(full)
+    assert abs(g1024 / g512 - 1) < 0.25, (g512, g1024)
+    assert gfull > 1.4 * g512, (g512, gfull)             # what the reduction avoids
+    # at or below LANDMARK_FACE_PX the photo is detected as it is
+    assert np.array_equal(lm512.xy, detect_landmarks(photos[512], max_face_px=None).xy)
