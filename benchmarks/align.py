@@ -124,6 +124,11 @@ def diag_view(run: Path, subj: Path, view: str, t, gauges: dict, truth_views: di
                iou_face_render_vs_photo=iou(Rm, P))
     for cls, lbl in (("nose", (2,)), ("lips", (3, 4)), ("eye_left", (8,)), ("eye_right", (9,))):
         rec[f"iou_{cls}_photo_vs_truth"] = iou(np.isin(photo, lbl), np.isin(ref, lbl))
+        yt = np.nonzero(np.isin(ref, lbl))[0]
+        if len(yt):   # vertical offset of the region's centroid row (px, + = lower in the image)
+            for who, m in (("photo", photo), ("render", render)):
+                ym = np.nonzero(np.isin(m, lbl))[0]
+                rec[f"dy_{cls}_{who}_minus_truth_px"] = round(float(ym.mean() - yt.mean()), 2) if len(ym) else None
     ys, xs = np.nonzero(T)
     cx, w, h = np.median(xs), np.ptp(xs), np.ptp(ys)
     cols = range(int(cx - w / 4), int(cx + w / 4) + 1)
@@ -195,11 +200,15 @@ def front_diag(seeds, runs_fmt: str, subj_fmt: str) -> dict:
     targets = {f"{g}_{c}": np.array([r[f"dense_{g}"][q][i] for r in f])
                for g in ("raw", "head_aligned") for c, q, i in
                (("pitch", "rot_xyz_deg", 0), ("ty", "t_xyz_mm", 1), ("tz", "t_xyz_mm", 2))}
+    targets["dense_minus_joint_pitch"] = np.array([r["dense_raw"]["rot_xyz_deg"][0]
+                                                   - r["joint_raw"]["rot_xyz_deg"][0] for r in f])
     feats = {"outline_top_px": [r["outline_photo_minus_truth_px"]["top"] for r in f],
              "outline_bottom_px": [r["outline_photo_minus_truth_px"]["bottom"] for r in f],
              "render_top_px": [r["outline_render_minus_truth_px"]["top"] for r in f],
              "render_bottom_px": [r["outline_render_minus_truth_px"]["bottom"] for r in f],
              "iou_face": [r["iou_face_photo_vs_truth"] for r in f],
+             "dy_nose_photo_px": [r["dy_nose_photo_minus_truth_px"] for r in f],
+             "dy_lips_photo_px": [r["dy_lips_photo_minus_truth_px"] for r in f],
              "fp_scalp_px": [r["photo_fp_px_by_truth_region"].get("scalp", 0) for r in f],
              "fp_neck_px": [r["photo_fp_px_by_truth_region"].get("neck", 0) for r in f],
              "fit_scale": [per[s]["fit_scale_face_crop"] for s in seeds],
@@ -223,6 +232,99 @@ def front_diag(seeds, runs_fmt: str, subj_fmt: str) -> dict:
                                         "corr": corr["head_aligned_pitch_deg"]["head_aligned_ty"]}}
 
 
+#: Dense-stage trials of ``--trial``: module constants of mitsuface.align_rigid set for the run.
+TRIALS = {
+    "baseline": {},
+    "label_edge_0.3_all_views": {"FACE_LABEL_EDGE_WEIGHT": 0.3, "FACE_LABEL_EDGE_MAX_YAW_DEG": 180.0},
+    "label_edge_0_all_views": {"FACE_LABEL_EDGE_WEIGHT": 0.0, "FACE_LABEL_EDGE_MAX_YAW_DEG": 180.0},
+    "label_edge_0.3_front": {"FACE_LABEL_EDGE_WEIGHT": 0.3, "FACE_LABEL_EDGE_MAX_YAW_DEG": 25.0},
+    "nose_weight_0": {"DENSE_REGION_WEIGHTS": {"nose": 0.0}},
+}
+
+
+def dense_trial(run: Path, subj: Path, settings: dict) -> dict:
+    """Re-run only the dense stage of an existing ``align_capture`` run (`pipeline._align_dense`
+    from the run's stored joint-fit poses, joint identity and landmarks; then the profile views
+    without landmarks from the front pose turned by ±90°, as ``align_capture`` does) with the
+    align_rigid constants ``settings``, and its errors against the truth (raw and head-aligned;
+    rotation vector of R Rᵀ_true in the camera frame, degrees; Δt mm). Nothing is written to
+    ``run``. The current segment_face code is used, so compare with the ``baseline`` trial, not
+    with the stored run."""
+    import copy
+    import tempfile
+    from scipy.spatial.transform import Rotation
+    from mitsuface import align_rigid as ar
+    from mitsuface.camera import Camera
+    from mitsuface.detect_landmarks import load_rgb8
+    from mitsuface.evaluate import gauge_camera, head_gauge
+    from mitsuface.pipeline import _PROFILE_YAW, _align_dense, _dense_targets, _segment_module
+    from mitsuface.template import load_template
+    from mitsuface.types import Landmarks
+    saved = {k: copy.deepcopy(getattr(ar, k)) for k in settings}
+    try:
+        for k, v in settings.items():
+            setattr(ar, k, copy.deepcopy(v))
+        t, seg = load_template("makehuman"), _segment_module()
+        w0 = np.asarray(json.loads((run / "identity.json").read_text())["joint_identity"], np.float32)
+        views, prof = {}, []
+        for pf in sorted((run / "poses").glob("*.info.json")):
+            v = pf.name.split(".")[0]
+            info = json.loads(pf.read_text())
+            photo = load_rgb8(subj / "capture" / f"{v}.jpg")
+            lf = run / "landmarks" / f"{v}.json"
+            if info.get("joint_fit") and lf.is_file():
+                d = json.loads(lf.read_text())
+                lm = Landmarks(np.asarray(d["xy"], float), np.asarray(d["z"], float), d["width"], d["height"])
+                views[v] = (photo, lm, Camera.from_json(info["joint_fit"]))
+            else:
+                prof.append((v, photo))
+        t0 = time.time()
+        w, cams, info = _align_dense(seg, t, w0, views, ar.DENSE_ROUNDS)
+        mesh = t.mesh.with_vertices(t.shape(identity=w).astype(np.float32))
+        for v, photo in prof:
+            prior = ar.yawed_camera(cams["front"], _PROFILE_YAW[v])
+            tg = _dense_targets(seg, t, mesh, photo, None, prior, ("face", "lips", "eye_left", "eye_right"))
+            if "face" in tg:
+                _, (prior,), _ = ar.refine_poses_regions([(tg, prior)], t, w, n_identity=0)
+            cams[v] = prior
+        secs = time.time() - t0
+    finally:
+        for k, v in saved.items():
+            setattr(ar, k, v)
+    with tempfile.TemporaryDirectory() as tmp:
+        (Path(tmp) / "identity.json").write_text(json.dumps({"identity": w.astype(float).tolist()}))
+        g = head_gauge(Path(tmp), subj / "truth")
+    truth = json.loads((subj / "truth" / "views.json").read_text())
+    out = {}
+    for v, c in cams.items():
+        tc = Camera.from_json(truth[v]["camera"])
+        ga = gauge_camera(c, g["R"], g["t"])
+        out[v] = {"rotation_error_deg": round(ar.rotation_angle_deg(c.R, tc.R), 4),
+                  "translation_error_mm": round(float(np.linalg.norm(c.t - tc.t) * 1e3), 3),
+                  "rotation_error_deg_head_aligned": round(ar.rotation_angle_deg(ga.R, tc.R), 4),
+                  "translation_error_mm_head_aligned": round(float(np.linalg.norm(ga.t - tc.t) * 1e3), 3),
+                  "rot_xyz_deg": np.round(Rotation.from_matrix(c.R @ tc.R.T).as_rotvec() * 180 / np.pi, 3).tolist(),
+                  "t_xyz_mm": np.round((c.t - tc.t) * 1e3, 3).tolist(),
+                  "t_xyz_mm_head_aligned": np.round((ga.t - tc.t) * 1e3, 3).tolist()}
+    return {"views": out, "seconds_dense": round(secs, 1), "loadavg_1min": os.getloadavg()[0],
+            "dense_cost": info["cost"]}
+
+
+def trial_medians(trials: dict) -> dict:
+    """Per trial: its seeds and, per view, the medians over those seeds of the trial and of the
+    ``baseline`` trial on the same seeds (paired; a trial's seeds need a baseline run)."""
+    keys = ("rotation_error_deg", "translation_error_mm", "rotation_error_deg_head_aligned",
+            "translation_error_mm_head_aligned")
+    base, out = trials.get("baseline", {}), {}
+    for name, per in trials.items():
+        seeds = sorted((s for s in per if s in base), key=int)
+        med = lambda src, v, k: float(np.median([src[s]["views"][v][k] for s in seeds]))  # noqa: E731
+        out[name] = {"seeds": seeds, **{
+            v: {**{k: med(per, v, k) for k in keys}, **{f"baseline_{k}": med(base, v, k) for k in keys}}
+            for v in VIEWS if seeds and all(v in per[s]["views"] and v in base[s]["views"] for s in seeds)}}
+    return out
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--seeds", default="1-10")
@@ -237,6 +339,10 @@ def main():
     ap.add_argument("--diag", action="store_true",
                     help="decompose the errors of existing runs (no alignment); writes --out "
                          "(default benchmarks/results/align_front_diag.json)")
+    ap.add_argument("--trial", nargs="+", choices=tuple(TRIALS), default=None,
+                    help="with --diag: re-run the dense stage of the runs with these settings "
+                         "(dense_trial) on --trial-seeds; results kept in --out and reused")
+    ap.add_argument("--trial-seeds", default="4,5,7")
     a = ap.parse_args()
     if a.diag:
         from mitsuface.cli import _parse_seeds
@@ -244,7 +350,21 @@ def main():
         out = a.out if "--out" in sys.argv else str(Path(__file__).parent / "results" / "align_front_diag.json")
         res = front_diag(_parse_seeds(a.seeds), str(Path(runs) / f"align{{seed:04d}}-{a.method[-1]}"),
                          str(Path(a.data[0]) / a.pattern))
-        write_json(out, {"machine": machine(), "loadavg_1min": os.getloadavg()[0], **res})
+        old = json.loads(Path(out).read_text()).get("dense_trials", {}) if Path(out).is_file() else {}
+        trials = {k: dict(v) for k, v in old.items() if k != "medians"}
+        for name in a.trial or []:
+            for s in _parse_seeds(a.trial_seeds):
+                if str(s) in trials.get(name, {}):
+                    continue
+                r = dense_trial(Path(runs) / f"align{s:04d}-{a.method[-1]}",
+                                Path(a.data[0]) / a.pattern.format(seed=s), TRIALS[name])
+                trials.setdefault(name, {})[str(s)] = r
+                print("trial", name, s, {v: (x["rotation_error_deg"], x["translation_error_mm"])
+                                         for v, x in r["views"].items()}, flush=True)
+        if trials:
+            trials["medians"] = trial_medians(trials)
+        write_json(out, {"machine": machine(), "loadavg_1min": os.getloadavg()[0], **res,
+                         "dense_trials": trials, "dense_trial_settings": TRIALS})
         return
     from mitsuface.cli import _parse_seeds
     from mitsuface.evaluate import evaluate_run

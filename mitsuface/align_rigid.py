@@ -58,6 +58,21 @@ medians joint → dense: rotation front / left 45° / right 45° 1.97 / 3.50 / 2
 (``benchmarks/results/align.json``; its floor, ~1–1.5°, is the photo segmentation: with truth
 segmentations an earlier version reached 0.7–1.3°).
 
+Front-view diagnosis (``benchmarks/align.py --diag``, align_front_diag.json; runs
+align_bench2 seeds 1–10): the front rotation error is almost pure **pitch** (camera-frame rotation
+vector, median |x, y, z| 2.16 / 0.33 / 0.34°, mean pitch +2.0°; the tracker's own bias: PnP on
+the subject's true surface +3.3°, joint fit +1.1°). In the head gauge Δy is that pitch about a
+pivot ≈ 13 cm in front of the head origin, i.e. at the face (Δy = −2.29 mm/° × pitch, r = −0.995),
+and Δz is the scale/depth ambiguity of the fitted head (predicted (1/s − 1)·z₀ from its face-crop
+scale s: r = 0.77; in a similarity gauge the front Δz median falls 6.0 → 1.7 mm, |Δt| 7.9 → 6.4 mm).
+The photo silhouette errs at its label edges on skin (top 5.6 px too high into the scalp, bottom
+4.1 px too low into the neck, sides < 1 px), and the dense stage's change of the pitch follows the
+chin/neck error (r = −0.72). Down-weighting those label edges (:data:`FACE_LABEL_EDGE_WEIGHT` 0.3,
+frontal views only) on all 10 seeds, paired with a rerun of the current code: front rotation median
+2.01 → 1.51° (head-aligned 1.86 → 1.55°), but 4 of 10 seeds worse, mean 2.38 → 2.24°, front
+|Δt| 9.2 → 9.5 mm, right 45° head-aligned |Δt| 3.8 → 4.9 mm: not adopted (weight 1); on every
+view (±45° too) it makes the ±45° views worse, at 0 a profile diverges.
+
 Units: rotations in degrees at the API, positions in metres (diagnostics in mm), pixels in the
 OpenCV convention of :mod:`mitsuface.camera`.
 """
@@ -432,8 +447,23 @@ COLOUR_REGIONS = ("lips", "eye_left", "eye_right")
 #: and Gauss–Newton iterations, rounds of re-segmenting the photo from the refined poses.
 DENSE_N_IDENTITY, DENSE_SIGMA_W, DENSE_HUBER_PX = 30, 0.05, 1.5
 DENSE_OUTER, DENSE_GN, DENSE_ROUNDS = 6, 8, 2
+#: Per-region weight of the L_reg terms (missing: 1). The photo's nose is the landmark-built one
+#: of segment_face (it carries the tracker's pitch bias); 1 keeps it a full term.
+DENSE_REGION_WEIGHTS = {"nose": 1.0}
 #: Band (fraction of the face size √area) around a render region that GrabCut may move its edge in.
 COLOUR_BAND = 0.05
+#: Weight (relative to 1 for an occluding contour against the background) of the face-silhouette
+#: outline pixels of the render that are a *label edge on the surface* — the outside 4-neighbour
+#: is still the head (scalp above the forehead, neck below the chin), not background. On the
+#: photo that edge is skin against skin / scalp: the segmentation puts it from its prior, not
+#: from a colour edge (seeds 1–10 front: photo outline 5.6 px too high at the top, 4.1 px too
+#: low at the bottom, vs 0.5 px at the sides; benchmarks/results/align_front_diag.json).
+FACE_LABEL_EDGE_WEIGHT = 1.0
+#: ... applied only to views within this head yaw (degrees) of frontal (the start pose's
+#: :func:`head_yaw_from_camera`): there both label edges face the camera and are the only outline
+#: that fixes the pitch; in turned views the contour against the background does (weighting the
+#: label edges of the ±45° views too made them worse, see the diag JSON's ``weight_trials``).
+FACE_LABEL_EDGE_MAX_YAW_DEG = 25.0
 
 
 def _signed_distance(mask: np.ndarray) -> np.ndarray:
@@ -452,6 +482,19 @@ def _inner_boundary(m: np.ndarray) -> np.ndarray:
     b[:, :-1] |= m[:, :-1] & ~m[:, 1:]
     b[:, 1:] |= m[:, 1:] & ~m[:, :-1]
     return b & m
+
+
+def _label_edge(m: np.ndarray, hit: np.ndarray) -> np.ndarray:
+    """(H, W) bool: pixels of ``m`` with a 4-neighbour outside ``m`` that is still on the surface
+    (``hit``): an outline that is a label edge on the head (e.g. forehead/scalp, chin/neck), not an
+    occluding contour against the background."""
+    o = hit & ~m
+    e = np.zeros_like(m)
+    e[:-1] |= o[1:]
+    e[1:] |= o[:-1]
+    e[:, :-1] |= o[:, 1:]
+    e[:, 1:] |= o[:, :-1]
+    return e & m
 
 
 def region_mask(seg: np.ndarray, name: str) -> np.ndarray:
@@ -526,7 +569,9 @@ def _skew(v: np.ndarray) -> np.ndarray:
 
 def refine_poses_regions(views, template, identity, n_identity: int = DENSE_N_IDENTITY,
                          sigma_w: float = DENSE_SIGMA_W, huber_px: float = DENSE_HUBER_PX,
-                         outer: int = DENSE_OUTER, gn_iters: int = DENSE_GN):
+                         outer: int = DENSE_OUTER, gn_iters: int = DENSE_GN,
+                         label_edge_weight: float | None = None,
+                         label_edge_max_yaw: float | None = None):
     """Dense, landmark-free region alignment of the shared head and every view's pose.
 
     ICP on region outlines: for every view i and region c of :data:`REGION_TERMS` present in
@@ -536,7 +581,12 @@ def refine_poses_regions(views, template, identity, n_identity: int = DENSE_N_ID
 
         L_reg(w, {R_i, t_i}) = Σ_i Σ_c 1/|∂_c| Σ_x ρ(D_i,c(π(K_i (R_i X_x(w) + t_i)))) + Σ_k w_k²/σ_w²
 
-    ρ = Huber (``huber_px``). Levenberg–Marquardt (``gn_iters`` accepted steps, IRLS weights,
+    ρ = Huber (``huber_px``); on the face silhouette an outline pixel whose outside neighbour is
+    still the head (a label edge: forehead/scalp, chin/neck) counts ``label_edge_weight`` (default
+    :data:`FACE_LABEL_EDGE_WEIGHT`) × 1/|∂_c| in the views whose start pose is within
+    ``label_edge_max_yaw`` (default :data:`FACE_LABEL_EDGE_MAX_YAW_DEG`) of frontal; every term of
+    region c is scaled by ``DENSE_REGION_WEIGHTS.get(c, 1)``. Levenberg–Marquardt (``gn_iters``
+    accepted steps, IRLS weights,
     analytic Jacobian: the signed distance's image gradient × the projection's) with the points
     fixed, then re-ray-cast from the new poses and head (``outer`` times, or until no pose moves
     by 0.02°); the state with the lowest L_reg on freshly ray-cast points is returned (the start
@@ -555,6 +605,13 @@ def refine_poses_regions(views, template, identity, n_identity: int = DENSE_N_ID
     from mitsuface.segment_face import truth_to_seg
     if not views:
         raise ValueError("refine_poses_regions(): no views")
+    label_edge_weight = float(FACE_LABEL_EDGE_WEIGHT if label_edge_weight is None
+                              else label_edge_weight)
+    if not label_edge_weight >= 0.0:
+        from mitsuface.errors import InputError
+        raise InputError(f"refine_poses_regions(): label_edge_weight must be ≥ 0, got {label_edge_weight}")
+    label_edge_max_yaw = float(FACE_LABEL_EDGE_MAX_YAW_DEG if label_edge_max_yaw is None
+                               else label_edge_max_yaw)
     B = template.identity_basis.astype(np.float64)
     w_all = np.asarray(identity, np.float64).copy()
     if w_all.shape != (len(B),):
@@ -576,6 +633,7 @@ def refine_poses_regions(views, template, identity, n_identity: int = DENSE_N_ID
             per[name] = (D, gx, gy)
         sdf.append(per)
     cams = [c for _, c in views]
+    yaw0 = [head_yaw_from_camera(c) for c in cams]
     Rs, ts = [c.R.copy() for c in cams], [c.t.copy() for c in cams]
     n = nk + 6 * len(cams)
     costs, best = [], (np.inf, w, Rs, ts)
@@ -597,7 +655,11 @@ def refine_poses_regions(views, template, identity, n_identity: int = DENSE_N_ID
                 corner, bary = F[fid[b]], rc["bary"][b].astype(np.float64)
                 P0 = np.einsum("nk,nkj->nj", bary, V0[corner])
                 PB = np.einsum("nk,mnkj->mnj", bary, Bs[:, corner])
-                groups.append((P0, PB, Dg, 1.0 / len(P0)))
+                lam = np.full(len(P0), DENSE_REGION_WEIGHTS.get(name, 1.0) / len(P0))
+                if (REGION_TERMS[name] is None and label_edge_weight != 1.0
+                        and abs(yaw0[i]) <= label_edge_max_yaw):
+                    lam[_label_edge(m, fid >= 0)[b]] *= label_edge_weight
+                groups.append((P0, PB, Dg, lam))
             data.append(groups)
         def system(w, Rs, ts, need_jac=True):
             """(cost, H, g) of L_reg at (w, Rs, ts) with this outer iteration's points."""

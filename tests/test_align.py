@@ -193,3 +193,59 @@ def test_colour_regions_find_the_photo_outline_not_the_seed(template):
     for name in ("lips", "eye_left", "eye_right"):
         t_m, s_m = region_mask(seg_true, name), region_mask(seed, name)
         assert iou(found[name], t_m) > iou(s_m, t_m) + 0.1, (name, iou(found[name], t_m), iou(s_m, t_m))
+
+
+def test_label_edge_is_the_scalp_and_neck_line_not_the_cheeks(template):
+    """_label_edge of a frontal render's face silhouette: over the central half of the columns
+    the outline above the eyes (forehead/scalp) and below the mouth (chin/neck) is all label
+    edge; between eyes and mouth (cheeks against the background; the ears' attachment is a
+    label edge) at most a fifth of the outline is."""
+    from mitsuface.align_rigid import _inner_boundary, _label_edge, region_mask
+    from mitsuface.project_photons import render_segmentation
+    from mitsuface.render import raycast
+    cam = Camera.orbit(0.0, 0.0, 0.55, target=(0.0, 0.0, 0.03), fov_deg=30.0, width=192, height=192)
+    seg = render_segmentation(template, template.mesh, cam)
+    face = region_mask(seg, "face")
+    edge = _label_edge(face, raycast(template.mesh, cam)["face_id"] >= 0)
+    b = _inner_boundary(face)
+    assert edge.any() and not (edge & ~b).any()
+    ey = np.nonzero(region_mask(seg, "eye_left") | region_mask(seg, "eye_right"))[0].mean()
+    ly = np.nonzero(region_mask(seg, "lips"))[0].mean()
+    ys, xs = np.nonzero(face)
+    cen = np.zeros_like(b)
+    cen[:, int(np.median(xs) - np.ptp(xs) / 4):int(np.median(xs) + np.ptp(xs) / 4) + 1] = True
+    top, bot, mid = cen.copy(), cen.copy(), np.zeros_like(b)
+    top[int(ey):] = False
+    bot[:int(ly)] = False
+    mid[int(ey):int(ly)] = True
+    for m in (top, bot):
+        assert (b & m).sum() > 10 and (edge & m).sum() == (b & m).sum()
+    assert (b & mid).sum() > 50 and (edge & mid).sum() < 0.2 * (b & mid).sum()
+
+
+def test_label_edge_weight_discounts_a_wrong_scalp_line(template):
+    """A photo silhouette whose top (the forehead/scalp label edge) sits 6 px too high pulls the
+    pose off the truth with every outline pixel counted alike; with the label edges weighted 0
+    the contour against the background and the inner regions keep it closer to the truth.
+    Bad weights raise InputError."""
+    from mitsuface.align_rigid import REGION_TERMS, refine_poses_regions, region_mask
+    from mitsuface.errors import InputError
+    from mitsuface.project_photons import render_segmentation
+    cam = Camera.orbit(0.0, 0.0, 0.55, target=(0.0, 0.0, 0.03), fov_deg=30.0, width=192, height=192)
+    seg = render_segmentation(template, template.mesh, cam)
+    tg = {k: region_mask(seg, k) for k in REGION_TERMS}
+    face = tg["face"]
+    top = np.zeros_like(face)
+    top[:int(np.nonzero(face)[0].min() + 0.2 * np.ptp(np.nonzero(face)[0]))] = True
+    shifted = np.zeros_like(face)
+    shifted[:-6] = face[6:]
+    tg["face"] = face | (shifted & top)            # the top of the outline 6 px higher
+    w0 = np.zeros(len(template.identity_names), np.float32)
+    err = {}
+    for wt in (1.0, 0.0):
+        _, (c,), _ = refine_poses_regions([(tg, cam)], template, w0, n_identity=0,
+                                          label_edge_weight=wt)
+        err[wt] = pose_change(c, cam)
+    assert err[1.0][0] > 0.3 and err[0.0][0] < 0.5 * err[1.0][0], err
+    with pytest.raises(InputError):
+        refine_poses_regions([(tg, cam)], template, w0, n_identity=0, label_edge_weight=-1.0)
