@@ -363,7 +363,10 @@ def main():
                                          for v, x in r["views"].items()}, flush=True)
         if trials:
             trials["medians"] = trial_medians(trials)
-        write_json(out, {"machine": machine(), "loadavg_1min": os.getloadavg()[0], **res,
+        la = os.getloadavg()[0]
+        write_json(out, {"machine": machine(), "loadavg_1min": la, "under_load": bool(la > 2.5),
+                         "timings_note": "seconds_dense of the trials measured under load "
+                                         "(2 shared cores; loadavg_1min per trial)", **res,
                          "dense_trials": trials, "dense_trial_settings": TRIALS})
         return
     from mitsuface.cli import _parse_seeds

@@ -462,7 +462,7 @@ FACE_LABEL_EDGE_WEIGHT = 1.0
 #: ... applied only to views within this head yaw (degrees) of frontal (the start pose's
 #: :func:`head_yaw_from_camera`): there both label edges face the camera and are the only outline
 #: that fixes the pitch; in turned views the contour against the background does (weighting the
-#: label edges of the ±45° views too made them worse, see the diag JSON's ``weight_trials``).
+#: label edges of the ±45° views too made them worse: align_front_diag.json ``dense_trials``).
 FACE_LABEL_EDGE_MAX_YAW_DEG = 25.0
 
 
