@@ -31,7 +31,6 @@ Scan-to-mesh error: ``evaluate_cli`` of the written PLY against the truth folder
 """
 import json
 import os
-import sys
 import tempfile
 import time
 from dataclasses import replace

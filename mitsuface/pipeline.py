@@ -318,7 +318,6 @@ def align_capture(capture, out, template="makehuman", iters=0, refine="none", pr
     from mitsuface.imageio import save_png_srgb8, srgb_decode
     from mitsuface.render import raycast
     from mitsuface.template import load_template
-    from mitsuface.types import Landmarks
     if refine not in ("none", "crossview"):
         raise ValueError(f"align_capture(): refine must be 'none' or 'crossview', got {refine!r}")
     capture, out = Path(capture), Path(out)

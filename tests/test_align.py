@@ -112,7 +112,6 @@ def test_pose_errors_against_truth(capture):
     subj, run, _ = capture
     from mitsuface.evaluate import evaluate_run
     ev = evaluate_run(run, subj / "truth")["views"]
-    truth = json.loads((subj / "truth" / "views.json").read_text())
     for view in ("front", "left45"):
         # Seed 3 is a hard one (front pitch error ~6–8° even on the subject's true shape: the
         # tracker's own bias); loose bounds here, medians over seeds in benchmarks/align.py.

@@ -62,7 +62,6 @@ def test_regularizers_zero_for_rest_and_rigid_positive_for_bump():
 
 @pytest.mark.parametrize("which", ["edge", "laplace"])
 def test_regularizer_gradients_match_finite_differences(which):
-    import drjit as dr
     mesh, V, e, ring, s = _setup()
     rng = np.random.default_rng(0)
     v = V + 0.004 * rng.standard_normal(V.shape)
@@ -185,7 +184,6 @@ def test_sample_points_project_to_their_pixel_centres():
 
 
 def test_L_sem_gradient_matches_finite_differences():
-    import drjit as dr
     from mitsuface.refine_geometry import L_sem
     mesh, cam, smp = _sem_setup()
     rng = np.random.default_rng(1)
@@ -437,7 +435,6 @@ def _rigid_offset_q(cam, deg=(0.6, -0.9, 0.4), mm=(3.0, -2.0, 6.0)):
 def test_camera_correction_matches_numpy_and_composes_like_a_camera():
     """Dr.Jit ΔR(q) (series) = numpy ΔR(q) (exact); project_dr with q = the corrected camera's
     numpy projection; the L_photo point transform is the inverse of the correction."""
-    import drjit as dr
     from mitsuface.refine_geometry import (_world_points_for_camera, camera_correction,
                                            corrected_camera, project_dr)
     mi = mitsuba()
