@@ -269,6 +269,22 @@ def _write_toml(path: Path, cfgd: dict) -> Path:
     return path
 
 
+def _store_run(key: str, res: dict, rec: dict, same) -> None:
+    """Put ``rec`` into ``res["runs"]`` in place of the records ``same(r)`` selects and write
+    refine.json[``key``] = res (the rest of the file re-read and kept)."""
+    res["runs"] = [r for r in res["runs"] if not same(r)]
+    res["runs"].append(rec)
+    data = json.loads(OUT.read_text()) if OUT.is_file() else {}
+    data[key] = res
+    OUT.write_text(json.dumps(data, indent=1))
+
+
+def _run_message(rec: dict, detail: str) -> str:
+    """One progress line of a finished diagnosis run: the median per outer iteration + detail."""
+    return (f"median {rec['before']['median_mm']} -> "
+            + " -> ".join(str(o["geometry"]["median_mm"]) for o in rec["outer"]) + f" mm, {detail}")
+
+
 def sem_diag(a) -> None:
     """Why SEM_LARGESTEPS helps with truth cameras + truth segmentations
     (benchmarks/refine_multiview.py) but not in ``mitsuface refine``: the preset
@@ -303,17 +319,11 @@ def sem_diag(a) -> None:
                         "loadavg_before": [round(x, 2) for x in load0],
                         "loadavg_after": [round(x, 2) for x in os.getloadavg()]})
             rec["under_load"] = max(rec["loadavg_before"][0], rec["loadavg_after"][0]) > 2.5
-            res["runs"] = [r for r in res["runs"] if not (r["seed"] == seed and r["variant"] == name)]
-            res["runs"].append(rec)
-            data = json.loads(OUT.read_text()) if OUT.is_file() else {}
-            data[DIAG_KEY] = res
-            OUT.write_text(json.dumps(data, indent=1))
-            msg = rec.get("error") or (
-                f"median {rec['before']['median_mm']} -> "
-                + " -> ".join(str(o["geometry"]["median_mm"]) for o in rec["outer"])
-                + f" mm, jaw_profile {rec['before']['regions_median_mm'].get('jaw_profile')} -> "
+            _store_run(DIAG_KEY, res, rec, lambda r: r["seed"] == seed and r["variant"] == name)
+            msg = rec["error"] if "error" in rec else _run_message(rec, (
+                f"jaw_profile {rec['before']['regions_median_mm'].get('jaw_profile')} -> "
                 f"{rec['after']['regions_median_mm'].get('jaw_profile')}, flipped "
-                f"{rec['validity']['flipped_triangles']}, {rec['seconds_total']} s")
+                f"{rec['validity']['flipped_triangles']}, {rec['seconds_total']} s"))
             print(f"seed {seed} {name}: {msg}", flush=True)
 
 
@@ -357,20 +367,14 @@ def anchor_diag(a) -> None:
                             "views": cfgd["run"]["views"], "run": str(run.relative_to(REPO)),
                             "loadavg_before": [round(x, 2) for x in load0],
                             "loadavg_after": [round(x, 2) for x in os.getloadavg()]})
-                res["runs"] = [r for r in res["runs"] if not (
+                _store_run(ANCHOR_KEY, res, rec, lambda r: (
                     r["seed"] == seed and r["variant"] == name and r["regularize_to"] == reg
                     and r.get("align_source", DEFAULT_ALIGN_TAG) == a.align_tag
                     and r.get("camera_lr", 0.0) == cam_lr
-                    and r.get("camera_warmup", 0) == rec["camera_warmup"])]
-                res["runs"].append(rec)
-                data = json.loads(OUT.read_text()) if OUT.is_file() else {}
-                data[ANCHOR_KEY] = res
-                OUT.write_text(json.dumps(data, indent=1))
-                msg = rec.get("error") or (
-                    f"median {rec['before']['median_mm']} -> "
-                    + " -> ".join(str(o["geometry"]["median_mm"]) for o in rec["outer"])
-                    + f" mm, regions {rec['after']['regions_median_mm']}, flipped "
-                    f"{rec['validity']['flipped_triangles']}, {rec['seconds_total']} s")
+                    and r.get("camera_warmup", 0) == rec["camera_warmup"]))
+                msg = rec["error"] if "error" in rec else _run_message(rec, (
+                    f"regions {rec['after']['regions_median_mm']}, flipped "
+                    f"{rec['validity']['flipped_triangles']}, {rec['seconds_total']} s"))
                 print(f"seed {seed} {tag}: {msg}", flush=True)
 
 
@@ -467,23 +471,15 @@ def camera_diag(a) -> None:
                     rec["camera_error"] = camera_errors(run, capture)
                     log = json.loads((run / "log.json").read_text())
                     rec["camera_correction"] = [o.get("camera_correction", {}) for o in log["outer"]]
-                res["runs"] = [r for r in res["runs"] if not (
+                _store_run(CAM_KEY, res, rec, lambda r: (
                     r["seed"] == seed and r["variant"] == name and r["camera_lr"] == lr
-                    and r.get("camera_warmup", 0) == warm)]
-                res["runs"].append(rec)
-                data = json.loads(OUT.read_text()) if OUT.is_file() else {}
-                data[CAM_KEY] = res
-                OUT.write_text(json.dumps(data, indent=1))
-                if "error" in rec:
-                    msg = rec["error"]
-                else:
-                    ce = rec["camera_error"]
-                    msg = (f"median {rec['before']['median_mm']} -> "
-                           + " -> ".join(str(o["geometry"]["median_mm"]) for o in rec["outer"])
-                           + f" mm, flipped {rec['validity']['flipped_triangles']}, "
-                           f"{rec['seconds_total']} s, {rec['s_per_iter_median']} s/it; camera px "
-                           + ", ".join(f"{v} {ce['before'][v]['median_px']}->{ce['after'][v]['median_px']}"
-                                       for v in ce["after"]))
+                    and r.get("camera_warmup", 0) == warm))
+                ce = rec.get("camera_error")
+                msg = _run_message(rec, (
+                    f"flipped {rec['validity']['flipped_triangles']}, "
+                    f"{rec['seconds_total']} s, {rec['s_per_iter_median']} s/it; camera px "
+                    + ", ".join(f"{v} {ce['before'][v]['median_px']}->{ce['after'][v]['median_px']}"
+                                for v in ce["after"]))) if ce else rec.get("error")
                 print(f"seed {seed} {name} camera_lr {lr:g} warmup {warm}: {msg}", flush=True)
 
 
