@@ -126,20 +126,38 @@ def param_sets() -> dict:
     finest level; f replaced by the fit, or only its component along the label boundaries);
     "refit_tangential_1x150": one round, tangential component only, 150 Adam steps after it;
     "refit_pyramid": μ 1e-2, tangential component only, inside the pyramid at every level with
-    short side ≥ 64 (half the level's steps, fit, max(50, other half) steps).
+    short side ≥ 64 (half the level's steps, fit, max(50, other half) steps); its variants:
+    "…16" from 16², "…_fine100" 100 steps after each fit, "…_nofine" not at the finest level,
+    "…_tp_c2" thin-plate prior, μ 3e-2, 2 (fit, steps) rounds per level ("…_mu1e-2": μ 1e-2,
+    "…_tp_c3": 3 rounds), "…_fade1/3": the finest-level change faded out within 1/3 px of the
+    inner features (FlowParams.refit_feature_fade).
     The benchmark runs --sets (default: previous, default)."""
     from dataclasses import replace
     from mitsuface.warp_flow import FlowParams
     d = FlowParams()
     refit = replace(d, iters=d.iters[:-1] + (50,), refit_mu=1e-3, refit_spacing=8,
                     refit_cycles=2, refit_iters=50)
+    pyr = replace(d, refit_mu=1e-2, refit_spacing=8, refit_iters=50, refit_min_size=64,
+                  refit_tangential_only=True)
     return {"previous": FlowParams(lambda_lap_fine=(), blur_fine=0.7, dirichlet_band=0),
             "default": d, "refit": refit,
             "refit_tangential": replace(refit, refit_tangential_only=True),
             "refit_tangential_1x150": replace(refit, refit_tangential_only=True, refit_cycles=1,
                                               refit_iters=150),
-            "refit_pyramid": replace(d, refit_mu=1e-2, refit_spacing=8, refit_iters=50,
-                                     refit_min_size=64, refit_tangential_only=True)}
+            "refit_pyramid": pyr,
+            "refit_pyramid16": replace(pyr, refit_min_size=16),
+            "refit_pyramid_fine100": replace(pyr, refit_iters=100),
+            "refit_pyramid16_fine100": replace(pyr, refit_min_size=16, refit_iters=100),
+            "refit_pyramid_nofine": replace(pyr, refit_max_size=256),
+            "refit_pyramid_tp_c2": replace(pyr, refit_prior="thinplate", refit_mu=3e-2,
+                                           refit_cycles=2),
+            "refit_pyramid_tp_c2_mu1e-2": replace(pyr, refit_prior="thinplate", refit_cycles=2),
+            "refit_pyramid_tp_c3": replace(pyr, refit_prior="thinplate", refit_mu=3e-2,
+                                           refit_cycles=3),
+            "refit_pyramid_tp_c2_fade1": replace(pyr, refit_prior="thinplate", refit_mu=3e-2,
+                                                 refit_cycles=2, refit_feature_fade=1.0),
+            "refit_pyramid_tp_c2_fade3": replace(pyr, refit_prior="thinplate", refit_mu=3e-2,
+                                                 refit_cycles=2, refit_feature_fade=3.0)}
 
 
 def photo_vs_render(seeds, size: int, spp: int, work: str, params: dict,

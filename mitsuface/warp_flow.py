@@ -111,9 +111,15 @@ class FlowParams:
                      only): bumps 0.56 px (boundary band 0.25 px), harmonic 0.24 px, IoU 0.943.
     refit_spacing:   node spacing (px) of the bilinear grid on which that fit is solved.
     refit_iters:     Adam iterations at the finest level after each fit.
-    refit_cycles:    how many (fit, Adam) rounds.
+    refit_cycles:    how many (fit, Adam) rounds (after the pyramid, or per refit level).
     refit_min_size:  > 0: refit inside the pyramid, at every level with short side ≥ this
                      (:func:`optimise_flow`); 0: after the pyramid only.
+    refit_max_size:  > 0: in the pyramid, refit only levels with short side ≤ this (0 = all).
+                     Skipping the finest level (256² screen): bumps 0.39 → 0.53 px.
+    refit_feature_fade: > 0: at the finest level the fit's change of f is scaled by
+                     min(1, d / this), d = distance (px) to the nearest render pixel of an inner
+                     feature (labels ≥ 2: eyes, brows, nose, lips), so f of thin regions is kept
+                     (they lost 0.01–0.03 IoU to the refit on foreshortened views).
     refit_tangential_only: take only the component along the label boundaries (t = n rotated
                      by 90°, n = :func:`boundary_normals` of the render) from the fit, keep f's
                      normal component.
@@ -136,6 +142,8 @@ class FlowParams:
     refit_tangential_only: bool = False
     refit_prior: str = "lap5"
     refit_min_size: int = 0
+    refit_max_size: int = 0
+    refit_feature_fade: float = 0.0
 
     def lambda_lap_at(self, level: int, n_levels: int) -> float:
         """λ_Δ of pyramid level ``level`` (0 = coarsest) of ``n_levels``."""
@@ -583,15 +591,24 @@ def _level_maps(onehot: np.ndarray, shape, sigma: float) -> np.ndarray:
 
 
 def _refit(f: np.ndarray, seg_photo: np.ndarray, normals: np.ndarray, params: FlowParams,
-           spacing: int) -> np.ndarray:
+           spacing: int, seg_render: np.ndarray | None = None, fade_px: float = 0.0) -> np.ndarray:
     """One :func:`smooth_normal_fit` of f (its Dirichlet set on ``seg_photo``'s grid), whole or
-    (``refit_tangential_only``) only its component along the boundaries. (H, W, 2) float32."""
+    (``refit_tangential_only``) only its component along the boundaries. With ``fade_px`` > 0
+    the change is scaled by min(1, d / fade_px), d = distance (px) to the nearest pixel of
+    ``seg_render`` whose class is not background/skin (labels ≥ 2), so f of the inner features
+    (eyes, brows, nose, lips) is kept. (H, W, 2) float32."""
     d = dirichlet_mask(warp_labels(seg_photo, f))
     fs = smooth_normal_fit(f, normals, d, params.refit_mu, spacing, params.refit_prior)
-    if not params.refit_tangential_only:
-        return fs
-    t = np.stack([-normals[..., 1], normals[..., 0]], axis=2)
-    return (f + t * np.sum(t * (fs - f), axis=2, keepdims=True)).astype(np.float32)
+    if params.refit_tangential_only:
+        t = np.stack([-normals[..., 1], normals[..., 0]], axis=2)
+        delta = t * np.sum(t * (fs - f), axis=2, keepdims=True)
+    else:
+        delta = fs - f
+    if fade_px > 0 and seg_render is not None and (seg_render >= 2).any():
+        from scipy import ndimage as ndi
+        dist = ndi.distance_transform_edt(seg_render < 2)
+        delta = delta * np.minimum(1.0, dist / fade_px)[..., None]
+    return (f + delta).astype(np.float32)
 
 
 def optimise_flow(seg_photo: np.ndarray, seg_render: np.ndarray,
@@ -599,9 +616,10 @@ def optimise_flow(seg_photo: np.ndarray, seg_render: np.ndarray,
     """Coarse-to-fine Adam minimisation of L_seg (no post-process). (H, W, 2) float32 px.
 
     With ``params.refit_mu`` > 0 and ``refit_min_size`` > 0, every level whose short side is ≥
-    ``refit_min_size`` runs half its Adam steps, :func:`_refit` on that level's (nearest-
-    downsampled) labels (grid spacing ``refit_spacing`` scaled to the level, ≥ 2 px), then
-    max(``refit_iters``, the other half) steps; with ``refit_min_size`` = 0 the refit runs
+    ``refit_min_size`` (and ≤ ``refit_max_size`` if > 0) runs half its Adam steps, then
+    ``refit_cycles`` × (:func:`_refit` on that level's (nearest-downsampled) labels, grid spacing
+    ``refit_spacing`` scaled to the level (≥ 2 px), ``refit_feature_fade`` at the finest level
+    only; max(``refit_iters``, the other half) steps); with ``refit_min_size`` = 0 the refit runs
     ``refit_cycles`` times after the pyramid, each followed by ``refit_iters`` steps.
     """
     import cv2
@@ -631,7 +649,8 @@ def optimise_flow(seg_photo: np.ndarray, seg_render: np.ndarray,
         flow = MfSegFlow(_level_maps(a_full, shape, sigma), _level_maps(b_full, shape, sigma), f,
                          lambda_n=params.lambda_n,
                          lambda_lap=params.lambda_lap_at(lvl, len(shapes)))
-        if in_pyramid and min(shape) >= params.refit_min_size:
+        if (in_pyramid and min(shape) >= params.refit_min_size
+                and (params.refit_max_size <= 0 or min(shape) <= params.refit_max_size)):
             first = params.iters[k] // 2
             f = adam(flow, lr, first)
             if shape == seg_photo.shape:
@@ -640,15 +659,19 @@ def optimise_flow(seg_photo: np.ndarray, seg_render: np.ndarray,
                 ph, re = (cv2.resize(x, (shape[1], shape[0]), interpolation=cv2.INTER_NEAREST)
                           for x in (seg_photo, seg_render))
             spacing = max(2, round(params.refit_spacing * shape[0] / seg_photo.shape[0]))
-            flow.f = mi.TensorXf(_refit(f, ph, boundary_normals(re), params, spacing))
-            dr.enable_grad(flow.f)
-            f = adam(flow, lr, max(params.refit_iters, params.iters[k] - first))
+            fade = params.refit_feature_fade if shape == seg_photo.shape else 0.0
+            nrm = boundary_normals(re)
+            for _ in range(params.refit_cycles):
+                flow.f = mi.TensorXf(_refit(f, ph, nrm, params, spacing, re, fade))
+                dr.enable_grad(flow.f)
+                f = adam(flow, lr, max(params.refit_iters, params.iters[k] - first))
         else:
             f = adam(flow, lr, params.iters[k])
     if refit and not in_pyramid:
         normals = boundary_normals(seg_render)
         for _ in range(params.refit_cycles):
-            flow.f = mi.TensorXf(_refit(f, seg_photo, normals, params, params.refit_spacing))
+            flow.f = mi.TensorXf(_refit(f, seg_photo, normals, params, params.refit_spacing,
+                                        seg_render, params.refit_feature_fade))
             dr.enable_grad(flow.f)
             f = adam(flow, lr, params.refit_iters)
     return f
