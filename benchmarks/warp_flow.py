@@ -134,13 +134,16 @@ def param_sets() -> dict:
     The benchmark runs --sets (default: previous, default)."""
     from dataclasses import replace
     from mitsuface.warp_flow import FlowParams
-    d = FlowParams()
+    # the defaults before the refit became the default (2026-12-13); the refit sets start there
+    d = replace(FlowParams(), refit_mu=0.0, refit_spacing=4, refit_iters=100, refit_cycles=1,
+                refit_tangential_only=False, refit_prior="lap5", refit_min_size=0,
+                refit_max_size=0, refit_feature_fade=0.0)
     refit = replace(d, iters=d.iters[:-1] + (50,), refit_mu=1e-3, refit_spacing=8,
                     refit_cycles=2, refit_iters=50)
     pyr = replace(d, refit_mu=1e-2, refit_spacing=8, refit_iters=50, refit_min_size=64,
                   refit_tangential_only=True)
-    return {"previous": FlowParams(lambda_lap_fine=(), blur_fine=0.7, dirichlet_band=0),
-            "default": d, "refit": refit,
+    return {"previous": replace(d, lambda_lap_fine=(), blur_fine=0.7, dirichlet_band=0),
+            "default_no_refit": d, "default": FlowParams(), "refit": refit,
             "refit_tangential": replace(refit, refit_tangential_only=True),
             "refit_tangential_1x150": replace(refit, refit_tangential_only=True, refit_cycles=1,
                                               refit_iters=150),

@@ -52,8 +52,11 @@ components on the outer contour are off by a correlated ~0.2–0.4 px. The optio
 smoothest field, then Adam again) brings bump fields to 0.56–0.70 px (boundary band 0.25–0.41 px)
 and harmonic ones to 0.20–0.24 px, still short of 0.5 px for bumps (on seed 0 the outer face
 contour keeps 1.2–2.7 px of tangential error), and every variant lowers the photo→render IoU (seeds
-1–2: 0.887–0.948 vs 0.950) or needs 1.4–1.7× the optimisation time (see :class:`FlowParams`), so it
-is off.
+1–2: 0.887–0.948 vs 0.950) or needs 1.4–1.7× the optimisation time (see :class:`FlowParams`).
+The default since 2026-12-13 refits inside the pyramid from 64² (thin-plate prior, μ 3e-2, two
+rounds per level, change faded out near the inner features at the finest level): bumps 0.48 px,
+harmonic 0.27 px, photo→render IoU 0.9491 vs 0.9495, 1.8× the flow time (benchmarks/results/
+warp_flow.json "refit_pyramid_tp_c2_fade3", "refit_screen"; ``refit_mu=0`` turns it off).
 """
 from __future__ import annotations
 
@@ -97,10 +100,18 @@ class FlowParams:
                      this many pixels (Chebyshev) of them; 0 = exactly the paper's set
                      (default). 1 gains +0.003 mean IoU but costs 0.04 px of boundary EPE.
     no_laplace:      ablation: skip the Laplace post-process.
-    refit_mu:        > 0: after the pyramid, replace f by the smooth normal-constrained fit of
+    refit_mu:        > 0: replace f by the smooth normal-constrained fit of
                      :func:`smooth_normal_fit` (weight μ of the normal-component term, per
-                     Dirichlet pixel, relative to Σ|Δ₅ₓ₅ f|² with weight 1), then run
-                     ``refit_iters`` more Adam steps at the finest level; 0 = off (default).
+                     Dirichlet pixel, relative to the prior energy with weight 1), then run more
+                     Adam steps (in the pyramid or after it, see ``refit_min_size``); 0 = off.
+                     **Default** (since 2026-12-13, benchmarks/warp_flow.py set
+                     "refit_pyramid_tp_c2_fade3"): in the pyramid from 64², μ 3e-2, thin-plate
+                     prior, tangential component only, 2 (fit, 50 steps) rounds per level, the
+                     finest-level change faded out within 3 px of the inner features. 512², 25 px,
+                     seeds 0–2: median EPE bumps 1.61 → 0.48 px, harmonic 0.27 → 0.27 px;
+                     photo→render mean IoU seeds 1–2 0.9491 vs 0.9495 without refit (same run);
+                     flow time 2.8 → 5.0 s per 512² view (1.8×, under load). ``refit_mu=0``
+                     restores the previous default.
                      Measured (512², μ 1e-3, 8-px grid; benchmarks/warp_flow.py sets "refit*"):
                      2 rounds × 50 steps after a 50-step finest level: known-warp median EPE
                      bumps 1.61 → 0.62 px (full fit) / 0.60 px (tangential only), harmonic
@@ -135,15 +146,15 @@ class FlowParams:
     blur_fine: float = 0.7
     dirichlet_band: int = 0
     no_laplace: bool = False
-    refit_mu: float = 0.0
-    refit_spacing: int = 4
-    refit_iters: int = 100
-    refit_cycles: int = 1
-    refit_tangential_only: bool = False
-    refit_prior: str = "lap5"
-    refit_min_size: int = 0
+    refit_mu: float = 3e-2
+    refit_spacing: int = 8
+    refit_iters: int = 50
+    refit_cycles: int = 2
+    refit_tangential_only: bool = True
+    refit_prior: str = "thinplate"
+    refit_min_size: int = 64
     refit_max_size: int = 0
-    refit_feature_fade: float = 0.0
+    refit_feature_fade: float = 3.0
 
     def lambda_lap_at(self, level: int, n_levels: int) -> float:
         """λ_Δ of pyramid level ``level`` (0 = coarsest) of ``n_levels``."""

@@ -200,8 +200,44 @@ def test_refit_in_pyramid_recovers_bump_field():
     g = wf.smooth_flow(size, 8.0, seed=1, kind="bumps")
     photo, render = wf.synthetic_labels(size), wf.synthetic_labels(size, g)
     prm = wf.FlowParams(refit_mu=1e-2, refit_spacing=8, refit_iters=50, refit_min_size=32,
-                        refit_tangential_only=True)
+                        refit_tangential_only=True, refit_prior="lap5", refit_cycles=1,
+                        refit_feature_fade=0.0)
     f = wf.compute_flow(photo, render, prm)
     face = render > 0
     assert np.median(np.linalg.norm(f - g, axis=2)[face]) <= 0.35
     assert (wf.warp_labels(photo, f) == render).mean() > 0.99
+
+
+def test_default_flow_recovers_bump_field():
+    """Default FlowParams (in-pyramid thin-plate refit, since 2026-12-13): a Gaussian-bump warp,
+    max 8 px at 128², median EPE in the face ≤ 0.35 px (measured 0.22; refit_mu=0: 0.54)."""
+    size = 128
+    g = wf.smooth_flow(size, 8.0, seed=1, kind="bumps")
+    photo, render = wf.synthetic_labels(size), wf.synthetic_labels(size, g)
+    f = wf.compute_flow(photo, render)
+    face = render > 0
+    assert np.median(np.linalg.norm(f - g, axis=2)[face]) <= 0.35
+    assert (wf.warp_labels(photo, f) == render).mean() > 0.99
+
+
+def test_refit_feature_fade_keeps_inner_features():
+    """refit_feature_fade: the fit's change of f is zero on inner-feature pixels (labels ≥ 2) of
+    the render, scaled by d / fade within fade px of them, and full elsewhere."""
+    from dataclasses import replace
+    from scipy import ndimage as ndi
+    size = 64
+    g = wf.smooth_flow(size, 3.0, seed=0, kind="bumps")
+    photo, render = wf.synthetic_labels(size), wf.synthetic_labels(size, g)
+    f = g + np.random.default_rng(0).normal(0, 0.3, g.shape).astype(np.float32)
+    nrm = wf.boundary_normals(render)
+    prm = replace(wf.FlowParams(), refit_tangential_only=False)
+    full = wf._refit(f, photo, nrm, prm, 4) - f
+    faded = wf._refit(f, photo, nrm, prm, 4, render, 3.0) - f
+    feat = render >= 2
+    assert np.abs(full[feat]).max() > 1e-3
+    assert np.abs(faded[feat]).max() == 0.0
+    dist = ndi.distance_transform_edt(~feat)
+    far = dist >= 3.0
+    assert np.allclose(faded[far], full[far], atol=1e-6)
+    mid = (dist > 0) & (dist < 3.0)
+    assert np.allclose(faded[mid], (full * (dist / 3.0)[..., None])[mid], atol=1e-5)
