@@ -160,7 +160,9 @@ def param_sets() -> dict:
             "refit_pyramid_tp_c2_fade1": replace(pyr, refit_prior="thinplate", refit_mu=3e-2,
                                                  refit_cycles=2, refit_feature_fade=1.0),
             "refit_pyramid_tp_c2_fade3": replace(pyr, refit_prior="thinplate", refit_mu=3e-2,
-                                                 refit_cycles=2, refit_feature_fade=3.0)}
+                                                 refit_cycles=2, refit_feature_fade=3.0),
+            "refit_pyramid_tp_c2_fade6": replace(pyr, refit_prior="thinplate", refit_mu=3e-2,
+                                                 refit_cycles=2, refit_feature_fade=6.0)}
 
 
 def photo_vs_render(seeds, size: int, spp: int, work: str, params: dict,

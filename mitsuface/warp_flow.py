@@ -55,7 +55,8 @@ contour keeps 1.2–2.7 px of tangential error), and every variant lowers the ph
 1–2: 0.887–0.948 vs 0.950) or needs 1.4–1.7× the optimisation time (see :class:`FlowParams`).
 The default since 2026-12-13 refits inside the pyramid from 64² (thin-plate prior, μ 3e-2, two
 rounds per level, change faded out near the inner features at the finest level): bumps 0.48 px,
-harmonic 0.27 px, photo→render IoU 0.9491 vs 0.9495, 1.8× the flow time (benchmarks/results/
+harmonic 0.27 px, photo→render IoU 0.9491 vs 0.9495 (seeds 1–2; seeds 1–5 0.9706 vs 0.9725, the
+far-side eye of 45° views loses most), 1.8× the flow time (benchmarks/results/
 warp_flow.json "refit_pyramid_tp_c2_fade3", "refit_screen"; ``refit_mu=0`` turns it off).
 """
 from __future__ import annotations
@@ -109,7 +110,9 @@ class FlowParams:
                      prior, tangential component only, 2 (fit, 50 steps) rounds per level, the
                      finest-level change faded out within 3 px of the inner features. 512², 25 px,
                      seeds 0–2: median EPE bumps 1.61 → 0.48 px, harmonic 0.27 → 0.27 px;
-                     photo→render mean IoU seeds 1–2 0.9491 vs 0.9495 without refit (same run);
+                     photo→render mean IoU seeds 1–2 0.9491 vs 0.9495 without refit (same run),
+                     seeds 1–5 0.9706 vs 0.9725 (the far-side eye/brow of 45° views loses up to
+                     0.09 IoU on seeds 3–4; fade 6 px: seeds 3–4 0.9841 vs 0.9881);
                      flow time 2.8 → 5.0 s per 512² view (1.8×, under load). ``refit_mu=0``
                      restores the previous default.
                      Measured (512², μ 1e-3, 8-px grid; benchmarks/warp_flow.py sets "refit*"):
