@@ -307,9 +307,6 @@ def _mirror_table() -> np.ndarray:
     return np.load(Path(__file__).parent / "data" / "mediapipe_mirror.npy").astype(np.int64)
 
 
-# (LANDMARK_FACE_PX, landmark_face_px, detect_at_face_size: mitsuface.detect_landmarks, imported above)
-
-
 def mirror_landmarks(image_rgb8: np.ndarray, face_px: float = 0.0):
     """Landmarks of ``image_rgb8`` detected on its mirror image and mapped back (None if no face).
 

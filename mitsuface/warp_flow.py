@@ -47,15 +47,15 @@ EPE 0.155 px = the oracle with the true f on the Dirichlet set), but it amplifie
 (iid 0.1 / 0.2 px → 0.17 / 0.38 px tangential), and L_seg has several minima along the nearly flat
 tangential mode: started at the truth (512², 200 steps), Adam stays within ~0.2 px (median
 tangential) of it, and at 256² at a lower L_seg than the coarse-to-fine result, whose normal
-components on the outer contour are off by a correlated ~0.2–0.4 px. The optional refit
+components on the outer contour are off by a correlated ~0.2–0.4 px. The first refit variants
 (``FlowParams.refit_*``, :func:`smooth_normal_fit`: normal components from f, the rest from the
-smoothest field, then Adam again) brings bump fields to 0.56–0.70 px (boundary band 0.25–0.41 px)
-and harmonic ones to 0.20–0.24 px, still short of 0.5 px for bumps (on seed 0 the outer face
-contour keeps 1.2–2.7 px of tangential error), and every variant lowers the photo→render IoU (seeds
-1–2: 0.887–0.948 vs 0.950) or needs 1.4–1.7× the optimisation time (see :class:`FlowParams`).
+smoothest field, then Adam again) brought bump fields to 0.56–0.70 px (boundary band 0.25–0.41 px)
+and harmonic ones to 0.20–0.24 px, but lowered the photo→render IoU (seeds 1–2: 0.887–0.948 vs
+0.950) or needed 1.4–1.7× the optimisation time (see :class:`FlowParams`).
 The default since 2026-12-13 refits inside the pyramid from 64² (thin-plate prior, μ 3e-2, two
 rounds per level, change faded out near the inner features at the finest level): bumps 0.48 px,
-harmonic 0.27 px, photo→render IoU 0.9491 vs 0.9495 (seeds 1–2; seeds 1–5 0.9706 vs 0.9725, the
+harmonic 0.27 px (8 fields per kind, 3–7 not used for the choice: 0.41 / 0.28 px,
+benchmarks/results/warp_flow_fields8.json), photo→render IoU 0.9491 vs 0.9495 (seeds 1–2; seeds 1–5 0.9706 vs 0.9725, the
 far-side eye of 45° views loses most), 1.8× the flow time (benchmarks/results/
 warp_flow.json "refit_pyramid_tp_c2_fade3", "refit_screen"; ``refit_mu=0`` turns it off).
 """
@@ -466,14 +466,13 @@ def _interp_matrix_1d(n: int, spacing: int):
 
 def laplace5x5_matrix(h: int, w: int):
     """((H − 4)(W − 4), H·W) scipy CSR matrix of Δ₅ₓ₅ at the interior pixels
-    (:func:`laplacian5x5`)."""
+    (:func:`laplacian5x5`; the taps of :func:`laplace_taps`)."""
     import scipy.sparse as sp
-    rows, cols = np.mgrid[2:h - 2, 2:w - 2]
-    centre = (rows * w + cols).ravel()
-    m = centre.size
-    i = np.tile(np.arange(m), 10)
-    j = np.concatenate([centre + k * step for step in (1, w) for k in range(-2, 3)])
-    v = np.concatenate([np.full(m, c) for _ in (1, w) for c in LAPLACE_TAPS])
+    taps = laplace_taps(h, w)
+    m = taps[0][1].size
+    i = np.tile(np.arange(m), len(taps))
+    j = np.concatenate([idx.astype(np.int64) for _, idx in taps])
+    v = np.concatenate([np.full(m, c) for c, _ in taps])
     return sp.csr_matrix((v, (i, j)), shape=(m, h * w))
 
 
