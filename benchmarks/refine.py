@@ -333,6 +333,11 @@ DEFAULT_ALIGN_TAG = "s256_r192_o2_i8"
 ANCHOR_KEY = "current_code_diag"
 
 
+def _xview_form() -> str:
+    from mitsuface.cross_view import XVIEW_FORM
+    return XVIEW_FORM
+
+
 def anchor_diag(a) -> None:
     """[run] regularize_to "outer" vs "start" in the --sem-diag setting (SEM_LARGESTEPS preset,
     small sizes, from the existing alignment runs; ``--diag-variants`` picks the truth
@@ -351,17 +356,23 @@ def anchor_diag(a) -> None:
             cams, seg, realign, views = DIAG_VARIANTS[name]
             align = src if (cams, seg) == ("aligned", "photo") else diag_align_run(
                 src, capture, subst / f"seed{seed:04d}_{cams}_{seg}", cams, seg)
-            for reg, cam_lr in [(r, float(c)) for r in a.regularize_to.split(",")
-                                for c in a.anchor_camera_lr.split(",")]:
-                wts = {"camera_lr": cam_lr, "camera_warmup": a.camera_warmup} if cam_lr > 0 else None
+            for reg, cam_lr, xv in [(r, float(c), float(x)) for r in a.regularize_to.split(",")
+                                    for c in a.anchor_camera_lr.split(",")
+                                    for x in a.anchor_xview.split(",")]:
+                wts = {"camera_lr": cam_lr, "camera_warmup": a.camera_warmup} if cam_lr > 0 else {}
+                if xv > 0:
+                    wts["xview"] = xv
                 cfgd = _diag_config(base, {**run_over, "regularize_to": reg}, views, realign, wts)
-                tag = f"{name}_{reg}" + (f"_cam{cam_lr:g}_w{a.camera_warmup}" if cam_lr > 0 else "")
+                tag = (f"{name}_{reg}" + (f"_cam{cam_lr:g}_w{a.camera_warmup}" if cam_lr > 0 else "")
+                       + (f"_xv{xv:g}_pp" if xv > 0 else ""))
                 cfg = _write_toml(root / tag / "refine.toml", cfgd)
                 run = root / tag / f"seed{seed:04d}"
                 load0 = os.getloadavg()
                 rec = run_variant(capture, run, cfg, align)
                 rec.update({"seed": seed, "variant": name, "regularize_to": reg,
                             "align_source": a.align_tag, "camera_lr": cam_lr, "camera_warmup": a.camera_warmup if cam_lr > 0 else 0,
+                            "xview": xv, "xview_form": _xview_form() if xv > 0 else None,
+                            "code_head": res["code"]["head"],
                             "cameras": cams, "seg_photo": seg,
                             "realign_iters": cfgd["align"]["realign_iters"],
                             "views": cfgd["run"]["views"], "run": str(run.relative_to(REPO)),
@@ -371,7 +382,9 @@ def anchor_diag(a) -> None:
                     r["seed"] == seed and r["variant"] == name and r["regularize_to"] == reg
                     and r.get("align_source", DEFAULT_ALIGN_TAG) == a.align_tag
                     and r.get("camera_lr", 0.0) == cam_lr
-                    and r.get("camera_warmup", 0) == rec["camera_warmup"]))
+                    and r.get("camera_warmup", 0) == rec["camera_warmup"]
+                    and r.get("xview", 0.0) == xv
+                    and r.get("xview_form") == rec["xview_form"]))
                 msg = rec["error"] if "error" in rec else _run_message(rec, (
                     f"regions {rec['after']['regions_median_mm']}, flipped "
                     f"{rec['validity']['flipped_triangles']}, {rec['seconds_total']} s"))
@@ -514,6 +527,8 @@ def main():
                     help="--anchor-diag: the [run] regularize_to values to run")
     ap.add_argument("--anchor-camera-lr", default="0",
                     help="--anchor-diag: [weights] camera_lr values to run (with --camera-warmup)")
+    ap.add_argument("--anchor-xview", default="0",
+                    help="--anchor-diag: [weights] xview values to run (L_xview, mitsuface.cross_view)")
     ap.add_argument("--camera-only", action="store_true",
                     help="--camera-diag: only the camera_lr > 0 runs (the off runs already measured)")
     a = ap.parse_args()

@@ -98,6 +98,8 @@ class Weights:
     of w_sem = 1e-3: it only settles directions the losses leave free); camera_warmup: the first
     camera_warmup iterations of every :func:`refine_views` call move only the cameras (v held at
     v^k), so a camera that is many px off is corrected before the geometry bends to it.
+    xview: weight of L_xview, the cross-view texture parallax terms (px², like L_sem;
+    :mod:`mitsuface.cross_view`, :attr:`RefineView.xview`); 0 = off.
     """
 
     photo: float = 1.0
@@ -111,6 +113,7 @@ class Weights:
     camera_lr: float = 0.0
     camera_prior: float = 1e-5
     camera_warmup: int = 0
+    xview: float = 0.0
 
 
 #: The best configuration measured by benchmarks/refine_multiview.py (truth cameras, template
@@ -138,6 +141,9 @@ class RefineView:
              seg_render)); None = no L_sem for this view.
     sem_mask: optional (H, W) bool, the pixels whose sample points L_sem uses (e.g. non-background
              of Seg(I^{S,k})); None = every pixel the start mesh covers.
+    xview:   L_xview terms of this view: a tuple of (:class:`SemSamples` of the start mesh,
+             (J, 3) m points X*, (J, 3) unit normals, (J,) px per metre) — :func:`L_xview`'s
+             arguments, :meth:`mitsuface.cross_view.XViewPair.term`; () = none.
     """
 
     texture: np.ndarray
@@ -146,6 +152,7 @@ class RefineView:
     mask: np.ndarray
     flow: np.ndarray | None = None
     sem_mask: np.ndarray | None = None
+    xview: tuple = ()
 
 
 @dataclass(frozen=True)
@@ -473,6 +480,31 @@ def L_sem(v, faces: np.ndarray, samples: SemSamples, camera: Camera, target_px: 
                    + dr.square(w - mi.Float(tgt[:, 1].astype(np.float32))))
 
 
+def L_xview(v, faces: np.ndarray, samples: SemSamples, points: np.ndarray, normals: np.ndarray,
+            px_per_m: np.ndarray):
+    """Cross-view parallax term (:mod:`mitsuface.cross_view`): 1/J Σ_i (s_i n_i·(v_i − X*_i))².
+
+    v: flat ``mi.Float`` (3V,) welded positions, metres; faces: (F, 3) welded faces; samples: the
+    J sample points (barycentric in v); points: (J, 3) m triangulated X*; normals: (J, 3) unit;
+    px_per_m: (J,) s_i. Returns a ``mi.Float`` scalar, px² (0 without samples)."""
+    import drjit as dr
+    mi = mitsuba()
+    J = len(samples.face)
+    if J == 0:
+        return mi.Float(0.0)
+    X, n, s = (np.asarray(a, np.float64) for a in (points, normals, px_per_m))
+    if X.shape != (J, 3) or n.shape != (J, 3) or s.shape != (J,):
+        raise ValueError(f"L_xview(): expected ({J}, 3) points and normals and ({J},) px_per_m, "
+                         f"got {X.shape}, {n.shape}, {s.shape}")
+    corner = np.asarray(faces, np.int64)[samples.face]
+    p = dr.zeros(mi.Point3f, J)
+    for c in range(3):
+        p += _points(v, corner[:, c]) * mi.Float(samples.bary[:, c])
+    d = p - mi.Point3f(*(mi.Float(X[:, i].astype(np.float32)) for i in range(3)))
+    r = dr.dot(d, mi.Vector3f(*(mi.Float(n[:, i].astype(np.float32)) for i in range(3))))
+    return dr.mean(dr.square(r * mi.Float(s.astype(np.float32))))
+
+
 # ------------------------------------------------------------------------------ optimization
 def render_index(mesh: Mesh) -> np.ndarray:
     """(3R,) uint32 indices into the flat welded positions for the flat render positions."""
@@ -509,7 +541,8 @@ def refine_views(mesh: Mesh, views, iters: int, weights: Weights = Weights(), sp
                  seed: int = 0, camera_fixed: int | None = 0, rest: Mesh | None = None) -> RefineResult:
     """§4.4 multi-view optimization of one welded geometry v with Adam:
 
-        E(v) = Σ_views [w_photo L_photo + w_sem L_sem^k] + s (w_edge L_edge + w_laplace L_laplace)
+        E(v) = Σ_views [w_photo L_photo + w_sem L_sem^k + w_xview L_xview^k]
+               + s (w_edge L_edge + w_laplace L_laplace)
 
     (s = number of views if ``weights.views_scale_regularizers`` else 1). Each view
     (:class:`RefineView`) gets its own scene, built once (:func:`mitsuface.scene.build_refine_scene`)
@@ -594,13 +627,16 @@ def refine_views(mesh: Mesh, views, iters: int, weights: Weights = Weights(), sp
     for k in moving:
         opt_cam[f"q{k}"] = dr.zeros(mi.Float, 6)
     hist = {k: [] for k in ("L_photo", "L_sem", "L_edge", "L_laplace", "E", "seconds")}
+    use_xview = weights.xview != 0 and any(vw.xview for vw in views)
+    if use_xview:
+        hist["L_xview"] = []
     if moving:
         hist["L_camera"] = []
     for it in range(iters):
         t0 = time.perf_counter()
         v = positions() if not (moving and it < weights.camera_warmup) else dr.detach(positions())
         pos = dr.gather(mi.Float, v, idx)
-        photo_sum, sem_sum, cam_sum = mi.Float(0.0), mi.Float(0.0), mi.Float(0.0)
+        photo_sum, sem_sum, cam_sum, xv_sum = (mi.Float(0.0) for _ in range(4))
         for k, (vw, sc, pr) in enumerate(zip(views, scenes, params)):
             q = opt_cam[f"q{k}"] if k in moving else None
             if q is not None:
@@ -613,6 +649,9 @@ def refine_views(mesh: Mesh, views, iters: int, weights: Weights = Weights(), sp
                 photo_sum += L_photo(img, vw.photo, vw.mask)
             if sem[k] is not None:
                 sem_sum += L_sem(v, mesh.faces, sem[k][0], vw.camera, sem[k][1], q)
+            if use_xview:
+                for smp, X, n, s in vw.xview:
+                    xv_sum += L_xview(v, mesh.faces, smp, X, n, s)
         terms = {"L_photo": photo_sum, "L_sem": sem_sum, "L_edge": L_edge(v, vr, edges, scale),
                  "L_laplace": L_laplace(v, vr, ring, scale)}
         E = (weights.photo * photo_sum + weights.sem * sem_sum
@@ -620,6 +659,9 @@ def refine_views(mesh: Mesh, views, iters: int, weights: Weights = Weights(), sp
         if moving:
             terms["L_camera"] = cam_sum
             E = E + weights.camera_prior * cam_sum
+        if use_xview:
+            terms["L_xview"] = xv_sum
+            E = E + weights.xview * xv_sum
         dr.backward(E)
         if not (moving and it < weights.camera_warmup):
             opt.step()

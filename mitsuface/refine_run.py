@@ -378,6 +378,33 @@ def prepare_view(t, mesh: Mesh, photo: _Photo, cam_full: Camera, cfg: RefineConf
             "seg_render": seg_render, "info": info}
 
 
+def _with_xview(mesh: Mesh, used, rviews, small, cfg, progress: bool, k: int):
+    """The views of refine_k with their L_xview terms (:mod:`mitsuface.cross_view`): for every
+    used view j, photo j projected onto v^k, seen from each used neighbour view of
+    :data:`~mitsuface.cross_view.PAIRS`. Returns ``(views, info)`` (info per pair: samples,
+    parallax, seconds)."""
+    from tqdm import tqdm
+    from mitsuface.cross_view import PAIRS, pair_terms
+    from mitsuface.project_photons import project_photons
+    terms = {v: [] for v in used}
+    info = {}
+    pairs = [(j, d) for j in used for d in PAIRS.get(j, ()) if d in used]
+    tex = {}
+    for j, d in tqdm(pairs, desc=f"outer {k}: cross-view flow", unit="pair", leave=False,
+                     disable=not progress):
+        t0 = time.perf_counter()
+        img_j, cam_j, _ = small[j]
+        img_d, cam_d, face_d = small[d]
+        if j not in tex:
+            tex[j] = project_photons(img_j, mesh, cam_j, cfg.texture_size)[0]
+        pr = pair_terms(mesh, img_j, cam_j, img_d, cam_d, face_d, cfg.texture_size,
+                        texture_j=tex[j], src=j, dst=d)
+        if len(pr.samples.face):
+            terms[d].append(pr.term())
+        info[f"{j}->{d}"] = {**pr.info, "seconds": round(time.perf_counter() - t0, 2)}
+    return [replace(rv, xview=tuple(terms[v])) for v, rv in zip(used, rviews)], info
+
+
 def realign_view(mesh: Mesh, photo: _Photo, cam: Camera, texture: np.ndarray, iters: int):
     """§4.4 re-alignment of one view on the current geometry with a texture of the previous
     iteration (:func:`~mitsuface.align_rigid.refine_pose_sliding`, full-size photo). Views
@@ -553,6 +580,9 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
                     seg_r = sem_mask(t, mesh, cam, seg_k, cfg.sem_band_px, cfg.sem_exclude)
                 rviews.append(RefineView(textures[v], cam, img, seg > 0, flow=flow, sem_mask=seg_r))
                 small[v] = (img, cam, seg > 0)
+            xview_info = None
+            if weights_of(cfg).xview > 0 and len(used) > 1:
+                rviews, xview_info = _with_xview(mesh, used, rviews, small, cfg, progress, k)
             t1 = time.perf_counter()
             res = refine_views(mesh, rviews, cfg.iters, weights_of(cfg), spp=cfg.spp,
                                seed=cfg.seed + 100000 * k, camera_fixed=used.index(cfg.front)
@@ -596,7 +626,7 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
                 "max_vertex_move_mm": round(float(1e3 * np.linalg.norm(
                     res.mesh.vertices - mesh.vertices, axis=1).max()), 4),
                 "validity": validity, "repair": repair, "peak_rss_mib": peak_rss_mib(),
-                "camera_correction": cam_info})
+                "camera_correction": cam_info, "xview": xview_info})
             run.finish(stage, time.perf_counter() - t0)
         bar.update()
         mesh = t.mesh.with_vertices(np.load(out / stage / "vertices.npy"))

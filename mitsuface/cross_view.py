@@ -1,0 +1,205 @@
+"""Cross-view texture parallax: L_xview, an extension of the multi-view objective (§4.3–4.4).
+
+Each view's surrogate texture T^k reproduces its own photo, so L_photo and L_sem^k only say where
+view k's *segmentation boundaries* are; inside a region (a cheek, the forehead) nothing ties the
+views together, and a shape error there is invisible. The colours do tie them: project photo j
+(unwarped) onto the current mesh v^k from camera j, giving the texture T'_j; seen from camera k
+that texture shows each skin feature (freckle, mole, pore pattern) where v^k puts the surface
+point that camera j saw it on. If v^k is off that surface along j's ray by δ, the feature appears
+displaced from where photo k shows it by the parallax ≈ δ · sin(angle between the views).
+
+For an ordered pair (j → k) of neighbouring views:
+
+1. T'_j = photo j projected onto v^k (:func:`mitsuface.project_photons.project_photons`);
+2. render v^k with T'_j from camera k (ambient: the colours as projected);
+3. optical flow g from that render to photo k on local-contrast-normalised grey images
+   (:func:`local_contrast`: the two differ by the light, which turns with the head, not by the
+   fine texture), OpenCV DIS, kept where the forward and backward flows agree;
+4. sample points x⁰_i (surface points at pixel centres p_i of view k, seen by both cameras, not
+   grazing): the skin feature there is at X*_i, the closest point of camera j's ray through x⁰_i
+   and camera k's ray through p_i + g(p_i) (triangulation);
+5. the surface should pass through X*_i: point-to-plane residual r_i = n_i · (x_i(v) − X*_i)
+   with n_i the start normal (the surface may slide along itself: which surface point carries
+   the feature is the texture's business, not the geometry's).
+
+L_xview = Σ_pairs 1/J Σ_i (s_i r_i)², s_i = f_k / z_i (px per metre at the sample's depth in
+view k), so it is in px² like L_sem (:func:`mitsuface.refine_geometry.L_xview`). A first form that
+instead asked Ψ̃_k(x_i) → p_i + g and Ψ̃_j(x_i) → Ψ̃_j(x⁰_i) of the *surface point* x_i
+(:data:`XVIEW_FORM` "two_view_reprojection") fights every other pair over the tangential motion
+(a translated test plane only got half-way). Measured on seed 21 at 512 px
+(truth cameras, the landmark-fitted start): the parallax the start's shape error predicts has a
+median of 2.3–4.2 px per pair and the flow g recovers it to a median end-point error of
+0.6–1.3 px. Not in the paper (which keeps the views apart through their textures only).
+
+Units: pixels (OpenCV convention) at the refinement size; metres for positions.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mitsuface.camera import Camera
+from mitsuface.types import Mesh
+
+#: Neighbour views whose photos are projected and seen from each view (j → k for k in PAIRS[j]).
+PAIRS = {"front": ("left45", "right45"), "left45": ("front", "left90"),
+         "right45": ("front", "right90"), "left90": ("left45",), "right90": ("right45",)}
+#: Gaussian σ (px at 512) of the local mean / contrast of :func:`local_contrast`.
+CONTRAST_SIGMA_PX = 3.0
+#: Forward–backward disagreement (px) above which a flow vector is dropped.
+FB_MAX_PX = 1.0
+#: Sample points need −n·r ≥ this in both views (grazing surface: least reliable parallax).
+MIN_COS = 0.35
+#: A sample point is "seen by camera j" if j's ray through its projection hits within this (m).
+VISIBLE_TOL_M = 1e-3
+#: Flow vectors longer than this (px at 512) are dropped as mismatches.
+MAX_FLOW_PX = 12.0
+#: Rays closer to parallel than this (degrees) do not triangulate: dropped.
+MIN_RAY_ANGLE_DEG = 8.0
+#: Which residual L_xview uses (recorded by the benchmarks): the point-to-plane one.
+XVIEW_FORM = "point_plane"
+
+
+@dataclass(frozen=True)
+class XViewPair:
+    """One pair's L_xview samples. samples: :class:`~mitsuface.refine_geometry.SemSamples` of v^k
+    in view k (J points); target_k: (J, 2) px p_i + g(p_i) in view k; target_j: (J, 2) px
+    Ψ̃_j(x⁰_i) in view j; points: (J, 3) m the triangulated X*_i; normals: (J, 3) unit start face
+    normals n_i; px_per_m: (J,) s_i = f_k / z_i; info: dict of counts and flow statistics."""
+
+    src: str
+    dst: str
+    samples: object
+    target_k: np.ndarray
+    target_j: np.ndarray
+    points: np.ndarray
+    normals: np.ndarray
+    px_per_m: np.ndarray
+    info: dict
+
+    def term(self) -> tuple:
+        """(samples, X*, n, s): the arguments of :func:`mitsuface.refine_geometry.L_xview`."""
+        return (self.samples, self.points, self.normals, self.px_per_m)
+
+
+def triangulate(cam_j: Camera, uv_j: np.ndarray, cam_k: Camera, uv_k: np.ndarray) -> tuple:
+    """Midpoints (N, 3) m of the closest points of camera j's rays through ``uv_j`` (N, 2) px and
+    camera k's through ``uv_k``, and the angle between the rays (N,) degrees."""
+    oj, dj = cam_j.pixel_rays(np.asarray(uv_j, np.float64))
+    ok, dk = cam_k.pixel_rays(np.asarray(uv_k, np.float64))
+    w = oj - ok
+    a, b, c = (dj * dj).sum(1), (dj * dk).sum(1), (dk * dk).sum(1)
+    d, e = (dj * w).sum(1), (dk * w).sum(1)
+    den = np.maximum(a * c - b * b, 1e-12)
+    s, t = (b * e - c * d) / den, (a * e - b * d) / den
+    ang = np.degrees(np.arccos(np.clip(b / np.sqrt(a * c), -1.0, 1.0)))
+    return 0.5 * ((oj + s[:, None] * dj) + (ok + t[:, None] * dk)), ang
+
+
+def local_contrast(img: np.ndarray, mask: np.ndarray, sigma: float) -> np.ndarray:
+    """(H, W) float32 grey ``(g − μ_σ) / (s_σ + ε)`` inside ``mask`` (0 outside): g the mean of the
+    channels, μ_σ and s_σ the mask-normalised Gaussian local mean and standard deviation."""
+    import cv2
+    g = np.asarray(img, np.float32)
+    g = g.mean(-1) if g.ndim == 3 else g
+    m = np.asarray(mask, bool)
+    g = np.where(m, g, 0).astype(np.float32)
+    w = np.maximum(cv2.GaussianBlur(m.astype(np.float32), (0, 0), sigma), 1e-3)
+    d = g - cv2.GaussianBlur(g, (0, 0), sigma) / w
+    d = np.where(m, d, 0).astype(np.float32)
+    s = np.sqrt(np.maximum(cv2.GaussianBlur(d * d, (0, 0), sigma) / w, 0))
+    eps = 0.02 * float(np.median(g[m])) + 1e-4 if m.any() else 1.0
+    return np.nan_to_num(np.where(m, d / (s + eps), 0)).astype(np.float32)
+
+
+def texture_flow(a: np.ndarray, b: np.ndarray) -> tuple:
+    """DIS optical flow (OpenCV, medium preset) from image ``a`` to ``b`` ((H, W) float32 local
+    contrast), with a forward–backward check. Returns ``(g (H, W, 2) float32 px, b(p + g(p)) ≈
+    a(p), ok (H, W) bool)``."""
+    import cv2
+    to8 = lambda x: np.clip(x * 40.0 + 128.0, 0, 255).astype(np.uint8)  # noqa: E731
+    A, B = to8(a), to8(b)
+    dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+    fw = dis.calc(A, B, None)
+    bw = dis.calc(B, A, None)
+    h, w = a.shape
+    xs, ys = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    back = cv2.remap(bw, xs + fw[..., 0], ys + fw[..., 1], cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_CONSTANT, borderValue=(1e3, 1e3))
+    ok = np.linalg.norm(fw + back, axis=-1) <= FB_MAX_PX
+    return fw, ok
+
+
+def _face_normals(mesh: Mesh, face: np.ndarray) -> np.ndarray:
+    v = mesh.vertices.astype(np.float64)
+    f = mesh.faces[face]
+    n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
+
+
+def _facing(normals: np.ndarray, points: np.ndarray, camera: Camera) -> np.ndarray:
+    r = points - camera.center
+    r /= np.maximum(np.linalg.norm(r, axis=1, keepdims=True), 1e-30)
+    return -(normals * r).sum(1)
+
+
+def pair_terms(mesh: Mesh, photo_j: np.ndarray, cam_j: Camera, photo_k: np.ndarray,
+               cam_k: Camera, face_k: np.ndarray, texture_size: int, stride: int = 2,
+               spp: int = 16, texture_j: np.ndarray | None = None,
+               src: str = "j", dst: str = "k") -> XViewPair:
+    """The L_xview samples and targets of the pair (j → k) on v^k = ``mesh`` (module docstring).
+
+    photo_j, photo_k: (h, w, 3) float32 linear RGB at the cameras' size; cam_j, cam_k: the
+    views' cameras (same frame as ``mesh``); face_k: (h, w) bool, not background in photo k's
+    segmentation; texture_size: T of T'_j; stride: every stride-th pixel row and column is a
+    sample; texture_j: T'_j if already projected (it only depends on photo j, v^k and cam_j).
+    """
+    import cv2
+    from mitsuface.project_photons import project_photons
+    from mitsuface.refine_geometry import SemSamples
+    from mitsuface.refine_run import render_view
+    from mitsuface.render import raycast, raycast_pixels
+    if texture_j is None:
+        texture_j, _ = project_photons(photo_j, mesh, cam_j, texture_size)
+    img = render_view(mesh, texture_j, cam_k, spp)
+    rc = raycast(mesh, cam_k)
+    s = CONTRAST_SIGMA_PX * cam_k.width / 512.0
+    ma = rc["mask"]
+    mb = np.asarray(face_k, bool)
+    g, ok = texture_flow(local_contrast(img, ma, s), local_contrast(photo_k, mb, s))
+    grid = np.zeros_like(ma)
+    grid[::stride, ::stride] = True
+    inner = cv2.erode((ma & mb).astype(np.uint8), np.ones((7, 7), np.uint8)).astype(bool)
+    lim = MAX_FLOW_PX * cam_k.width / 512.0
+    keep = grid & inner & ok & (np.linalg.norm(g, axis=-1) <= lim)
+    rows, cols = np.nonzero(keep)
+    face = rc["face_id"][rows, cols].astype(np.int64)
+    pos = rc["position"][rows, cols].astype(np.float64)
+    pix = np.stack([cols, rows], 1).astype(np.float64)
+    tgt = pix + g[rows, cols].astype(np.float64)
+    # the photo-k target must still be on photo k's face
+    ti = np.clip(np.rint(tgt).astype(np.int64), 0, [cam_k.width - 1, cam_k.height - 1])
+    sel = mb[ti[:, 1], ti[:, 0]]
+    nrm = _face_normals(mesh, face)
+    sel &= _facing(nrm, pos, cam_k) >= MIN_COS
+    sel &= _facing(nrm, pos, cam_j) >= MIN_COS
+    uvj = cam_j.project(pos)
+    sel &= np.all(np.isfinite(uvj), 1)
+    if sel.any():
+        hj = raycast_pixels(mesh, cam_j, np.where(sel[:, None], uvj, 0.0))
+        sel &= hj["mask"] & (np.linalg.norm(np.nan_to_num(hj["position"]) - pos, axis=1)
+                             <= VISIBLE_TOL_M)
+    X, ang = triangulate(cam_j, np.nan_to_num(uvj), cam_k, tgt)
+    sel &= ang >= MIN_RAY_ANGLE_DEG
+    z = cam_k.to_camera(pos)[:, 2]
+    smp = SemSamples(face[sel].astype(np.int32), rc["bary"][rows, cols][sel].astype(np.float32),
+                     pix[sel])
+    d = np.linalg.norm(tgt[sel] - pix[sel], axis=1)
+    info = {"samples": int(sel.sum()), "flow_ok_frac": round(float(ok[ma & mb].mean()) if (ma & mb).any() else 0.0, 4),
+            "parallax_median_px": round(float(np.median(d)), 3) if len(d) else None,
+            "parallax_p90_px": round(float(np.percentile(d, 90)), 3) if len(d) else None}
+    r = ((X - pos) * nrm).sum(1)[sel]
+    info["depth_change_median_mm"] = round(float(1e3 * np.median(np.abs(r))), 3) if len(r) else None
+    return XViewPair(src, dst, smp, tgt[sel], uvj[sel], X[sel], nrm[sel],
+                     cam_k.fx / np.maximum(z[sel], 1e-6), info)

@@ -1,0 +1,106 @@
+"""L_xview (mitsuface.cross_view): the cross-view texture flow recovers a known depth error."""
+import numpy as np
+import pytest
+
+from mitsuface.camera import Camera
+from mitsuface.types import Mesh
+
+
+def grid_plane(n: int = 24, size: float = 0.16, z: float = 0.0) -> Mesh:
+    """n × n vertex grid in the plane Z = z facing +Z, UV = the unit square."""
+    s = np.linspace(-size / 2, size / 2, n)
+    X, Y = np.meshgrid(s, s)
+    V = np.stack([X.ravel(), Y.ravel(), np.full(n * n, z)], 1).astype(np.float32)
+    uv = np.stack([(X.ravel() + size / 2) / size, (Y.ravel() + size / 2) / size], 1).astype(np.float32)
+    i = np.arange(n - 1)
+    a = (i[:, None] * n + i[None, :]).ravel()
+    F = np.concatenate([np.stack([a, a + 1, a + n + 1], 1), np.stack([a, a + n + 1, a + n], 1)]).astype(np.int32)
+    return Mesh(V, F, uv, F.copy())
+
+
+def speckle(size: int = 512, seed: int = 3) -> np.ndarray:
+    """(size, size, 3) linear RGB blurred noise (features of a few texels), like skin detail."""
+    import cv2
+    rng = np.random.default_rng(seed)
+    g = cv2.GaussianBlur(rng.random((size, size)).astype(np.float32), (0, 0), 2.0)
+    g = (g - g.min()) / (g.max() - g.min())
+    return np.stack([0.2 + 0.6 * g, 0.15 + 0.5 * g, 0.1 + 0.4 * g], -1).astype(np.float32)
+
+
+def _triangulate(cj: Camera, uj: np.ndarray, ck: Camera, uk: np.ndarray) -> np.ndarray:
+    """Midpoints of the closest points of the rays through uj (camera j) and uk (camera k)."""
+    oj, dj = cj.pixel_rays(uj)
+    ok, dk = ck.pixel_rays(uk)
+    w = oj - ok
+    a, b, c = (dj * dj).sum(1), (dj * dk).sum(1), (dk * dk).sum(1)
+    d, e = (dj * w).sum(1), (dk * w).sum(1)
+    den = a * c - b * b
+    s, t = (b * e - c * d) / den, (a * e - b * d) / den
+    return 0.5 * ((oj + s[:, None] * dj) + (ok + t[:, None] * dk))
+
+
+@pytest.mark.parametrize("dz", [0.004, -0.003])
+def test_pair_terms_triangulate_the_true_depth(dz):
+    """Photos of a speckled plane at Z = dz; the start mesh is the plane at Z = 0. The two
+    targets of each sample (photo k's flow, photo j's source pixel) triangulate to Z ≈ dz."""
+    from mitsuface.cross_view import pair_terms
+    from mitsuface.refine_run import render_view
+    tex = speckle()
+    truth, start = grid_plane(z=dz), grid_plane(z=0.0)
+    cams = {y: Camera.look_at((0.5 * np.sin(np.radians(y)), 0.0, 0.5 * np.cos(np.radians(y))),
+                              (0, 0, 0), fov_deg=22.0, width=192, height=192) for y in (-20, 20)}
+    photos = {y: render_view(truth, tex, c, spp=16) for y, c in cams.items()}
+    face = render_view(truth, np.ones_like(tex), cams[20], spp=4).mean(-1) > 0.5
+    pr = pair_terms(start, photos[-20], cams[-20], photos[20], cams[20], face, 512, stride=3)
+    assert pr.info["samples"] > 300
+    X = _triangulate(cams[-20], pr.target_j, cams[20], pr.target_k)
+    z = np.median(X[:, 2])
+    assert np.allclose(pr.points, X, atol=1e-6)   # the module's own triangulation
+    assert abs(np.median(pr.points[:, 2]) - dz) < 0.15 * abs(dz)
+    # start: every sample at Z = 0; the parallax says Z = dz (within 15 % of the 3–4 mm error)
+    assert abs(z - dz) < 0.15 * abs(dz), (z, dz, pr.info)
+    # and the target in the source view is where the sample already projects (photo j's pixel)
+    P = np.zeros((len(pr.samples.face), 3))
+    for c in range(3):
+        P += pr.samples.bary[:, c:c + 1] * start.vertices[start.faces[pr.samples.face, c]]
+    assert np.abs(cams[-20].project(P) - pr.target_j).max() < 1e-3
+
+
+def test_local_contrast_removes_smooth_shading():
+    """Two images that differ by a smooth gain (the light) have the same local contrast."""
+    from mitsuface.cross_view import local_contrast
+    tex = speckle(192)
+    yy, xx = np.mgrid[0:192, 0:192] / 192.0
+    gain = (0.6 + 0.8 * xx * yy)[..., None]
+    m = np.ones((192, 192), bool)
+    a, b = local_contrast(tex, m, 3.0), local_contrast(tex * gain, m, 3.0)
+    inner = (slice(12, -12), slice(12, -12))
+    assert np.corrcoef(a[inner].ravel(), b[inner].ravel())[0, 1] > 0.97
+
+
+def test_refine_views_with_xview_moves_the_plane_to_the_true_depth():
+    """refine_views with L_xview only (no L_photo, no L_sem): the start plane at Z = 0 moves to
+    the photographed plane's Z = 4 mm (L_edge / L_laplace do not resist a translation)."""
+    from mitsuface.cross_view import pair_terms
+    from mitsuface.refine_geometry import RefineView, Weights, refine_views
+    from mitsuface.refine_run import render_view
+    dz = 0.004
+    tex = speckle()
+    truth, start = grid_plane(z=dz), grid_plane(z=0.0)
+    cams = [Camera.look_at((0.5 * np.sin(np.radians(y)), 0.0, 0.5 * np.cos(np.radians(y))),
+                           (0, 0, 0), fov_deg=22.0, width=192, height=192) for y in (-20, 20)]
+    photos = [render_view(truth, tex, c, spp=16) for c in cams]
+    faces = [render_view(truth, np.ones_like(tex), c, spp=4).mean(-1) > 0.5 for c in cams]
+    terms = [[], []]
+    for j, k in ((0, 1), (1, 0)):
+        pr = pair_terms(start, photos[j], cams[j], photos[k], cams[k], faces[k], 512, stride=3)
+        terms[k].append(pr.term())
+    views = [RefineView(tex, c, p, f, xview=tuple(t)) for c, p, f, t in zip(cams, photos, faces, terms)]
+    w = Weights(photo=0.0, sem=0.0, xview=1e-2, lr=2e-4)
+    res = refine_views(start, views, 120, w)
+    z = float(np.median(res.mesh.vertices[:, 2]))
+    assert res.history["L_xview"][-1] < 0.2 * res.history["L_xview"][0]
+    assert abs(z - dz) < 0.25 * dz, z
+    # off (xview = 0) the same views leave the plane where it was
+    still = refine_views(start, views, 5, Weights(photo=0.0, sem=0.0, lr=2e-4))
+    assert np.abs(still.mesh.vertices - start.vertices).max() == 0.0
