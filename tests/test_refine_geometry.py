@@ -558,3 +558,25 @@ def test_refine_views_camera_arguments_are_checked():
         refine_views(mesh, views, 1, Weights(photo=0.0, camera_lr=-1.0))
     with pytest.raises(ValueError, match="camera_warmup must be >= 0"):
         refine_views(mesh, views, 1, Weights(photo=0.0, camera_lr=0.1, camera_warmup=-1))
+
+
+def test_L_xview_gradient_matches_finite_differences():
+    """L_xview (cross-view point-to-plane term) vs central differences, and its value vs numpy."""
+    from mitsuface.refine_geometry import L_xview
+    mesh, cam, smp = _sem_setup()
+    rng = np.random.default_rng(2)
+    V = mesh.vertices.astype(np.float64)
+    J = len(smp.face)
+    P = np.einsum("jc,jcd->jd", smp.bary.astype(np.float64), V[mesh.faces[smp.face]])
+    n = rng.standard_normal((J, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    X = P + 0.001 * rng.standard_normal((J, 3))
+    s = rng.uniform(1000, 2000, J)
+    v = V + 0.002 * rng.standard_normal(V.shape)
+    d = rng.standard_normal(V.shape)
+    fn = lambda x: L_xview(x, mesh.faces, smp, X, n, s)  # noqa: E731
+    ad, fd = _ad_and_fd(fn, v, d)
+    assert abs(ad - fd) < 1e-2 * abs(fd), (ad, fd)
+    Pv = np.einsum("jc,jcd->jd", smp.bary.astype(np.float64), v[mesh.faces[smp.face]])
+    ref = np.mean((s * ((Pv - X) * n).sum(1)) ** 2)
+    assert abs(float(fn(_f(v))[0]) - ref) < 1e-3 * ref
