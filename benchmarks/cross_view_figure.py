@@ -40,10 +40,11 @@ def main():
     ap.add_argument("--src", default="front")
     ap.add_argument("--dst", default="left45")
     ap.add_argument("--out", default=str(ROOT / "docs" / "cross_view_parallax.png"))
+    ap.add_argument("--stage", default="start", help="the run stage whose mesh is v^k (start, refine_0, ...)")
     a = ap.parse_args()
     cap, run = Path(a.capture), Path(a.run)
     t = load_template("makehuman")
-    start = t.mesh.with_vertices(np.load(run / "start" / "vertices.npy"))
+    start = t.mesh.with_vertices(np.load(run / a.stage / "vertices.npy"))
     cams = {v: Camera.from_json((run / "align" / "poses" / f"{v}.json").read_text()) for v in (a.src, a.dst)}
     photo = {v: srgb_decode(load_rgb8(cap / "capture" / f"{v}.jpg").astype(np.float32) / 255).astype(np.float32)
              for v in cams}

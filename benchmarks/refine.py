@@ -8,6 +8,7 @@ Variants (each a ``mitsuface refine`` run in its own process, so its peak memory
   no_warp     ablation.warp = false   (surrogate textures from the unwarped photos)
   no_sem      ablation.sem = false    (no L_sem)
   front_only  ablation.front_only = true
+  no_xview    the config without the --set-weight xview override (L_xview off)
 
 The alignment is computed once per subject (by the first variant) and reused by the others
 (``--align-run``), so their wall time excludes it; ``align_s`` is reported separately.
@@ -55,7 +56,9 @@ CAPTURES = REPO / "runs" / "bench" / "refine_captures"
 RUNS = REPO / "runs" / "bench" / "refine"
 OUT = REPO / "benchmarks" / "results" / "refine.json"
 VARIANTS = {"full": {}, "no_warp": {"warp": False}, "no_sem": {"sem": False},
-            "front_only": {"front_only": True}}
+            "front_only": {"front_only": True}, "no_xview": {}}
+#: Variants that drop one of the --set-weight overrides (the rest of the config as "full").
+DROP_WEIGHT = {"no_xview": "xview"}
 
 
 def _toml_value(v):
@@ -66,12 +69,15 @@ def _toml_value(v):
     return json.dumps(v)
 
 
-def write_config(path: Path, run: dict, ablation: dict) -> Path:
-    """The default stage config with [run] and [ablation] values replaced."""
+def write_config(path: Path, run: dict, ablation: dict, base_config: Path | None = None,
+                 weights: dict | None = None) -> Path:
+    """The stage config ``base_config`` (default scenes/refine.toml) with [run], [ablation] and
+    [weights] values replaced."""
     import tomllib
-    base = tomllib.loads((REPO / "scenes" / "refine.toml").read_text())
+    base = tomllib.loads(Path(base_config or REPO / "scenes" / "refine.toml").read_text())
     base["run"].update(run)
-    base["ablation"].update(ablation)
+    base.setdefault("ablation", {}).update(ablation)
+    base.setdefault("weights", {}).update(weights or {})
     lines = []
     for table, body in base.items():
         lines.append(f"[{table}]")
@@ -527,6 +533,11 @@ def main():
                     help="--anchor-diag: the [run] regularize_to values to run")
     ap.add_argument("--anchor-camera-lr", default="0",
                     help="--anchor-diag: [weights] camera_lr values to run (with --camera-warmup)")
+    ap.add_argument("--base-config", default=None,
+                    help="benchmark mode: the stage config the variants start from (default scenes/refine.toml)")
+    ap.add_argument("--set-weight", nargs="*", default=[],
+                    help="benchmark mode: [weights] overrides KEY=VALUE (e.g. xview=0.01)")
+    ap.add_argument("--render-spp", type=int, default=None, help="benchmark mode: [run] render_spp")
     ap.add_argument("--anchor-xview", default="0",
                     help="--anchor-diag: [weights] xview values to run (L_xview, mitsuface.cross_view)")
     ap.add_argument("--camera-only", action="store_true",
@@ -548,10 +559,14 @@ def main():
     refine_size = a.refine_size or a.size
     tag = a.tag or f"s{a.size}_r{refine_size}_o{a.outer}_i{a.iters}"
     run_cfg = {"outer": a.outer, "iters": a.iters, "size": refine_size, "texture_size": a.texture_size}
+    if a.render_spp is not None:
+        run_cfg["render_spp"] = a.render_spp
+    set_weights = {k: float(v) for k, v in (x.split("=", 1) for x in a.set_weight)}
     import mitsuba
     result = {"kind": "SMOKE RUN (small settings, proves the script works; not the benchmark)"
               if a.smoke else "benchmark", "smoke": a.smoke, "seeds": seeds, "capture_size": a.size,
               "synth_spp": a.synth_spp, "run": run_cfg, "variants": variants, "tag": tag,
+              "base_config": str(a.base_config or "scenes/refine.toml"), "set_weights": set_weights,
               "machine": {"cpus": os.cpu_count(), "platform": platform.platform(),
                           "mitsuba": mitsuba.__version__, "variant": "llvm_ad_rgb"},
               "code": _code_state(),
@@ -569,7 +584,9 @@ def main():
         align_run = None
         for name in variants:
             run = RUNS / tag / name / f"seed{seed:04d}"
-            cfg = write_config(RUNS / tag / name / "refine.toml", run_cfg, VARIANTS[name])
+            cfg = write_config(RUNS / tag / name / "refine.toml", run_cfg, VARIANTS[name],
+                               a.base_config, {k: v for k, v in set_weights.items()
+                                               if k != DROP_WEIGHT.get(name)})
             load0 = os.getloadavg()
             rec = run_variant(capture, run, cfg, align_run)
             rec.update({"seed": seed, "variant": name, "run": str(run.relative_to(REPO)),
