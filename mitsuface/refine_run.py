@@ -73,7 +73,9 @@ class RefineConfig:
     teeth, tongue, mouth bag) rigidly with the skin around them until v^{k+1} has no
     self-intersecting triangle pair v⁰ lacks and no flipped triangle
     (:func:`mitsuface.resolve_intersections.resolve_intersections`; its counts before and after
-    go to ``history.json`` as ``repair``); regularize_to: the mesh L_edge and L_laplace compare
+    go to ``history.json`` as ``repair``); xview_pairs: the L_xview pairs "src->dst" (e.g. ``["front->left45"]``; empty = every
+    neighbour pair of :data:`mitsuface.cross_view.PAIRS`; used only when [weights] xview > 0);
+    regularize_to: the mesh L_edge and L_laplace compare
     v with in outer iteration k — "outer" = v^k, the mesh that iteration starts from (each outer
     iteration may deform the head as far again), "start" = v⁰, the landmark-fitted start (the
     regularizers bound the total deformation); weights: {Weights field: value} (from the paper names L_photo, L_sem, L_edge,
@@ -96,6 +98,7 @@ class RefineConfig:
     dense_align: bool = True
     sem_band_px: float = 0.0
     sem_exclude: tuple = ()
+    xview_pairs: tuple = ()
     front_first: bool = True
     resolve_intersections: bool = True
     regularize_to: str = "outer"
@@ -108,13 +111,14 @@ class RefineConfig:
         d = asdict(self)
         d["views"] = list(self.views)
         d["sem_exclude"] = list(self.sem_exclude)
+        d["xview_pairs"] = list(self.xview_pairs)
         return d
 
 
 _TABLES = {
     "run": {"outer": int, "iters": int, "size": int, "spp": int, "texture_size": int,
             "views": list, "front": str, "seed": int, "template": str, "render_spp": int,
-            "sem_band_px": float, "sem_exclude": list, "front_first": bool,
+            "sem_band_px": float, "sem_exclude": list, "xview_pairs": list, "front_first": bool,
             "resolve_intersections": bool, "regularize_to": str},
     "align": {"realign_iters": int, "dense_align": bool},
     "ablation": {"warp": bool, "sem": bool, "front_only": bool},
@@ -188,6 +192,10 @@ def _check_config(c: RefineConfig, path) -> None:
         raise InputError(f"{where}: views must be a non-empty list of view names")
     if not all(isinstance(v, str) and v for v in c.sem_exclude):
         raise InputError(f"{where}: sem_exclude must be a list of template region names")
+    bad = [x for x in c.xview_pairs if not isinstance(x, str) or len(x.split("->")) != 2
+           or not all(v in c.views for v in x.split("->"))]
+    if bad:
+        raise InputError(f"{where}: xview_pairs must be \"src->dst\" pairs of views, got {bad}")
     if c.front not in c.views:
         raise InputError(f"{where}: front view '{c.front}' is not in views {list(c.views)}")
     if c.regularize_to not in ("outer", "start"):
@@ -388,7 +396,9 @@ def _with_xview(mesh: Mesh, used, rviews, small, cfg, progress: bool, k: int):
     from mitsuface.project_photons import project_photons
     terms = {v: [] for v in used}
     info = {}
-    pairs = [(j, d) for j in used for d in PAIRS.get(j, ()) if d in used]
+    pairs = ([tuple(x.split("->")) for x in cfg.xview_pairs] if cfg.xview_pairs else
+             [(j, d) for j in used for d in PAIRS.get(j, ())])
+    pairs = [(j, d) for j, d in pairs if j in used and d in used]
     tex = {}
     for j, d in tqdm(pairs, desc=f"outer {k}: cross-view flow", unit="pair", leave=False,
                      disable=not progress):

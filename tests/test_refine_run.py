@@ -149,6 +149,8 @@ def test_stopped_run_resumes_from_the_last_finished_stage(run, tmp_path):
     ("[weights]\ncamera_lr = \"fast\"\n", ["bad.toml", "camera_lr", "wrong type"]),
     ("[weights]\ncamera_prior = nan\n", ["bad.toml", "camera_prior", "finite"]),
     ("[run]\nregularize_to = \"template\"\n", ["bad.toml", "regularize_to", "start"]),
+    ("[run]\nxview_pairs = [\"front->back\"]\n", ["bad.toml", "xview_pairs", "front->back"]),
+    ("[weights]\nxview = -0.01\n", ["bad.toml", "xview", ">= 0"]),
 ])
 def test_bad_config_is_one_line_exit_2(tmp_path, text, words):
     cfg = tmp_path / "bad.toml"
