@@ -576,7 +576,8 @@ def main():
     keep = {}                       # the diagnoses and timing probes in the same file are kept
     if out.is_file():
         old = json.loads(out.read_text())
-        keep = {k: v for k, v in old.items() if k in (DIAG_KEY, CAM_KEY) or k.startswith("timing_")}
+        keep = {k: v for k, v in old.items()
+                if k in (DIAG_KEY, CAM_KEY, ANCHOR_KEY) or k.startswith("timing_")}
         if old.get("tag") == tag:
             result["runs"] = old.get("runs", [])
     for seed in seeds:
