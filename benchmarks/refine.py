@@ -538,6 +538,9 @@ def main():
     ap.add_argument("--set-weight", nargs="*", default=[],
                     help="benchmark mode: [weights] overrides KEY=VALUE (e.g. xview=0.01)")
     ap.add_argument("--render-spp", type=int, default=None, help="benchmark mode: [run] render_spp")
+    ap.add_argument("--views", default=None, help="benchmark mode: [run] views, comma-separated")
+    ap.add_argument("--align-from", default=None,
+                    help="benchmark mode: reuse the alignments of runs/bench/refine/<TAG>/full/seedNNNN/align")
     ap.add_argument("--anchor-xview", default="0",
                     help="--anchor-diag: [weights] xview values to run (L_xview, mitsuface.cross_view)")
     ap.add_argument("--camera-only", action="store_true",
@@ -561,12 +564,15 @@ def main():
     run_cfg = {"outer": a.outer, "iters": a.iters, "size": refine_size, "texture_size": a.texture_size}
     if a.render_spp is not None:
         run_cfg["render_spp"] = a.render_spp
+    if a.views:
+        run_cfg["views"] = a.views.split(",")
     set_weights = {k: float(v) for k, v in (x.split("=", 1) for x in a.set_weight)}
     import mitsuba
     result = {"kind": "SMOKE RUN (small settings, proves the script works; not the benchmark)"
               if a.smoke else "benchmark", "smoke": a.smoke, "seeds": seeds, "capture_size": a.size,
               "synth_spp": a.synth_spp, "run": run_cfg, "variants": variants, "tag": tag,
               "base_config": str(a.base_config or "scenes/refine.toml"), "set_weights": set_weights,
+              "align_from": a.align_from,
               "machine": {"cpus": os.cpu_count(), "platform": platform.platform(),
                           "mitsuba": mitsuba.__version__, "variant": "llvm_ad_rgb"},
               "code": _code_state(),
@@ -583,6 +589,10 @@ def main():
     for seed in seeds:
         capture = make_capture(seed, a.size, a.synth_spp)
         align_run = None
+        if a.align_from:
+            align_run = RUNS / a.align_from / "full" / f"seed{seed:04d}" / "align"
+            if not (align_run / "summary.json").is_file():
+                raise SystemExit(f"--align-from: no finished alignment at {align_run}")
         for name in variants:
             run = RUNS / tag / name / f"seed{seed:04d}"
             cfg = write_config(RUNS / tag / name / "refine.toml", run_cfg, VARIANTS[name],
