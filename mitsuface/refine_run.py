@@ -14,7 +14,8 @@ One job, in stages, each written to the run folder ``RUN`` atomically (built in
                   f^k = ``compute_flow(Seg(I^R), Seg(I^{S,k}))``, the warped photo I^W = η(I^R, f^k)
                   and its projection into the view's surrogate texture T^k (§4.2).
 * ``refine_k``    :func:`mitsuface.refine_geometry.refine_views` from v^k with every prepared view
-                  (E = Σ_views [w L_photo + w L_sem^k] + w L_edge + w L_laplace): the mesh v^{k+1}
+                  (E = Σ_views [w L_photo + w L_sem^k (+ w L_xview^k, :mod:`mitsuface.cross_view`)]
+                  + w L_edge + w L_laplace): the mesh v^{k+1}
                   (PLY, OBJ with UVs), the losses per iteration, renders beside the photos, and the
                   mesh-validity counts (:mod:`mitsuface.mesh_validity`). With [weights]
                   camera_lr > 0 the extrinsics of every view but the front one are refined
@@ -73,9 +74,9 @@ class RefineConfig:
     teeth, tongue, mouth bag) rigidly with the skin around them until v^{k+1} has no
     self-intersecting triangle pair v⁰ lacks and no flipped triangle
     (:func:`mitsuface.resolve_intersections.resolve_intersections`; its counts before and after
-    go to ``history.json`` as ``repair``); xview_pairs: the L_xview pairs "src->dst" (e.g. ``["front->left45"]``; empty = every
-    neighbour pair of :data:`mitsuface.cross_view.PAIRS`; used only when [weights] xview > 0);
-    regularize_to: the mesh L_edge and L_laplace compare
+    go to ``history.json`` as ``repair``); xview_pairs: the L_xview pairs "src->dst" (e.g.
+    ``["front->left45"]``; empty = every neighbour pair of :data:`mitsuface.cross_view.PAIRS`;
+    used only when [weights] xview > 0); regularize_to: the mesh L_edge and L_laplace compare
     v with in outer iteration k — "outer" = v^k, the mesh that iteration starts from (each outer
     iteration may deform the head as far again), "start" = v⁰, the landmark-fitted start (the
     regularizers bound the total deformation); weights: {Weights field: value} (from the paper names L_photo, L_sem, L_edge,
@@ -388,9 +389,9 @@ def prepare_view(t, mesh: Mesh, photo: _Photo, cam_full: Camera, cfg: RefineConf
 
 def _with_xview(mesh: Mesh, used, rviews, small, cfg, progress: bool, k: int):
     """The views of refine_k with their L_xview terms (:mod:`mitsuface.cross_view`): for every
-    used view j, photo j projected onto v^k, seen from each used neighbour view of
-    :data:`~mitsuface.cross_view.PAIRS`. Returns ``(views, info)`` (info per pair: samples,
-    parallax, seconds)."""
+    pair (j → d) of ``cfg.xview_pairs`` (empty: each used view j and its used neighbours d of
+    :data:`~mitsuface.cross_view.PAIRS`) photo j projected onto v^k and seen from camera d; the
+    term goes to view d. Returns ``(views, info)`` (info per pair: samples, parallax, seconds)."""
     from tqdm import tqdm
     from mitsuface.cross_view import PAIRS, pair_terms
     from mitsuface.project_photons import project_photons
