@@ -202,7 +202,9 @@ def pair_terms(mesh: Mesh, photo_j: np.ndarray, cam_j: Camera, photo_k: np.ndarr
     smp = SemSamples(face[sel].astype(np.int32), rc["bary"][rows, cols][sel].astype(np.float32),
                      pix[sel])
     d = np.linalg.norm(tgt[sel] - pix[sel], axis=1)
-    info = {"samples": int(sel.sum()), "flow_ok_frac": round(float(ok[ma & mb].mean()) if (ma & mb).any() else 0.0, 4),
+    both = ma & mb
+    info = {"samples": int(sel.sum()),
+            "flow_ok_frac": round(float(ok[both].mean()) if both.any() else 0.0, 4),
             "parallax_median_px": round(float(np.median(d)), 3) if len(d) else None,
             "parallax_p90_px": round(float(np.percentile(d, 90)), 3) if len(d) else None}
     r = ((X - pos) * nrm).sum(1)[sel]
