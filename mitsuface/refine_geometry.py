@@ -487,22 +487,38 @@ def L_xview(v, faces: np.ndarray, samples: SemSamples, points: np.ndarray, norma
     v: flat ``mi.Float`` (3V,) welded positions, metres; faces: (F, 3) welded faces; samples: the
     J sample points (barycentric in v); points: (J, 3) m triangulated X*; normals: (J, 3) unit;
     px_per_m: (J,) s_i. Returns a ``mi.Float`` scalar, px² (0 without samples)."""
-    import drjit as dr
+    return _L_xview_prepared(v, _xview_prepare(faces, samples, points, normals, px_per_m))
+
+
+def _xview_prepare(faces: np.ndarray, samples: SemSamples, points, normals, px_per_m):
+    """L_xview's constant arrays as Dr.Jit arrays, made once per :func:`refine_views` call (not
+    every iteration): corner indices, barycentrics, X*, n, s; None without samples."""
     mi = mitsuba()
     J = len(samples.face)
-    if J == 0:
-        return mi.Float(0.0)
     X, n, s = (np.asarray(a, np.float64) for a in (points, normals, px_per_m))
     if X.shape != (J, 3) or n.shape != (J, 3) or s.shape != (J,):
         raise ValueError(f"L_xview(): expected ({J}, 3) points and normals and ({J},) px_per_m, "
                          f"got {X.shape}, {n.shape}, {s.shape}")
+    if J == 0:
+        return None
     corner = np.asarray(faces, np.int64)[samples.face]
-    p = dr.zeros(mi.Point3f, J)
-    for c in range(3):
-        p += _points(v, corner[:, c]) * mi.Float(samples.bary[:, c])
-    d = p - mi.Point3f(*(mi.Float(X[:, i].astype(np.float32)) for i in range(3)))
-    r = dr.dot(d, mi.Vector3f(*(mi.Float(n[:, i].astype(np.float32)) for i in range(3))))
-    return dr.mean(dr.square(r * mi.Float(s.astype(np.float32))))
+    f32 = lambda a: mi.Float(np.ascontiguousarray(a, np.float32))  # noqa: E731
+    return ([mi.UInt32(np.ascontiguousarray(corner[:, c], np.uint32)) for c in range(3)],
+            [f32(samples.bary[:, c]) for c in range(3)],
+            mi.Point3f(*(f32(X[:, i]) for i in range(3))),
+            mi.Vector3f(*(f32(n[:, i]) for i in range(3))), f32(s))
+
+
+def _L_xview_prepared(v, prep):
+    import drjit as dr
+    mi = mitsuba()
+    if prep is None:
+        return mi.Float(0.0)
+    idx, bary, X, n, s = prep
+    p = dr.gather(mi.Point3f, v, idx[0]) * bary[0]
+    for c in (1, 2):
+        p += dr.gather(mi.Point3f, v, idx[c]) * bary[c]
+    return dr.mean(dr.square(dr.dot(p - X, n) * s))
 
 
 # ------------------------------------------------------------------------------ optimization
@@ -628,6 +644,8 @@ def refine_views(mesh: Mesh, views, iters: int, weights: Weights = Weights(), sp
         opt_cam[f"q{k}"] = dr.zeros(mi.Float, 6)
     hist = {k: [] for k in ("L_photo", "L_sem", "L_edge", "L_laplace", "E", "seconds")}
     use_xview = weights.xview != 0 and any(vw.xview for vw in views)
+    xprep = [[_xview_prepare(mesh.faces, *term) for term in vw.xview] if use_xview else []
+             for vw in views]
     if use_xview:
         hist["L_xview"] = []
     if moving:
@@ -649,9 +667,8 @@ def refine_views(mesh: Mesh, views, iters: int, weights: Weights = Weights(), sp
                 photo_sum += L_photo(img, vw.photo, vw.mask)
             if sem[k] is not None:
                 sem_sum += L_sem(v, mesh.faces, sem[k][0], vw.camera, sem[k][1], q)
-            if use_xview:
-                for smp, X, n, s in vw.xview:
-                    xv_sum += L_xview(v, mesh.faces, smp, X, n, s)
+            for prep in xprep[k]:
+                xv_sum += _L_xview_prepared(v, prep)
         terms = {"L_photo": photo_sum, "L_sem": sem_sum, "L_edge": L_edge(v, vr, edges, scale),
                  "L_laplace": L_laplace(v, vr, ring, scale)}
         E = (weights.photo * photo_sum + weights.sem * sem_sum
