@@ -25,7 +25,7 @@ sys.path.insert(0, str(ROOT))
 def main():
     import cv2
     from mitsuface.camera import Camera
-    from mitsuface.cross_view import local_contrast, pair_terms
+    from mitsuface.cross_view import pair_terms
     from mitsuface.detect_landmarks import load_rgb8
     from mitsuface.evaluate import CROP_RADIUS, align_rigid_landmarks, face_crop, load_mesh_file
     from mitsuface.imageio import linear_to_srgb8, srgb_decode
@@ -50,9 +50,10 @@ def main():
              for v in cams}
     seg = cv2.imread(str(run / "align" / "segmentation" / f"{a.dst}_photo.png"), cv2.IMREAD_UNCHANGED)
     face = seg > 0
-    pr = pair_terms(start, photo[a.src], cams[a.src], photo[a.dst], cams[a.dst], face, 1024, stride=1)
     tex, _ = project_photons(photo[a.src], start, cams[a.src], 1024)
-    img = render_view(start, tex, cams[a.dst], spp=16)
+    pr = pair_terms(start, photo[a.src], cams[a.src], photo[a.dst], cams[a.dst], face, 1024, stride=1,
+                    texture_j=tex)
+    img = render_view(start, tex, cams[a.dst], spp=16)   # the render pair_terms flowed (shown)
     # the true depth change: the truth surface (in the start's frame) along the start normal
     truth = load_mesh_file(cap / "truth" / "mesh.ply")
     vt = truth.vertices.astype(np.float64)
