@@ -537,6 +537,8 @@ def main():
                     help="benchmark mode: the stage config the variants start from (default scenes/refine.toml)")
     ap.add_argument("--set-weight", nargs="*", default=[],
                     help="benchmark mode: [weights] overrides KEY=VALUE (e.g. xview=0.01)")
+    ap.add_argument("--set-run", nargs="*", default=[],
+                    help="benchmark mode: [run] overrides KEY=VALUE, VALUE in TOML (e.g. sem_label_edges=false)")
     ap.add_argument("--render-spp", type=int, default=None, help="benchmark mode: [run] render_spp")
     ap.add_argument("--views", default=None, help="benchmark mode: [run] views, comma-separated")
     ap.add_argument("--align-from", default=None,
@@ -567,6 +569,10 @@ def main():
     if a.views:
         run_cfg["views"] = a.views.split(",")
     set_weights = {k: float(v) for k, v in (x.split("=", 1) for x in a.set_weight)}
+    import tomllib
+    for x in a.set_run:
+        k, v = x.split("=", 1)
+        run_cfg[k] = tomllib.loads(f"v = {v}")["v"]
     import mitsuba
     result = {"kind": "SMOKE RUN (small settings, proves the script works; not the benchmark)"
               if a.smoke else "benchmark", "smoke": a.smoke, "seeds": seeds, "capture_size": a.size,

@@ -322,16 +322,22 @@ def boundary_band(seg: np.ndarray, radius_px: float) -> np.ndarray:
 
 
 def sem_mask(template, mesh: Mesh, camera: Camera, seg_render: np.ndarray,
-             band_px: float = SEM_BAND_PX, exclude=SEM_EXCLUDE) -> np.ndarray:
+             band_px: float = SEM_BAND_PX, exclude=SEM_EXCLUDE,
+             label_edges: bool = True) -> np.ndarray:
     """The L_sem sample pixels of :data:`SEM_LARGESTEPS` (:attr:`RefineView.sem_mask`), (H, W) bool.
 
     template: :class:`~mitsuface.types.Template` (its per-face ``region`` labels); mesh: the
     current v^k (template topology); camera: the view; seg_render: (H, W) int Seg(I^{S,k}) of
     that render (0 = background, e.g. :func:`mitsuface.project_photons.render_segmentation`).
     True = not background, within ``band_px`` of a segmentation boundary (0 = no band limit) and
-    not on a template region named in ``exclude``.
+    not on a template region named in ``exclude``. ``label_edges=False`` also drops the pixels
+    within ``max(band_px, 2) + 1`` px of a *label edge of the face*: a background-class pixel the
+    mesh still covers (neck, scalp, back of the head: §4.2 merges them into the background), i.e.
+    the chin/neck and forehead/scalp lines, which the photo segmentation draws from the landmark
+    outline and the render from the template's region boundary — two definitions of one line, not
+    an occluding contour (:func:`label_edge_band`).
     """
-    from mitsuface.synth import label_map
+    from mitsuface.synth import BACKGROUND_LABEL, label_map
     seg = np.asarray(seg_render)
     if seg.shape != (camera.height, camera.width):
         raise ValueError(f"sem_mask(): expected ({camera.height}, {camera.width}) seg_render, "
@@ -339,9 +345,27 @@ def sem_mask(template, mesh: Mesh, camera: Camera, seg_render: np.ndarray,
     m = seg > 0
     if band_px > 0:
         m &= boundary_band(seg, band_px)
-    if exclude:
-        m &= ~np.isin(label_map(template, mesh, camera), [template.region_id(n) for n in exclude])
+    if exclude or not label_edges:
+        labels = label_map(template, mesh, camera)
+        if exclude:
+            m &= ~np.isin(labels, [template.region_id(n) for n in exclude])
+        if not label_edges:
+            m &= ~label_edge_band(seg, labels != BACKGROUND_LABEL, max(float(band_px), 2.0) + 1.0)
     return m
+
+
+def label_edge_band(seg: np.ndarray, covered: np.ndarray, radius_px: float) -> np.ndarray:
+    """(H, W) bool: pixels within ``radius_px`` of a background-class pixel of ``seg`` (H, W) int
+    (0 = background) that the mesh covers (``covered`` (H, W) bool): the neighbourhood of the
+    face's label edges (skin against neck/scalp), as opposed to its occluding contour."""
+    from scipy import ndimage
+    s, c = np.asarray(seg), np.asarray(covered, bool)
+    if s.shape != c.shape:
+        raise ValueError(f"label_edge_band(): seg {s.shape} and covered {c.shape} differ")
+    on_head_bg = (s == 0) & c
+    if not on_head_bg.any():
+        return np.zeros(s.shape, bool)
+    return ndimage.distance_transform_edt(~on_head_bg) <= radius_px
 
 
 def sem_targets(samples: SemSamples, flow: np.ndarray) -> np.ndarray:

@@ -68,7 +68,8 @@ class RefineConfig:
     Seg(I^{S,k}) (:func:`~mitsuface.refine_geometry.boundary_band`; 0 = every covered face pixel);
     sem_exclude: template region names (e.g. ``["ears"]``) whose pixels in the render of v^k L_sem
     does not sample (:func:`~mitsuface.refine_geometry.sem_mask`; the band and the exclusion are
-    recomputed on v^k in every outer iteration);
+    recomputed on v^k in every outer iteration); sem_label_edges: False = L_sem does not sample
+    near the face's label edges (chin/neck, forehead/scalp: :func:`~mitsuface.refine_geometry.label_edge_band`);
     front_first: outer iteration 0 with the front view only (§4.4; False = all views from the
     start); resolve_intersections: after every refine_k, move the internal parts (eyeballs,
     teeth, tongue, mouth bag) rigidly with the skin around them until v^{k+1} has no
@@ -99,6 +100,7 @@ class RefineConfig:
     dense_align: bool = True
     sem_band_px: float = 0.0
     sem_exclude: tuple = ()
+    sem_label_edges: bool = True
     xview_pairs: tuple = ()
     front_first: bool = True
     resolve_intersections: bool = True
@@ -119,7 +121,8 @@ class RefineConfig:
 _TABLES = {
     "run": {"outer": int, "iters": int, "size": int, "spp": int, "texture_size": int,
             "views": list, "front": str, "seed": int, "template": str, "render_spp": int,
-            "sem_band_px": float, "sem_exclude": list, "xview_pairs": list, "front_first": bool,
+            "sem_band_px": float, "sem_exclude": list, "sem_label_edges": bool,
+            "xview_pairs": list, "front_first": bool,
             "resolve_intersections": bool, "regularize_to": str},
     "align": {"realign_iters": int, "dense_align": bool},
     "ablation": {"warp": bool, "sem": bool, "front_only": bool},
@@ -588,7 +591,8 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
                 if flow is not None:
                     import cv2
                     seg_k = cv2.imread(str(prep / f"{v}_seg_render.png"), cv2.IMREAD_UNCHANGED)
-                    seg_r = sem_mask(t, mesh, cam, seg_k, cfg.sem_band_px, cfg.sem_exclude)
+                    seg_r = sem_mask(t, mesh, cam, seg_k, cfg.sem_band_px, cfg.sem_exclude,
+                                     cfg.sem_label_edges)
                 rviews.append(RefineView(textures[v], cam, img, seg > 0, flow=flow, sem_mask=seg_r))
                 small[v] = (img, cam, seg > 0)
             xview_info = None

@@ -423,6 +423,46 @@ def test_sem_mask_band_and_excluded_regions():
         sem_mask(t, t.mesh, cam, seg[:10])
 
 
+def test_label_edge_band_separates_label_edges_from_occluding_contours():
+    from mitsuface.refine_geometry import boundary_band, label_edge_band
+    seg = np.zeros((30, 30), np.int32)
+    seg[5:20, 5:25] = 1                       # the face
+    covered = np.zeros((30, 30), bool)
+    covered[5:28, 5:25] = True                # a neck below it: covered, background class
+    band = label_edge_band(seg, covered, 3.0)
+    assert band[19, 15] and band[17, 15]      # face pixels just above the neck (the chin line)
+    assert not band[15, 5] and not band[5, 15]  # the occluding contour left and top
+    assert not band[10, 15]                   # the interior
+    assert not label_edge_band(seg, seg > 0, 3.0).any()   # no covered background: no label edge
+    face_band = (seg > 0) & boundary_band(seg, 2.0)
+    assert (face_band & ~band)[15, 5] and not (face_band & ~band)[19, 15]
+    with pytest.raises(ValueError, match="differ"):
+        label_edge_band(seg, covered[:5], 1.0)
+
+
+def test_sem_mask_without_label_edges_keeps_the_occluding_contour():
+    from mitsuface.project_photons import render_segmentation
+    from mitsuface.refine_geometry import label_edge_band, sem_mask
+    from mitsuface.synth import BACKGROUND_LABEL, label_map
+    from mitsuface.template import load_template
+    t = load_template("makehuman")
+    cam = Camera.orbit(0, 0, 0.6, target=np.array([0.0, -0.02, 0.03]), fov_deg=30, width=128, height=128)
+    seg = render_segmentation(t, t.mesh, cam)
+    labels = label_map(t, t.mesh, cam)
+    covered = labels != BACKGROUND_LABEL
+    assert ((seg == 0) & covered).sum() > 50          # the neck shows below the chin
+    with_le = sem_mask(t, t.mesh, cam, seg, band_px=2.0, exclude=())
+    without = sem_mask(t, t.mesh, cam, seg, band_px=2.0, exclude=(), label_edges=False)
+    dropped = with_le & ~without
+    assert not (without & ~with_le).any() and dropped.sum() > 10
+    assert np.array_equal(without, with_le & ~label_edge_band(seg, covered, 3.0))
+    # the dropped pixels touch the neck or the scalp (label edges): the chin line and the top
+    rows = np.nonzero(dropped)[0]
+    assert (rows > 80).sum() > 10 and (rows < 20).sum() > 10
+    kept_contour = without & ~np.roll(covered, 1, 1) | without & ~np.roll(covered, -1, 1)
+    assert kept_contour.sum() > 20                    # the cheeks' outline against empty space stays
+
+
 
 # ------------------------------------------------------------------------------ joint camera refinement
 def _rigid_offset_q(cam, deg=(0.6, -0.9, 0.4), mm=(3.0, -2.0, 6.0)):
