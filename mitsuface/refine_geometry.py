@@ -127,6 +127,8 @@ SEM_ITERS, SEM_OUTER = 300, 3
 #: L_sem samples: within SEM_BAND_PX of a boundary of Seg(I^{S,k}) (:func:`boundary_band`), none
 #: on the template regions SEM_EXCLUDE (ear folds flipped on seed 2 otherwise: 38–44 triangles).
 SEM_BAND_PX, SEM_EXCLUDE = 2.0, ("ears",)
+#: :func:`sem_mask` ``edges``: the boundaries of Seg(I^{S,k}) whose neighbourhood L_sem samples.
+SEM_EDGES = ("all", "no_label", "contour")
 
 
 @dataclass(frozen=True)
@@ -323,19 +325,22 @@ def boundary_band(seg: np.ndarray, radius_px: float) -> np.ndarray:
 
 def sem_mask(template, mesh: Mesh, camera: Camera, seg_render: np.ndarray,
              band_px: float = SEM_BAND_PX, exclude=SEM_EXCLUDE,
-             label_edges: bool = True) -> np.ndarray:
+             edges: str = "all") -> np.ndarray:
     """The L_sem sample pixels of :data:`SEM_LARGESTEPS` (:attr:`RefineView.sem_mask`), (H, W) bool.
 
     template: :class:`~mitsuface.types.Template` (its per-face ``region`` labels); mesh: the
     current v^k (template topology); camera: the view; seg_render: (H, W) int Seg(I^{S,k}) of
     that render (0 = background, e.g. :func:`mitsuface.project_photons.render_segmentation`).
     True = not background, within ``band_px`` of a segmentation boundary (0 = no band limit) and
-    not on a template region named in ``exclude``. ``label_edges=False`` also drops the pixels
-    within ``max(band_px, 2) + 1`` px of a *label edge of the face*: a background-class pixel the
-    mesh still covers (neck, scalp, back of the head: §4.2 merges them into the background), i.e.
-    the chin/neck and forehead/scalp lines, which the photo segmentation draws from the landmark
-    outline and the render from the template's region boundary — two definitions of one line, not
-    an occluding contour (:func:`label_edge_band`).
+    not on a template region named in ``exclude``. ``edges`` picks the boundaries L_sem may
+    sample near (:data:`SEM_EDGES`): "all"; "no_label" drops the pixels within
+    ``max(band_px, 2) + 1`` px of a *label edge of the face* — a background-class pixel the mesh
+    still covers (neck, scalp: §4.2 merges them into the background), i.e. the chin/neck and
+    hairline, which the photo segmentation draws from the landmark outline and GrabCut and the
+    render from the template's region boundary: two definitions of one line, not an occluding
+    contour (:func:`label_edge_band`); "contour" also drops those near the inner boundaries
+    (nose, lips, brows, eyes: between two face classes, also drawn differently by the two
+    segmentations), leaving the occluding contour against the background.
     """
     from mitsuface.synth import BACKGROUND_LABEL, label_map
     seg = np.asarray(seg_render)
@@ -345,13 +350,35 @@ def sem_mask(template, mesh: Mesh, camera: Camera, seg_render: np.ndarray,
     m = seg > 0
     if band_px > 0:
         m &= boundary_band(seg, band_px)
-    if exclude or not label_edges:
+    if edges not in SEM_EDGES:
+        raise ValueError(f"sem_mask(): edges must be one of {', '.join(SEM_EDGES)}, got {edges!r}")
+    r = max(float(band_px), 2.0) + 1.0
+    if exclude or edges != "all":
         labels = label_map(template, mesh, camera)
         if exclude:
             m &= ~np.isin(labels, [template.region_id(n) for n in exclude])
-        if not label_edges:
-            m &= ~label_edge_band(seg, labels != BACKGROUND_LABEL, max(float(band_px), 2.0) + 1.0)
+        if edges != "all":
+            m &= ~label_edge_band(seg, labels != BACKGROUND_LABEL, r)
+        if edges == "contour":
+            m &= ~inner_edge_band(seg, r)
     return m
+
+
+def inner_edge_band(seg: np.ndarray, radius_px: float) -> np.ndarray:
+    """(H, W) bool: pixels within ``radius_px`` of a boundary between two *face* classes of
+    ``seg`` (H, W) int (both sides > 0: nose, lips, brows, eyes against skin or each other)."""
+    from scipy import ndimage
+    s = np.asarray(seg)
+    e = np.zeros(s.shape, bool)
+    h = (s[:, 1:] != s[:, :-1]) & (s[:, 1:] > 0) & (s[:, :-1] > 0)
+    v = (s[1:, :] != s[:-1, :]) & (s[1:, :] > 0) & (s[:-1, :] > 0)
+    e[:, 1:] |= h
+    e[:, :-1] |= h
+    e[1:, :] |= v
+    e[:-1, :] |= v
+    if not e.any():
+        return e
+    return ndimage.distance_transform_edt(~e) <= radius_px
 
 
 def label_edge_band(seg: np.ndarray, covered: np.ndarray, radius_px: float) -> np.ndarray:

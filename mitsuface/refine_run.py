@@ -68,8 +68,9 @@ class RefineConfig:
     Seg(I^{S,k}) (:func:`~mitsuface.refine_geometry.boundary_band`; 0 = every covered face pixel);
     sem_exclude: template region names (e.g. ``["ears"]``) whose pixels in the render of v^k L_sem
     does not sample (:func:`~mitsuface.refine_geometry.sem_mask`; the band and the exclusion are
-    recomputed on v^k in every outer iteration); sem_label_edges: False = L_sem does not sample
-    near the face's label edges (chin/neck, forehead/scalp: :func:`~mitsuface.refine_geometry.label_edge_band`);
+    recomputed on v^k in every outer iteration); sem_edges: the Seg(I^{S,k}) boundaries L_sem
+    samples near — "all", "no_label" (not the chin/neck and hairline label edges) or "contour"
+    (only the occluding contour; :func:`~mitsuface.refine_geometry.sem_mask`);
     front_first: outer iteration 0 with the front view only (§4.4; False = all views from the
     start); resolve_intersections: after every refine_k, move the internal parts (eyeballs,
     teeth, tongue, mouth bag) rigidly with the skin around them until v^{k+1} has no
@@ -100,7 +101,7 @@ class RefineConfig:
     dense_align: bool = True
     sem_band_px: float = 0.0
     sem_exclude: tuple = ()
-    sem_label_edges: bool = True
+    sem_edges: str = "all"
     xview_pairs: tuple = ()
     front_first: bool = True
     resolve_intersections: bool = True
@@ -121,7 +122,7 @@ class RefineConfig:
 _TABLES = {
     "run": {"outer": int, "iters": int, "size": int, "spp": int, "texture_size": int,
             "views": list, "front": str, "seed": int, "template": str, "render_spp": int,
-            "sem_band_px": float, "sem_exclude": list, "sem_label_edges": bool,
+            "sem_band_px": float, "sem_exclude": list, "sem_edges": str,
             "xview_pairs": list, "front_first": bool,
             "resolve_intersections": bool, "regularize_to": str},
     "align": {"realign_iters": int, "dense_align": bool},
@@ -202,6 +203,9 @@ def _check_config(c: RefineConfig, path) -> None:
         raise InputError(f"{where}: xview_pairs must be \"src->dst\" pairs of views, got {bad}")
     if c.front not in c.views:
         raise InputError(f"{where}: front view '{c.front}' is not in views {list(c.views)}")
+    from mitsuface.refine_geometry import SEM_EDGES
+    if c.sem_edges not in SEM_EDGES:
+        raise InputError(f"{where}: sem_edges must be one of {', '.join(SEM_EDGES)}, got {c.sem_edges!r}")
     if c.regularize_to not in ("outer", "start"):
         raise InputError(f"{where}: regularize_to must be \"outer\" or \"start\", got {c.regularize_to!r}")
 
@@ -592,7 +596,7 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
                     import cv2
                     seg_k = cv2.imread(str(prep / f"{v}_seg_render.png"), cv2.IMREAD_UNCHANGED)
                     seg_r = sem_mask(t, mesh, cam, seg_k, cfg.sem_band_px, cfg.sem_exclude,
-                                     cfg.sem_label_edges)
+                                     cfg.sem_edges)
                 rviews.append(RefineView(textures[v], cam, img, seg > 0, flow=flow, sem_mask=seg_r))
                 small[v] = (img, cam, seg > 0)
             xview_info = None

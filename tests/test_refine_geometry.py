@@ -442,7 +442,7 @@ def test_label_edge_band_separates_label_edges_from_occluding_contours():
 
 def test_sem_mask_without_label_edges_keeps_the_occluding_contour():
     from mitsuface.project_photons import render_segmentation
-    from mitsuface.refine_geometry import label_edge_band, sem_mask
+    from mitsuface.refine_geometry import inner_edge_band, label_edge_band, sem_mask
     from mitsuface.synth import BACKGROUND_LABEL, label_map
     from mitsuface.template import load_template
     t = load_template("makehuman")
@@ -452,7 +452,7 @@ def test_sem_mask_without_label_edges_keeps_the_occluding_contour():
     covered = labels != BACKGROUND_LABEL
     assert ((seg == 0) & covered).sum() > 50          # the neck shows below the chin
     with_le = sem_mask(t, t.mesh, cam, seg, band_px=2.0, exclude=())
-    without = sem_mask(t, t.mesh, cam, seg, band_px=2.0, exclude=(), label_edges=False)
+    without = sem_mask(t, t.mesh, cam, seg, band_px=2.0, exclude=(), edges="no_label")
     dropped = with_le & ~without
     assert not (without & ~with_le).any() and dropped.sum() > 10
     assert np.array_equal(without, with_le & ~label_edge_band(seg, covered, 3.0))
@@ -461,6 +461,24 @@ def test_sem_mask_without_label_edges_keeps_the_occluding_contour():
     assert (rows > 80).sum() > 10 and (rows < 20).sum() > 10
     kept_contour = without & ~np.roll(covered, 1, 1) | without & ~np.roll(covered, -1, 1)
     assert kept_contour.sum() > 20                    # the cheeks' outline against empty space stays
+    contour = sem_mask(t, t.mesh, cam, seg, band_px=2.0, exclude=(), edges="contour")
+    assert np.array_equal(contour, without & ~inner_edge_band(seg, 3.0))
+    nose = seg == 2
+    assert nose.any() and not (contour & nose).any()  # no sample on the nose outline...
+    assert (contour & kept_contour).sum() == (without & kept_contour).sum()   # ...the contour stays
+    with pytest.raises(ValueError, match="edges must be one of"):
+        sem_mask(t, t.mesh, cam, seg, edges="silhouette")
+
+
+def test_inner_edge_band():
+    from mitsuface.refine_geometry import inner_edge_band
+    seg = np.zeros((20, 20), np.int32)
+    seg[4:16, 4:16] = 1
+    seg[8:12, 8:12] = 2                     # a nose inside the skin
+    b = inner_edge_band(seg, 1.0)
+    assert b[8, 8] and b[7, 9] and b[10, 12]  # both sides of the 1|2 boundary
+    assert not b[4, 10] and not b[5, 5] and not b[0, 0]   # the outer outline is no inner edge
+    assert not inner_edge_band(np.ones((5, 5), np.int32), 2.0).any()
 
 
 

@@ -151,7 +151,8 @@ def test_stopped_run_resumes_from_the_last_finished_stage(run, tmp_path):
     ("[run]\nregularize_to = \"template\"\n", ["bad.toml", "regularize_to", "start"]),
     ("[run]\nxview_pairs = [\"front->back\"]\n", ["bad.toml", "xview_pairs", "front->back"]),
     ("[weights]\nxview = -0.01\n", ["bad.toml", "xview", ">= 0"]),
-    ("[run]\nsem_label_edges = 1\n", ["bad.toml", "run.sem_label_edges"]),
+    ("[run]\nsem_edges = 1\n", ["bad.toml", "run.sem_edges"]),
+    ("[run]\nsem_edges = \"nose\"\n", ["bad.toml", "sem_edges", "contour"]),
 ])
 def test_bad_config_is_one_line_exit_2(tmp_path, text, words):
     cfg = tmp_path / "bad.toml"
