@@ -210,6 +210,89 @@ def _capture_images(capture: Path):
     return imgs, intr
 
 
+def stereo_baseline(capture: Path) -> float | None:
+    """The dual camera's baseline (metres) from ``cameras.json`` ``"stereo": {"baseline_m": B}``
+    of a capture, or None when it has none; a malformed entry is an :class:`InputError`."""
+    folder = capture / "capture" if (capture / "capture").is_dir() else capture
+    cams = folder / "cameras.json"
+    try:
+        st = json.loads(cams.read_text()).get("stereo")
+    except (OSError, ValueError):
+        return None
+    if st is None:
+        return None
+    b = st.get("baseline_m") if isinstance(st, dict) else None
+    if not isinstance(b, (int, float)) or not 0.001 <= b <= 0.5:
+        raise InputError(f"'{cams}': \"stereo\": {{\"baseline_m\": B}} must give B in metres "
+                         f"(0.001..0.5), got {st!r}")
+    return float(b)
+
+
+def _metric_scale(out: Path, capture: Path, t, ident: dict, views, progress: bool) -> dict:
+    """Step 4 of :func:`align_capture`: the metric scale s of :mod:`mitsuface.metric_scale` from
+    every aligned view with a ``<view>_stereo`` image, applied to the run: ``identity.json``
+    gets ``"scale": s`` (the fitted head is s × template shape, :func:`fitted_head`) and every
+    pose t → s t. Idempotent and resumable: s and the unscaled poses go to
+    ``metric_scale.json`` first, the poses are rewritten from there, ``identity.json`` last.
+    Without stereo images or baseline the run is left as it is (``"scale"`` absent)."""
+    from mitsuface.camera import Camera
+    from mitsuface.detect_landmarks import load_rgb8
+    from mitsuface.metric_scale import estimate_stereo_scale, scaled_camera, stereo_view
+    if "scale" in ident:
+        return ident
+    folder = capture / "capture" if (capture / "capture").is_dir() else capture
+    pending = out / "metric_scale.json"
+    if pending.is_file():
+        rec = json.loads(pending.read_text())
+    else:
+        pairs = {}
+        for v in views:
+            second = [p for p in folder.glob(f"{v}_stereo.*") if p.suffix.lower() in (".jpg", ".jpeg", ".png")]
+            if second:
+                pairs[v] = second[0]
+        if not pairs:
+            return ident
+        baseline = stereo_baseline(capture)
+        if baseline is None:
+            msg = (f"'{folder / 'cameras.json'}': stereo images but no \"stereo\": "
+                   "{\"baseline_m\": ...}; the head keeps the template prior's size")
+            print(f"mitsuface: align: {msg}", file=sys.stderr)
+            return ident
+        import cv2
+        wid = np.asarray(ident["identity"], np.float32)
+        mesh = t.mesh.with_vertices(t.shape(identity=wid).astype(np.float32))
+        poses = {v: (out / "poses" / f"{v}.json").read_text() for v in views}
+        sv = []
+        for v, p2 in pairs.items():
+            info = json.loads((out / "poses" / f"{v}.info.json").read_text())
+            cam = Camera.from_json(poses[v])
+            segf = out / "segmentation" / f"{v}_photo.png"
+            face = (cv2.imread(str(segf), cv2.IMREAD_UNCHANGED) > 0) if segf.is_file() else \
+                np.ones((cam.height, cam.width), bool)
+            try:
+                sv.append(stereo_view(load_rgb8(info["image"]), load_rgb8(p2), mesh, cam, face, baseline))
+            except ValueError as exc:
+                print(f"mitsuface: align: '{p2}': {exc}; not used for the scale", file=sys.stderr)
+        s, sinfo = estimate_stereo_scale(sv) if sv else (None, {"reason": "no usable stereo pair"})
+        rec = {"scale": s, "baseline_m": baseline, "stereo_views": list(pairs), **sinfo,
+               "unscaled_poses": {v: json.loads(c) for v, c in poses.items()}}
+        _write_json_atomic(pending, rec)
+    s = rec["scale"]
+    if s is None:
+        print(f"mitsuface: align: no metric scale ({rec.get('reason')}); the head keeps the "
+              "template prior's size", file=sys.stderr)
+    else:
+        for v, cj in rec["unscaled_poses"].items():
+            cam = scaled_camera(Camera.from_json(json.dumps(cj)), s)
+            _write_json_atomic(out / "poses" / f"{v}.json", json.loads(cam.to_json()))
+        if progress:
+            print(f"mitsuface: align: metric scale {s:.4f} from {len(rec['stereo_views'])} "
+                  f"stereo pair(s)", file=sys.stderr)
+    ident = {**ident, "scale": s, "scale_method": "mitsuface.metric_scale (dual-camera disparity)"}
+    _write_json_atomic(out / "identity.json", ident)
+    return ident
+
+
 def _intrinsics_of(intr: dict, view: str, path: Path):
     if view not in intr:
         raise InputError(f"'{path}': no intrinsics for view '{view}' in cameras.json")
@@ -444,6 +527,12 @@ def align_capture(capture, out, template="makehuman", iters=0, refine="none", pr
     if not views:
         raise InputError(f"'{capture}': no view could be aligned ({'; '.join(messages)})")
 
+    # 4. Metric scale from the dual camera's second images (§3), when the capture has them.
+    if ident is not None:
+        ident = _metric_scale(out, capture, t, ident, sorted(views), progress)
+        if ident.get("scale"):
+            mesh = mesh.with_vertices((float(ident["scale"]) * mesh.vertices).astype(np.float32))
+
     if not (out / "lighting.json").is_file():
         light_views = []
         for view, rec in views.items():
@@ -469,6 +558,7 @@ def align_capture(capture, out, template="makehuman", iters=0, refine="none", pr
             "method": f"estimate_sh linear, renders /{ALIGN_LIGHT_DOWNSAMPLE}, {ALIGN_LIGHT_SPP} spp"})
     summary = {"capture": str(capture), "template": t.name, "views": sorted(views),
                "messages": messages, "segmentation": seg is not None,
+               "metric_scale": ident.get("scale") if ident is not None else None,
                "seconds": round(time.time() - t0, 2)}
     _write_json_atomic(out / "summary.json", summary)
     return summary

@@ -332,12 +332,15 @@ def _photo_path(capture: Path, run: Path, view: str) -> Path:
 
 
 def fitted_head(run: Path, t) -> Mesh:
-    """The head ``mitsuface align`` fitted (template + ``RUN/identity.json`` weights, if any)."""
+    """The head ``mitsuface align`` fitted (template + ``RUN/identity.json`` weights, if any),
+    times its metric ``"scale"`` (:mod:`mitsuface.metric_scale`) when the run has one."""
     ident = Path(run) / "identity.json"
     if not ident.is_file():
         return t.mesh
-    wid = np.asarray(json.loads(ident.read_text())["identity"], np.float32)
-    return t.mesh.with_vertices(t.shape(identity=wid).astype(np.float32))
+    d = json.loads(ident.read_text())
+    wid = np.asarray(d["identity"], np.float32)
+    s = float(d.get("scale") or 1.0)
+    return t.mesh.with_vertices((s * t.shape(identity=wid)).astype(np.float32))
 
 
 

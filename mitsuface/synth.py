@@ -445,8 +445,12 @@ def synthesize(seed: int, out, template="makehuman", views=DEFAULT_VIEWS, lighti
                 cv2.imwrite(str(tru / f"labels_{view}.png"), labels)
                 uv, vis = landmark_views(subject.mesh, cam, lm_ids)
                 lm_views[view] = {"xy": np.round(uv, 4).tolist(), "visible": vis.tolist()}
-        _json(cap / "cameras.json", {"convention": "OpenCV pixels (top-left pixel centre at 0,0)",
-                                     "views": cams_json})
+        cams_doc = {"convention": "OpenCV pixels (top-left pixel centre at 0,0)", "views": cams_json}
+        if stereo:
+            cams_doc["stereo"] = {"baseline_m": STEREO_BASELINE_M,
+                                  "second": "<view>_stereo: the main camera shifted by baseline_m "
+                                            "along its +x axis (same intrinsics and orientation)"}
+        _json(cap / "cameras.json", cams_doc)
         if with_depth_scan:
             pts, dcam = depth_scan(subject.mesh, seed)
             _write_ply_points(cap / "depth_scan.ply", pts)

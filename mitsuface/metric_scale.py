@@ -1,0 +1,158 @@
+"""Metric scale from the phone's dual camera (paper §3: stereo depth per view).
+
+Photos alone cannot tell a head's size: scaling the head and every camera position by the same
+factor s about the head origin leaves every image unchanged (x = K (R X + t) is invariant under
+X → sX, t → st). The landmark/silhouette fit of the template (:mod:`mitsuface.align_rigid`)
+therefore inherits the size of the template's identity prior, and its cameras sit too near or too
+far by the same factor: on the synthetic benchmark subjects the fitted face is 0.98–1.02 × the
+true one, which alone is 0.2–0.25 mm of the face-crop error and 4–12 mm of camera position.
+
+A dual camera fixes it: the second image of each view is taken by a camera shifted by the known
+baseline B along the main camera's +x axis, same intrinsics and orientation (a rectified pair;
+``capture/cameras.json`` ``"stereo": {"baseline_m": B}``, images ``<view>_stereo.jpg``). A
+surface point at depth z (main camera frame, metres) appears in the second image shifted left by
+the disparity d = f_x B / z px. With the aligned head and camera the depth map z(x) of every
+face pixel is known up to the unknown factor s (true depth = s z(x)), so
+
+    C(s) = mean_x∈M | L₁(x) − L₂(u − f_x B / (s z(x)), v) |
+
+(L the local-contrast images of :func:`mitsuface.cross_view.local_contrast`, M the face pixels
+seen by both segmentations, eroded away from the silhouette) is smallest at the true s. The
+scale is a 1-D search over all views jointly (coarse grid, then a fine grid and a parabola), not
+a per-pixel stereo match: it needs no texture matching beyond what the head's own relief and the
+skin detail give, and it averages over every face pixel.
+
+Measured (``benchmarks/metric_scale.py``, ``benchmarks/results/metric_scale.json``): see README.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+#: Search range of s (true size / fitted size) and the grids: coarse step, then fine step over
+#: ± two coarse steps around the coarse minimum.
+SCALE_RANGE = (0.85, 1.15)
+COARSE_STEP, FINE_STEP = 0.01, 0.001
+#: Local-contrast σ (px at 512 px; scaled with the image width) and the erosion (px) of the
+#: face mask away from the silhouette (where z(x) of a slightly wrong pose is the background's).
+CONTRAST_SIGMA_PX, ERODE_PX = 3.0, 7
+#: A view whose cost curve varies by less than this fraction of its minimum carries no scale
+#: information (e.g. a failed alignment); it is left out of the joint cost.
+MIN_CONTRAST = 0.02
+
+
+@dataclass
+class StereoView:
+    """One view's input to :func:`estimate_stereo_scale`.
+
+    photo, photo2: (H, W, 3) float32 [0, 1] the main and the second (stereo) image;
+    depth: (H, W) float64 z of the aligned head in the main camera frame (metres), NaN off it;
+    mask: (H, W) bool the pixels to compare (face, away from the silhouette);
+    fx: focal length (px) of both cameras; baseline_m: B (metres, second camera at +B along x).
+    """
+
+    photo: np.ndarray
+    photo2: np.ndarray
+    depth: np.ndarray
+    mask: np.ndarray
+    fx: float
+    baseline_m: float
+
+
+def stereo_cost(view: StereoView, scales) -> np.ndarray:
+    """C(s) of the module docstring for each ``scales`` (S,) → (S,) float64 (mean |ΔL|)."""
+    import cv2
+    from mitsuface.cross_view import local_contrast
+    m = np.asarray(view.mask, bool) & np.isfinite(view.depth) & (np.nan_to_num(view.depth) > 0)
+    if m.sum() < 50:
+        raise ValueError(f"stereo_cost(): only {int(m.sum())} usable pixels")
+    h, w = m.shape
+    sigma = CONTRAST_SIGMA_PX * w / 512.0
+    L1 = local_contrast(view.photo, m, sigma)
+    uu, vv = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    z = np.where(m, view.depth, 1.0)
+    img2 = np.asarray(view.photo2, np.float32)
+    out = []
+    for s in np.asarray(scales, np.float64):
+        d = (view.fx * view.baseline_m / (s * z)).astype(np.float32)
+        warped = cv2.remap(img2, uu - d, vv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        L2 = local_contrast(warped, m, sigma)
+        out.append(float(np.mean(np.abs(L1[m] - L2[m]))))
+    return np.asarray(out)
+
+
+def _parabola_min(x: np.ndarray, c: np.ndarray) -> float:
+    i = int(np.argmin(c))
+    if 0 < i < len(c) - 1:
+        a, b, e = c[i - 1], c[i], c[i + 1]
+        den = a - 2 * b + e
+        if den > 0:
+            return float(x[i] + 0.5 * (a - e) / den * (x[1] - x[0]))
+    return float(x[i])
+
+
+def estimate_stereo_scale(views, scale_range=SCALE_RANGE) -> tuple[float | None, dict]:
+    """Joint scale s (true / fitted) of one capture's views, :class:`StereoView` each.
+
+    Returns ``(s, info)``; s is None when no view carries scale information or the minimum lies
+    on the edge of ``scale_range`` (info["reason"] says which). info: per view (in order) its
+    own minimiser ``s_view`` and curve contrast ``(max − min) / min``, and the views used.
+    """
+    views = list(views)
+    lo, hi = scale_range
+    coarse = np.arange(lo, hi + 1e-9, COARSE_STEP)
+    per, used = [], []
+    for k, v in enumerate(views):
+        c = stereo_cost(v, coarse)
+        contrast = float((c.max() - c.min()) / max(c.min(), 1e-12))
+        per.append({"s_view_coarse": round(float(coarse[np.argmin(c)]), 4),
+                    "contrast": round(contrast, 4)})
+        if contrast >= MIN_CONTRAST:
+            used.append((k, c))
+    info = {"views": per, "used": [k for k, _ in used], "range": [lo, hi]}
+    if not used:
+        return None, {**info, "reason": "no view's cost curve has a minimum (contrast < "
+                                        f"{MIN_CONTRAST})"}
+    total = np.sum([c for _, c in used], axis=0)
+    i = int(np.argmin(total))
+    if i in (0, len(coarse) - 1):
+        return None, {**info, "reason": f"the minimum lies at the edge of the range {lo}–{hi}"}
+    fine = np.arange(coarse[i] - 2 * COARSE_STEP, coarse[i] + 2 * COARSE_STEP + 1e-9, FINE_STEP)
+    fine_costs = [stereo_cost(views[k], fine) for k, _ in used]
+    for (k, _), c in zip(used, fine_costs):
+        per[k]["s_view"] = round(_parabola_min(fine, c), 5)
+    s = _parabola_min(fine, np.sum(fine_costs, axis=0))
+    return s, info
+
+
+def stereo_view(photo_rgb8, photo2_rgb8, mesh, camera, face_mask, baseline_m: float,
+                erode_px: int = ERODE_PX) -> StereoView:
+    """:class:`StereoView` of an aligned view: depth of ``mesh`` (:class:`~mitsuface.types.Mesh`,
+    metres) from ``camera`` (:class:`~mitsuface.camera.Camera`), compared where the mesh and
+    ``face_mask`` (H, W) bool (e.g. the photo's segmentation > 0) both hold, eroded ``erode_px``."""
+    import cv2
+    from mitsuface.render import raycast
+    p1 = np.asarray(photo_rgb8)
+    p2 = np.asarray(photo2_rgb8)
+    if p1.shape != p2.shape:
+        raise ValueError(f"stereo_view(): main {p1.shape} and second image {p2.shape} differ")
+    if p1.shape[:2] != (camera.height, camera.width):
+        raise ValueError(f"stereo_view(): image {p1.shape[:2]} vs camera "
+                         f"({camera.height}, {camera.width})")
+    rc = raycast(mesh, camera)
+    hit = rc["mask"]
+    z = np.full(hit.shape, np.nan)
+    z[hit] = camera.to_camera(rc["position"][hit].astype(np.float64))[:, 2]
+    m = hit & np.asarray(face_mask, bool)
+    k = 2 * int(erode_px) + 1
+    m = cv2.erode(m.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
+    return StereoView(p1.astype(np.float32) / 255.0, p2.astype(np.float32) / 255.0, z, m,
+                      float(camera.fx), float(baseline_m))
+
+
+def scaled_camera(camera, s: float):
+    """The camera of the same image after the head is scaled by ``s`` about its origin
+    (t → s t; K, R unchanged)."""
+    from mitsuface.camera import Camera
+    return Camera(camera.K, camera.width, camera.height, camera.R, float(s) * camera.t)
