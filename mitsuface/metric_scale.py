@@ -76,7 +76,7 @@ def stereo_cost(view: StereoView, scales) -> np.ndarray:
     out = []
     for s in np.asarray(scales, np.float64):
         d = (view.fx * view.baseline_m / (s * z)).astype(np.float32)
-        warped = cv2.remap(img2, uu - d, vv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        warped = cv2.remap(img2, uu - d, vv, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
         L2 = local_contrast(warped, m, sigma)
         out.append(float(np.mean(np.abs(L1[m] - L2[m]))))
     return np.asarray(out)
@@ -105,7 +105,7 @@ def estimate_stereo_scale(views, scale_range=SCALE_RANGE) -> tuple[float | None,
     per, used = [], []
     for k, v in enumerate(views):
         c = stereo_cost(v, coarse)
-        contrast = float((c.max() - c.min()) / max(c.min(), 1e-12))
+        contrast = float((c.max() - c.min()) / max(c.min(), 1e-3))   # ~0 costs: no texture
         per.append({"s_view_coarse": round(float(coarse[np.argmin(c)]), 4),
                     "contrast": round(contrast, 4)})
         if contrast >= MIN_CONTRAST:

@@ -20,11 +20,12 @@ def template():
 
 @pytest.fixture(scope="module")
 def capture(tmp_path_factory):
-    """Seed 3, views front + left45, 320 px; plus a face-less image and a corrupt JPEG."""
+    """Seed 3, views front + left45 (with their dual-camera second images), 320 px; plus a
+    face-less image and a corrupt JPEG."""
     from mitsuface.synth import synthesize
     root = tmp_path_factory.mktemp("align")
     subj = synthesize(3, root / "subject", views=("front", "left45"), size=320, spp=16,
-                      progress=False)
+                      stereo=True, progress=False)
     cap = subj / "capture"
     rng = np.random.default_rng(0)
     import cv2
@@ -98,6 +99,32 @@ def test_align_cli_writes_the_run(capture):
     again = subprocess.run([sys.executable, "-m", "mitsuface", "align", str(subj), "--out", str(run)],
                            capture_output=True, text=True)
     assert again.returncode == 2 and "never overwritten" in again.stderr
+
+
+def test_stereo_pairs_give_the_run_its_metric_scale(capture, template):
+    from mitsuface.evaluate import align_rigid_landmarks, face_crop, load_mesh_file
+    from mitsuface.metric_scale import scaled_camera
+    from mitsuface.pipeline import _metric_scale
+    from mitsuface.project_photons import fitted_head
+    subj, run, _ = capture
+    ident = json.loads((run / "identity.json").read_text())
+    rec = json.loads((run / "metric_scale.json").read_text())
+    s = ident["scale"]
+    assert s is not None and s == rec["scale"] and rec["stereo_views"] == ["front", "left45"]
+    assert json.loads((run / "summary.json").read_text())["metric_scale"] == s
+    for view, unscaled in rec["unscaled_poses"].items():   # every pose t → s t
+        cam = Camera.from_json((run / "poses" / f"{view}.json").read_text())
+        ref = scaled_camera(Camera.from_json(json.dumps(unscaled)), s)
+        assert np.allclose(cam.t, ref.t) and np.allclose(cam.R, ref.R)
+    # the fitted head has the truth's size: the similarity onto the truth face needs ~no scale
+    # (this seed's prior-sized fit is already within 0.3 %; the benchmark has the harder ones)
+    truth = np.asarray(load_mesh_file(subj / "truth" / "mesh.ply").vertices, np.float64)
+    crop = face_crop(truth, truth[np.argmax(truth[:, 2])])
+    fit = np.asarray(fitted_head(run, template).vertices, np.float64)
+    k_after = align_rigid_landmarks(fit[crop], truth[crop], scale=True)[2]
+    assert abs(k_after - 1) < 0.006, (s, k_after)
+    # finished: applying it again changes nothing
+    assert _metric_scale(run, subj, template, ident, ["front", "left45"], False) == ident
 
 
 def test_bad_views_get_one_message_and_the_others_go_on(capture):
