@@ -268,3 +268,6 @@ def test_shipped_configs_parse_and_the_default_is_the_builtin():
     assert ls.sem_exclude == ("ears",)
     assert load_config(scenes / "refine_sem_largesteps.toml").outer == 3
     assert weights_of(ls).largesteps == 100.0 and weights_of(ls).photo == 0.0
+    xv = load_config(scenes / "refine_xview.toml")
+    assert xv.sem_edges == "contour" and xv.views == ("front", "left45", "right45")
+    assert weights_of(xv).xview == 0.01 and xv.outer == 1 and not xv.warp
