@@ -543,6 +543,9 @@ def main():
     ap.add_argument("--views", default=None, help="benchmark mode: [run] views, comma-separated")
     ap.add_argument("--align-from", default=None,
                     help="benchmark mode: reuse the alignments of runs/bench/refine/<TAG>/full/seedNNNN/align")
+    ap.add_argument("--align-pattern", default=None,
+                    help="benchmark mode: reuse the finished alignment run at this path pattern "
+                         "(e.g. runs/bench/metric_scale/heldout/seed{seed:04d})")
     ap.add_argument("--anchor-xview", default="0",
                     help="--anchor-diag: [weights] xview values to run (L_xview, mitsuface.cross_view)")
     ap.add_argument("--camera-only", action="store_true",
@@ -578,7 +581,7 @@ def main():
               if a.smoke else "benchmark", "smoke": a.smoke, "seeds": seeds, "capture_size": a.size,
               "synth_spp": a.synth_spp, "run": run_cfg, "variants": variants, "tag": tag,
               "base_config": str(a.base_config or "scenes/refine.toml"), "set_weights": set_weights,
-              "align_from": a.align_from,
+              "align_from": a.align_from or a.align_pattern,
               "machine": {"cpus": os.cpu_count(), "platform": platform.platform(),
                           "mitsuba": mitsuba.__version__, "variant": "llvm_ad_rgb"},
               "code": _code_state(),
@@ -599,6 +602,10 @@ def main():
             align_run = RUNS / a.align_from / "full" / f"seed{seed:04d}" / "align"
             if not (align_run / "summary.json").is_file():
                 raise SystemExit(f"--align-from: no finished alignment at {align_run}")
+        elif a.align_pattern:
+            align_run = REPO / a.align_pattern.format(seed=seed)
+            if not (align_run / "summary.json").is_file():
+                raise SystemExit(f"--align-pattern: no finished alignment at {align_run}")
         for name in variants:
             run = RUNS / tag / name / f"seed{seed:04d}"
             cfg = write_config(RUNS / tag / name / "refine.toml", run_cfg, VARIANTS[name],
