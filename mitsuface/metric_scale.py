@@ -18,9 +18,8 @@ face pixel is known up to the unknown factor s (true depth = s z(x)), so
 
 (L the local-contrast images of :func:`mitsuface.cross_view.local_contrast`, M the face pixels
 seen by both segmentations, eroded away from the silhouette) is smallest at the true s. The
-scale is a 1-D search over all views jointly (coarse grid, then a fine grid and a parabola), not
-a per-pixel stereo match: it needs no texture matching beyond what the head's own relief and the
-skin detail give, and it averages over every face pixel.
+scale is a 1-D search per view (coarse grid, then a fine grid and a parabola), the median over
+the views, not a per-pixel stereo match: it averages over every face pixel of a view.
 
 Measured (``benchmarks/metric_scale.py``, ``benchmarks/results/metric_scale.json``): see README.
 """
@@ -93,11 +92,17 @@ def _parabola_min(x: np.ndarray, c: np.ndarray) -> float:
 
 
 def estimate_stereo_scale(views, scale_range=SCALE_RANGE) -> tuple[float | None, dict]:
-    """Joint scale s (true / fitted) of one capture's views, :class:`StereoView` each.
+    """Scale s (true / fitted) of one capture from its views, :class:`StereoView` each.
 
-    Returns ``(s, info)``; s is None when no view carries scale information or the minimum lies
-    on the edge of ``scale_range`` (info["reason"] says which). info: per view (in order) its
-    own minimiser ``s_view`` and curve contrast ``(max − min) / min``, and the views used.
+    Per view the minimiser s_k of C(s) (coarse grid over ``scale_range``, fine grid around the
+    coarse minimum, parabola); a view counts when its curve has a minimum (contrast
+    ``(max − min) / min`` ≥ :data:`MIN_CONTRAST`) inside the range. s = the median of the s_k:
+    each s_k also carries that view's own camera-distance error (the fitted head's shape, not
+    its size, sets how far the silhouette fit put each camera: on seed 1 the front camera 2 %
+    too far, the 45° ones 0.5 % too near, and s_k follows), which the median of the views
+    averages out as far as it can. Returns ``(s, info)``; s is None when no view counts
+    (info["reason"]). info: per view (in order) ``s_view`` and ``contrast``, the views used,
+    and ``spread`` (max − min of the used s_k).
     """
     views = list(views)
     lo, hi = scale_range
@@ -106,24 +111,21 @@ def estimate_stereo_scale(views, scale_range=SCALE_RANGE) -> tuple[float | None,
     for k, v in enumerate(views):
         c = stereo_cost(v, coarse)
         contrast = float((c.max() - c.min()) / max(c.min(), 1e-3))   # ~0 costs: no texture
-        per.append({"s_view_coarse": round(float(coarse[np.argmin(c)]), 4),
-                    "contrast": round(contrast, 4)})
-        if contrast >= MIN_CONTRAST:
-            used.append((k, c))
-    info = {"views": per, "used": [k for k, _ in used], "range": [lo, hi]}
+        i = int(np.argmin(c))
+        rec = {"s_view_coarse": round(float(coarse[i]), 4), "contrast": round(contrast, 4)}
+        if contrast >= MIN_CONTRAST and 0 < i < len(coarse) - 1:
+            fine = np.arange(coarse[i] - 2 * COARSE_STEP, coarse[i] + 2 * COARSE_STEP + 1e-9,
+                             FINE_STEP)
+            rec["s_view"] = round(_parabola_min(fine, stereo_cost(v, fine)), 5)
+            used.append(k)
+        per.append(rec)
+    info = {"views": per, "used": used, "range": [lo, hi]}
     if not used:
-        return None, {**info, "reason": "no view's cost curve has a minimum (contrast < "
-                                        f"{MIN_CONTRAST})"}
-    total = np.sum([c for _, c in used], axis=0)
-    i = int(np.argmin(total))
-    if i in (0, len(coarse) - 1):
-        return None, {**info, "reason": f"the minimum lies at the edge of the range {lo}–{hi}"}
-    fine = np.arange(coarse[i] - 2 * COARSE_STEP, coarse[i] + 2 * COARSE_STEP + 1e-9, FINE_STEP)
-    fine_costs = [stereo_cost(views[k], fine) for k, _ in used]
-    for (k, _), c in zip(used, fine_costs):
-        per[k]["s_view"] = round(_parabola_min(fine, c), 5)
-    s = _parabola_min(fine, np.sum(fine_costs, axis=0))
-    return s, info
+        return None, {**info, "reason": "no view's cost curve has a minimum inside the range "
+                                        f"{lo}–{hi} (contrast ≥ {MIN_CONTRAST})"}
+    sk = np.array([per[k]["s_view"] for k in used])
+    info["spread"] = round(float(sk.max() - sk.min()), 5)
+    return float(np.median(sk)), info
 
 
 def stereo_view(photo_rgb8, photo2_rgb8, mesh, camera, face_mask, baseline_m: float,

@@ -250,6 +250,12 @@ def _metric_scale(out: Path, capture: Path, t, ident: dict, views, progress: boo
             second = [p for p in folder.glob(f"{v}_stereo.*") if p.suffix.lower() in (".jpg", ".jpeg", ".png")]
             if second:
                 pairs[v] = second[0]
+        # the views placed from their landmarks; a profile placed from a pose prior only when
+        # no other view has a pair (its depth map is the least reliable: README, alignment)
+        lm_views = {v for v in pairs
+                    if json.loads((out / "poses" / f"{v}.info.json").read_text()).get("source") == "landmarks"}
+        if lm_views:
+            pairs = {v: p for v, p in pairs.items() if v in lm_views}
         if not pairs:
             return ident
         baseline = stereo_baseline(capture)
