@@ -313,7 +313,11 @@ def build_parser() -> argparse.ArgumentParser:
     sg.add_argument("--colour", action="store_true", help="also write OUT_colour.png")
     sg.set_defaults(func=cmd_segment)
 
-    al = sub.add_parser("align", help="rigid camera alignment and SH lighting of a capture (§4.1)")
+    al = sub.add_parser("align", help="rigid camera alignment and SH lighting of a capture (§4.1)",
+                        description="Rigid camera alignment and SH lighting of a capture (§4.1). "
+                        "With second images <view>_stereo.jpg and cameras.json \"stereo\": "
+                        "{\"baseline_m\": B} (a dual camera; mitsuface synth --stereo) the head "
+                        "and cameras also get their metric scale (identity.json \"scale\").")
     al.add_argument("capture", help="synthetic subject folder, its capture/, or images + cameras.json")
     al.add_argument("--out", required=True, help="run folder (resumed if unfinished, never overwritten)")
     al.add_argument("--template", default="makehuman")
