@@ -389,7 +389,10 @@ def align_capture(capture, out, template="makehuman", iters=0, refine="none", pr
     least squares) over the aligned views, each view's head yaw derived from its estimated camera
     (:func:`~mitsuface.align_rigid.head_yaw_from_camera`: the phone stays in front while the head
     turns), on renders downsampled ×4, over the render's silhouette (eroded 2 px; and the photo's
-    skin class when segmentation exists).
+    skin class when segmentation exists). Before the lighting, when the capture has dual-camera
+    second images (``<view>_stereo.*`` and ``cameras.json`` ``"stereo": {"baseline_m": B}``),
+    :func:`_metric_scale` gives the head and the cameras their metric scale
+    (:mod:`mitsuface.metric_scale`; ``identity.json`` ``"scale"``, ``metric_scale.json``).
 
     Writes ``out/poses/<view>.json`` (Camera.to_json), ``identity.json``, ``landmarks/<view>.json``,
     ``segmentation/<view>_{photo,render}.png``, ``overlay/<view>.png``, ``lighting.json``,
