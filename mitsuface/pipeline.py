@@ -268,7 +268,7 @@ def _metric_scale(out: Path, capture: Path, t, ident: dict, views, progress: boo
         wid = np.asarray(ident["identity"], np.float32)
         mesh = t.mesh.with_vertices(t.shape(identity=wid).astype(np.float32))
         poses = {v: (out / "poses" / f"{v}.json").read_text() for v in views}
-        sv = []
+        sv, built = [], []
         for v, p2 in pairs.items():
             info = json.loads((out / "poses" / f"{v}.info.json").read_text())
             cam = Camera.from_json(poses[v])
@@ -277,10 +277,14 @@ def _metric_scale(out: Path, capture: Path, t, ident: dict, views, progress: boo
                 np.ones((cam.height, cam.width), bool)
             try:
                 sv.append(stereo_view(load_rgb8(info["image"]), load_rgb8(p2), mesh, cam, face, baseline))
-            except ValueError as exc:
+                built.append(v)
+            except InputError as exc:       # unreadable second image: the others go on
+                print(f"mitsuface: align: {exc}; not used for the scale", file=sys.stderr)
+            except ValueError as exc:       # e.g. not the main image's size
                 print(f"mitsuface: align: '{p2}': {exc}; not used for the scale", file=sys.stderr)
         s, sinfo = estimate_stereo_scale(sv) if sv else (None, {"reason": "no usable stereo pair"})
-        rec = {"scale": s, "baseline_m": baseline, "stereo_views": list(pairs), **sinfo,
+        rec = {"scale": s, "baseline_m": baseline, "stereo_views": built,
+               "unreadable": [v for v in pairs if v not in built], **sinfo,
                "unscaled_poses": {v: json.loads(c) for v, c in poses.items()}}
         _write_json_atomic(pending, rec)
     s = rec["scale"]

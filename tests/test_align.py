@@ -127,6 +127,26 @@ def test_stereo_pairs_give_the_run_its_metric_scale(capture, template):
     assert _metric_scale(run, subj, template, ident, ["front", "left45"], False) == ident
 
 
+def test_a_corrupt_second_image_is_named_and_the_other_pair_used(capture, template, tmp_path, capsys):
+    import shutil
+    from mitsuface.pipeline import _metric_scale
+    subj, run, _ = capture
+    cap = tmp_path / "cap"
+    shutil.copytree(subj / "capture", cap)
+    (cap / "front_stereo.jpg").write_bytes(b"\xff\xd8 broken")
+    run2 = tmp_path / "run"
+    shutil.copytree(run, run2)
+    (run2 / "metric_scale.json").unlink()
+    ident = json.loads((run2 / "identity.json").read_text())
+    ident.pop("scale")
+    out = _metric_scale(run2, cap, template, ident, ["front", "left45"], False)
+    err = capsys.readouterr().err
+    assert "front_stereo.jpg" in err and "not used for the scale" in err
+    rec = json.loads((run2 / "metric_scale.json").read_text())
+    assert out["scale"] is not None and rec["used"] == [0] and len(rec["views"]) == 1
+    assert rec["stereo_views"] == ["left45"] and rec["unreadable"] == ["front"]
+
+
 def test_bad_views_get_one_message_and_the_others_go_on(capture):
     subj, run, res = capture
     err = [ln for ln in res.stderr.splitlines() if "mitsuface: align:" in ln]
