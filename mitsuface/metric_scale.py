@@ -4,8 +4,9 @@ Photos alone cannot tell a head's size: scaling the head and every camera positi
 factor s about the head origin leaves every image unchanged (x = K (R X + t) is invariant under
 X → sX, t → st). The landmark/silhouette fit of the template (:mod:`mitsuface.align_rigid`)
 therefore inherits the size of the template's identity prior, and its cameras sit too near or too
-far by the same factor: on the synthetic benchmark subjects the fitted face is 0.98–1.02 × the
-true one, which alone is 0.2–0.25 mm of the face-crop error and 4–12 mm of camera position.
+far by the same factor: on the synthetic benchmark subjects the fitted face is 0.97–1.02 × the
+true one (seed 22, 2 % too large: face-crop median 0.59 mm rigidly aligned, 0.37 mm with a
+similarity; 1 % of a 0.6 m camera distance is 6 mm).
 
 A dual camera fixes it: the second image of each view is taken by a camera shifted by the known
 baseline B along the main camera's +x axis, same intrinsics and orientation (a rectified pair;
