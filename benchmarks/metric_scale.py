@@ -90,8 +90,7 @@ def main():
         if run.exists():
             shutil.rmtree(run)
         shutil.copytree(src, run)
-        for f in ("metric_scale.json",):
-            (run / f).unlink(missing_ok=True)
+        (run / "metric_scale.json").unlink(missing_ok=True)
         ident = json.loads((run / "identity.json").read_text())
         ident.pop("scale", None)
         views = sorted(p.stem for p in (run / "poses").glob("*.json") if not p.stem.endswith(".info"))

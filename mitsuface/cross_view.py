@@ -137,19 +137,6 @@ def texture_flow(a: np.ndarray, b: np.ndarray) -> tuple:
     return fw, ok
 
 
-def _face_normals(mesh: Mesh, face: np.ndarray) -> np.ndarray:
-    v = mesh.vertices.astype(np.float64)
-    f = mesh.faces[face]
-    n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
-
-
-def _facing(normals: np.ndarray, points: np.ndarray, camera: Camera) -> np.ndarray:
-    r = points - camera.center
-    r /= np.maximum(np.linalg.norm(r, axis=1, keepdims=True), 1e-30)
-    return -(normals * r).sum(1)
-
-
 def pair_terms(mesh: Mesh, photo_j: np.ndarray, cam_j: Camera, photo_k: np.ndarray,
                cam_k: Camera, face_k: np.ndarray, texture_size: int, stride: int = 2,
                spp: int = 16, texture_j: np.ndarray | None = None,
@@ -163,7 +150,7 @@ def pair_terms(mesh: Mesh, photo_j: np.ndarray, cam_j: Camera, photo_k: np.ndarr
     """
     import cv2
     from mitsuface.project_photons import project_photons
-    from mitsuface.refine_geometry import SemSamples
+    from mitsuface.refine_geometry import SemSamples, face_normals, facing_cosine
     from mitsuface.refine_run import render_view
     from mitsuface.render import raycast, raycast_pixels
     if texture_j is None:
@@ -187,9 +174,9 @@ def pair_terms(mesh: Mesh, photo_j: np.ndarray, cam_j: Camera, photo_k: np.ndarr
     # the photo-k target must still be on photo k's face
     ti = np.clip(np.rint(tgt).astype(np.int64), 0, [cam_k.width - 1, cam_k.height - 1])
     sel = mb[ti[:, 1], ti[:, 0]]
-    nrm = _face_normals(mesh, face)
-    sel &= _facing(nrm, pos, cam_k) >= MIN_COS
-    sel &= _facing(nrm, pos, cam_j) >= MIN_COS
+    nrm = face_normals(mesh, face)
+    sel &= facing_cosine(nrm, pos, cam_k) >= MIN_COS
+    sel &= facing_cosine(nrm, pos, cam_j) >= MIN_COS
     uvj = cam_j.project(pos)
     sel &= np.all(np.isfinite(uvj), 1)
     if sel.any():

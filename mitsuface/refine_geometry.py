@@ -285,18 +285,44 @@ def sample_points(mesh: Mesh, camera: Camera, mask: np.ndarray | None = None,
                              f"got {m.shape}")
         keep = keep & m
     if min_cos > -1.0:
-        v = mesh.vertices.astype(np.float64)
-        f = mesh.faces[np.maximum(rc["face_id"], 0)]
-        n = np.cross(v[f[..., 1]] - v[f[..., 0]], v[f[..., 2]] - v[f[..., 0]])
-        n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-30)
-        centre = -camera.R.T @ camera.t
-        r = np.nan_to_num(rc["position"].astype(np.float64)) - centre
-        r /= np.maximum(np.linalg.norm(r, axis=-1, keepdims=True), 1e-30)
-        keep = keep & (-(n * r).sum(-1) >= min_cos)
+        n = face_normals(mesh, np.maximum(rc["face_id"], 0))
+        keep = keep & (facing_cosine(n, np.nan_to_num(rc["position"]), camera) >= min_cos)
     rows, cols = np.nonzero(keep)
     return SemSamples(rc["face_id"][rows, cols].astype(np.int32),
                       rc["bary"][rows, cols].astype(np.float32),
                       np.stack([cols, rows], axis=1).astype(np.float64))
+
+
+def face_normals(mesh: Mesh, face: np.ndarray) -> np.ndarray:
+    """(..., 3) float64 unit normals of the faces ``face`` (int array, any shape) of ``mesh``."""
+    v = mesh.vertices.astype(np.float64)
+    f = mesh.faces[face]
+    n = np.cross(v[f[..., 1]] - v[f[..., 0]], v[f[..., 2]] - v[f[..., 0]])
+    return n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-30)
+
+
+def facing_cosine(normals: np.ndarray, points: np.ndarray, camera: Camera) -> np.ndarray:
+    """−n·r (...,) of unit normals (..., 3) at points (..., 3) m, r the unit ray from
+    ``camera``'s centre: 1 = facing the camera, ≤ 0 = seen edge-on or from behind."""
+    r = np.asarray(points, np.float64) - camera.center
+    r /= np.maximum(np.linalg.norm(r, axis=-1, keepdims=True), 1e-30)
+    return -(normals * r).sum(-1)
+
+
+def _label_edges(s: np.ndarray, inner_only: bool = False) -> np.ndarray:
+    """(H, W) bool: both pixels of every 4-neighbour pair of ``s`` with different labels (with
+    ``inner_only``, only pairs whose labels are both > 0)."""
+    h = s[:, 1:] != s[:, :-1]
+    v = s[1:, :] != s[:-1, :]
+    if inner_only:
+        h &= (s[:, 1:] > 0) & (s[:, :-1] > 0)
+        v &= (s[1:, :] > 0) & (s[:-1, :] > 0)
+    e = np.zeros(s.shape, bool)
+    e[:, 1:] |= h
+    e[:, :-1] |= h
+    e[1:, :] |= v
+    e[:-1, :] |= v
+    return e
 
 
 def boundary_band(seg: np.ndarray, radius_px: float) -> np.ndarray:
@@ -313,11 +339,7 @@ def boundary_band(seg: np.ndarray, radius_px: float) -> np.ndarray:
     s = np.asarray(seg)
     if s.ndim != 2:
         raise ValueError(f"boundary_band(): expected (H, W) labels, got {s.shape}")
-    edge = np.zeros(s.shape, bool)
-    edge[:, 1:] |= s[:, 1:] != s[:, :-1]
-    edge[:, :-1] |= s[:, 1:] != s[:, :-1]
-    edge[1:, :] |= s[1:, :] != s[:-1, :]
-    edge[:-1, :] |= s[1:, :] != s[:-1, :]
+    edge = _label_edges(s)
     if not edge.any():
         return edge
     return ndimage.distance_transform_edt(~edge) < radius_px
@@ -368,14 +390,7 @@ def inner_edge_band(seg: np.ndarray, radius_px: float) -> np.ndarray:
     """(H, W) bool: pixels within ``radius_px`` of a boundary between two *face* classes of
     ``seg`` (H, W) int (both sides > 0: nose, lips, brows, eyes against skin or each other)."""
     from scipy import ndimage
-    s = np.asarray(seg)
-    e = np.zeros(s.shape, bool)
-    h = (s[:, 1:] != s[:, :-1]) & (s[:, 1:] > 0) & (s[:, :-1] > 0)
-    v = (s[1:, :] != s[:-1, :]) & (s[1:, :] > 0) & (s[:-1, :] > 0)
-    e[:, 1:] |= h
-    e[:, :-1] |= h
-    e[1:, :] |= v
-    e[:-1, :] |= v
+    e = _label_edges(np.asarray(seg), inner_only=True)
     if not e.any():
         return e
     return ndimage.distance_transform_edt(~e) <= radius_px
