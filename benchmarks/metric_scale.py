@@ -12,7 +12,8 @@ the estimated scale s, the true one (the similarity scale of the unscaled fitted
 onto the truth's, same topology), the fitted head's face-crop scan-to-mesh median before / after
 (`evaluate.geometry_errors`, rigid ICP), and per view the rotation / translation errors of
 `evaluate.evaluate_run` before / after; medians over seeds. Seconds of the scale step per capture
-(one run each, load average recorded). Writes ``--out`` (default benchmarks/results/metric_scale.json).
+(one run each, load average recorded). Poses after: :func:`mitsuface.metric_scale.view_cameras`
+(each view at its own stereo depth). Writes ``--out`` (default benchmarks/results/metric_scale.json).
 """
 import argparse
 import json
@@ -124,10 +125,11 @@ def main():
                "face_crop_median_mm": [float(np.median([r["head_before"]["face_crop_median_mm"] for r in ps.values()])),
                                        float(np.median([r["head_after"]["face_crop_median_mm"] for r in ps.values()]))]}
         for v in VIEWS:
-            rows = [r["views"][v]["translation_error_mm"] for r in ps.values() if v in r["views"]]
-            if rows:
-                med[f"translation_error_mm_{v}"] = [float(np.median([x[0] for x in rows])),
-                                                    float(np.median([x[1] for x in rows]))]
+            for m in ("translation_error_mm", "translation_error_mm_head_aligned"):
+                rows = [r["views"][v][m] for r in ps.values() if m in r["views"].get(v, {})]
+                if rows:
+                    med[f"{m}_{v}"] = [float(np.median([x[0] for x in rows])),
+                                       float(np.median([x[1] for x in rows]))]
         res["median"] = med
         doc[key] = res
         write_json(out, doc)

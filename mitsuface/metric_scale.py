@@ -26,6 +26,7 @@ Measured (``benchmarks/metric_scale.py``, ``benchmarks/results/metric_scale.json
 """
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 
 import numpy as np
@@ -49,7 +50,9 @@ class StereoView:
     photo, photo2: (H, W, 3) float32 [0, 1] the main and the second (stereo) image;
     depth: (H, W) float64 z of the aligned head in the main camera frame (metres), NaN off it;
     mask: (H, W) bool the pixels to compare (face, away from the silhouette);
-    fx: focal length (px) of both cameras; baseline_m: B (metres, second camera at +B along x).
+    fx: focal length (px) of both cameras; baseline_m: B (metres, second camera at +B along x);
+    centroid_m: (3,) mean of the compared surface points in the main camera frame (metres), or
+    None (only :func:`view_cameras` uses it).
     """
 
     photo: np.ndarray
@@ -58,6 +61,7 @@ class StereoView:
     mask: np.ndarray
     fx: float
     baseline_m: float
+    centroid_m: np.ndarray | None = None
 
 
 def stereo_cost(view: StereoView, scales) -> np.ndarray:
@@ -119,6 +123,8 @@ def estimate_stereo_scale(views, scale_range=SCALE_RANGE) -> tuple[float | None,
                              FINE_STEP)
             rec["s_view"] = round(_parabola_min(fine, stereo_cost(v, fine)), 5)
             used.append(k)
+        if v.centroid_m is not None:
+            rec["centroid_m"] = [round(float(x), 6) for x in v.centroid_m]
         per.append(rec)
     info = {"views": per, "used": used, "range": [lo, hi]}
     if not used:
@@ -150,8 +156,39 @@ def stereo_view(photo_rgb8, photo2_rgb8, mesh, camera, face_mask, baseline_m: fl
     m = hit & np.asarray(face_mask, bool)
     k = 2 * int(erode_px) + 1
     m = cv2.erode(m.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
+    centroid = camera.to_camera(rc["position"][m].astype(np.float64)).mean(0) if m.any() else None
     return StereoView(p1.astype(np.float32) / 255.0, p2.astype(np.float32) / 255.0, z, m,
-                      float(camera.fx), float(baseline_m))
+                      float(camera.fx), float(baseline_m), centroid)
+
+
+def view_cameras(rec: dict) -> dict:
+    """The metric camera of every view from a ``metric_scale.json`` record (``scale`` s,
+    ``stereo_views``, the per-view ``views`` and ``used`` of :func:`estimate_stereo_scale`,
+    ``unscaled_poses``) → {view: :class:`~mitsuface.camera.Camera`}.
+
+    The head gets the capture's size s, so every camera first goes to t → s t
+    (:func:`scaled_camera`). A view whose own cost curve counted also says how deep its face
+    really is: s_k times its fitted depth. That view's camera is then moved along the ray
+    through the compared face points' centroid c̄ (its camera frame, unscaled) until that
+    centroid sits at depth s_k c̄_z: t → s t + (s_k − s) c̄. This corrects the view's own
+    distance error of the silhouette fit (:func:`estimate_stereo_scale`), which one s for all
+    views cannot, and leaves the centroid's pixel where it was. (Scaling that view's t by s_k
+    instead overshoots: the face lies ~0.1 m nearer than the head origin.) Views without a
+    counted curve (profiles placed from a prior, pairs without texture) keep s t.
+    """
+    from mitsuface.camera import Camera
+    s = float(rec["scale"])
+    out = {v: scaled_camera(Camera.from_json(json.dumps(c)), s)
+           for v, c in rec["unscaled_poses"].items()}
+    names = rec.get("stereo_views", [])
+    for i in rec.get("used", []):
+        per = rec["views"][i]
+        v = names[i]
+        if v in out and per.get("s_view") is not None and per.get("centroid_m") is not None:
+            cam = out[v]
+            t = cam.t + (float(per["s_view"]) - s) * np.asarray(per["centroid_m"], np.float64)
+            out[v] = Camera(cam.K, cam.width, cam.height, cam.R, t)
+    return out
 
 
 def scaled_camera(camera, s: float):

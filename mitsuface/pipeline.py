@@ -232,12 +232,13 @@ def _metric_scale(out: Path, capture: Path, t, ident: dict, views, progress: boo
     """Step 4 of :func:`align_capture`: the metric scale s of :mod:`mitsuface.metric_scale` from
     every aligned view with a ``<view>_stereo`` image, applied to the run: ``identity.json``
     gets ``"scale": s`` (the fitted head is s × template shape, :func:`fitted_head`) and every
-    pose t → s t. Idempotent and resumable: s and the unscaled poses go to
+    pose t → s t, moved further along its face's ray to the depth that view's own stereo scale
+    s_k shows where its cost curve counted (:func:`mitsuface.metric_scale.view_cameras`). Idempotent and resumable: s and the unscaled poses go to
     ``metric_scale.json`` first, the poses are rewritten from there, ``identity.json`` last.
     Without stereo images or baseline the run is left as it is (``"scale"`` absent)."""
     from mitsuface.camera import Camera
     from mitsuface.detect_landmarks import load_rgb8
-    from mitsuface.metric_scale import estimate_stereo_scale, scaled_camera, stereo_view
+    from mitsuface.metric_scale import estimate_stereo_scale, stereo_view, view_cameras
     if "scale" in ident:
         return ident
     folder = capture / "capture" if (capture / "capture").is_dir() else capture
@@ -292,8 +293,7 @@ def _metric_scale(out: Path, capture: Path, t, ident: dict, views, progress: boo
         print(f"mitsuface: align: no metric scale ({rec.get('reason')}); the head keeps the "
               "template prior's size", file=sys.stderr)
     else:
-        for v, cj in rec["unscaled_poses"].items():
-            cam = scaled_camera(Camera.from_json(json.dumps(cj)), s)
+        for v, cam in view_cameras(rec).items():
             _write_json_atomic(out / "poses" / f"{v}.json", json.loads(cam.to_json()))
         if progress:
             print(f"mitsuface: align: metric scale {s:.4f} from {len(rec['stereo_views'])} "

@@ -112,10 +112,17 @@ def test_stereo_pairs_give_the_run_its_metric_scale(capture, template):
     s = ident["scale"]
     assert s is not None and s == rec["scale"] and rec["stereo_views"] == ["front", "left45"]
     assert json.loads((run / "summary.json").read_text())["metric_scale"] == s
-    for view, unscaled in rec["unscaled_poses"].items():   # every pose t → s t
+    for view, unscaled in rec["unscaled_poses"].items():
+        # every pose t → s t + (s_k − s) c̄ (its own stereo depth where its curve counted)
+        k = rec["stereo_views"].index(view) if view in rec["stereo_views"] else None
         cam = Camera.from_json((run / "poses" / f"{view}.json").read_text())
         ref = scaled_camera(Camera.from_json(json.dumps(unscaled)), s)
-        assert np.allclose(cam.t, ref.t) and np.allclose(cam.R, ref.R)
+        if k in rec["used"]:
+            per = rec["views"][k]
+            ref_t = ref.t + (per["s_view"] - s) * np.asarray(per["centroid_m"])
+        else:
+            ref_t = ref.t
+        assert np.allclose(cam.t, ref_t) and np.allclose(cam.R, ref.R)
     # the fitted head has the truth's size: the similarity onto the truth face needs ~no scale
     # (this seed's prior-sized fit is already within 0.3 %; the benchmark has the harder ones)
     truth = np.asarray(load_mesh_file(subj / "truth" / "mesh.ply").vertices, np.float64)

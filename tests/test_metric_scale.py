@@ -54,6 +54,37 @@ def test_a_known_head_scale_is_recovered(stereo_subject):
     assert abs(s_b - 1.05) < 0.006, s_b
 
 
+def test_one_camera_placed_too_far_is_put_back(stereo_subject):
+    """A silhouette fit can put one view's camera too far while the head has the right size;
+    that view's own s_k (not the capture's median) returns it to the true distance."""
+    import cv2
+    from mitsuface.evaluate import load_mesh_file
+    from mitsuface.metric_scale import estimate_stereo_scale, scaled_camera, stereo_view, view_cameras
+    from mitsuface.synth import STEREO_BASELINE_M
+    subj = stereo_subject
+    mesh = load_mesh_file(subj / "truth" / "mesh.ply")
+    truth = json.loads((subj / "truth" / "views.json").read_text())
+    cams = {v: Camera.from_json(truth[v]["camera"]) for v in ("front", "left45")}
+    est = {"front": scaled_camera(cams["front"], 1.03), "left45": cams["left45"]}
+    svs = []
+    for v in ("front", "left45"):
+        p1 = cv2.cvtColor(cv2.imread(str(subj / "capture" / f"{v}.jpg")), cv2.COLOR_BGR2RGB)
+        p2 = cv2.cvtColor(cv2.imread(str(subj / "capture" / f"{v}_stereo.jpg")), cv2.COLOR_BGR2RGB)
+        face = cv2.imread(str(subj / "truth" / f"labels_{v}.png"), cv2.IMREAD_UNCHANGED) != 255
+        svs.append(stereo_view(p1, p2, mesh, est[v], face, STEREO_BASELINE_M, erode_px=3))
+    s, info = estimate_stereo_scale(svs)
+    # the head has its true size here (s = 1); the median of these two views would not know it
+    rec = {"scale": 1.0, "stereo_views": ["front", "left45"], **info,
+           "unscaled_poses": {v: json.loads(c.to_json()) for v, c in est.items()}}
+    new = view_cameras(rec)
+    for v in ("front", "left45"):
+        err_mm = 1e3 * np.linalg.norm(new[v].t - cams[v].t)
+        assert err_mm < 2.0, (v, err_mm, info)
+        assert np.allclose(new[v].R, cams[v].R)
+    # placed 3 % too far: ~18 mm before
+    assert 1e3 * np.linalg.norm(est["front"].t - cams["front"].t) > 15.0
+
+
 def test_no_texture_gives_no_scale():
     from mitsuface.metric_scale import StereoView, estimate_stereo_scale
     flat = np.full((64, 64, 3), 0.5, np.float32)
