@@ -96,7 +96,7 @@ def _parabola_min(x: np.ndarray, c: np.ndarray) -> float:
     return float(x[i])
 
 
-def estimate_stereo_scale(views, scale_range=SCALE_RANGE) -> tuple[float | None, dict]:
+def estimate_stereo_scale(views, scale_range=SCALE_RANGE, scale_from=None) -> tuple[float | None, dict]:
     """Scale s (true / fitted) of one capture from its views, :class:`StereoView` each.
 
     Per view the minimiser s_k of C(s) (coarse grid over ``scale_range``, fine grid around the
@@ -105,9 +105,11 @@ def estimate_stereo_scale(views, scale_range=SCALE_RANGE) -> tuple[float | None,
     each s_k also carries that view's own camera-distance error (the fitted head's shape, not
     its size, sets how far the silhouette fit put each camera: on seed 1 the front camera 2 %
     too far, the 45° ones 0.5 % too near, and s_k follows), which the median of the views
-    averages out as far as it can. Returns ``(s, info)``; s is None when no view counts
-    (info["reason"]). info: per view (in order) ``s_view`` and ``contrast``, the views used,
-    and ``spread`` (max − min of the used s_k).
+    averages out as far as it can. ``scale_from`` (indices, default all) limits which counted
+    views enter that median (the others still get their s_k, for :func:`view_cameras`).
+    Returns ``(s, info)``; s is None when no view of ``scale_from`` counts (info["reason"]).
+    info: per view (in order) ``s_view`` and ``contrast``, the views counted (``used``), those
+    in the median (``scale_used``) and ``spread`` (max − min of their s_k).
     """
     views = list(views)
     lo, hi = scale_range
@@ -126,11 +128,12 @@ def estimate_stereo_scale(views, scale_range=SCALE_RANGE) -> tuple[float | None,
         if v.centroid_m is not None:
             rec["centroid_m"] = [round(float(x), 6) for x in v.centroid_m]
         per.append(rec)
-    info = {"views": per, "used": used, "range": [lo, hi]}
-    if not used:
+    pick = [k for k in used if scale_from is None or k in set(scale_from)]
+    info = {"views": per, "used": used, "scale_used": pick, "range": [lo, hi]}
+    if not pick:
         return None, {**info, "reason": "no view's cost curve has a minimum inside the range "
                                         f"{lo}–{hi} (contrast ≥ {MIN_CONTRAST})"}
-    sk = np.array([per[k]["s_view"] for k in used])
+    sk = np.array([per[k]["s_view"] for k in pick])
     info["spread"] = round(float(sk.max() - sk.min()), 5)
     return float(np.median(sk)), info
 

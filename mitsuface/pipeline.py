@@ -228,6 +228,11 @@ def stereo_baseline(capture: Path) -> float | None:
     return float(b)
 
 
+#: Every view with a stereo pair gets its own stereo depth (view_cameras), also the profiles
+#: placed from a pose prior; only the landmark-placed views enter the median head scale.
+STEREO_DEPTH_ALL_VIEWS = True
+
+
 def _metric_scale(out: Path, capture: Path, t, ident: dict, views, progress: bool) -> dict:
     """Step 4 of :func:`align_capture`: the metric scale s of :mod:`mitsuface.metric_scale` from
     every aligned view with a ``<view>_stereo`` image, applied to the run: ``identity.json``
@@ -255,7 +260,7 @@ def _metric_scale(out: Path, capture: Path, t, ident: dict, views, progress: boo
         # no other view has a pair (its depth map is the least reliable: README, alignment)
         lm_views = {v for v in pairs
                     if json.loads((out / "poses" / f"{v}.info.json").read_text()).get("source") == "landmarks"}
-        if lm_views:
+        if not STEREO_DEPTH_ALL_VIEWS and lm_views:
             pairs = {v: p for v, p in pairs.items() if v in lm_views}
         if not pairs:
             return ident
@@ -283,7 +288,9 @@ def _metric_scale(out: Path, capture: Path, t, ident: dict, views, progress: boo
                 print(f"mitsuface: align: {exc}; not used for the scale", file=sys.stderr)
             except ValueError as exc:       # e.g. not the main image's size
                 print(f"mitsuface: align: '{p2}': {exc}; not used for the scale", file=sys.stderr)
-        s, sinfo = estimate_stereo_scale(sv) if sv else (None, {"reason": "no usable stereo pair"})
+        scale_from = [i for i, v in enumerate(built) if v in lm_views] if lm_views else None
+        s, sinfo = (estimate_stereo_scale(sv, scale_from=scale_from) if sv
+                    else (None, {"reason": "no usable stereo pair"}))
         rec = {"scale": s, "baseline_m": baseline, "stereo_views": built,
                "unreadable": [v for v in pairs if v not in built], **sinfo,
                "unscaled_poses": {v: json.loads(c) for v, c in poses.items()}}

@@ -54,6 +54,19 @@ def test_a_known_head_scale_is_recovered(stereo_subject):
     assert abs(s_b - 1.05) < 0.006, s_b
 
 
+def test_only_the_chosen_views_set_the_head_scale(stereo_subject):
+    """scale_from: profile views placed from a prior get their own s_k (their depth) but do not
+    vote on the head's size."""
+    from mitsuface.metric_scale import estimate_stereo_scale
+    from mitsuface.synth import STEREO_BASELINE_M
+    views = _views(stereo_subject, 1.04, STEREO_BASELINE_M)
+    s, info = estimate_stereo_scale(views, scale_from=[1])
+    assert info["used"] == [0, 1] and info["scale_used"] == [1]
+    assert s == info["views"][1]["s_view"] and "s_view" in info["views"][0]
+    none, info = estimate_stereo_scale(views, scale_from=[])
+    assert none is None and "reason" in info and info["used"] == [0, 1]
+
+
 def test_one_camera_placed_too_far_is_put_back(stereo_subject):
     """A silhouette fit can put one view's camera too far while the head has the right size;
     that view's own s_k (not the capture's median) returns it to the true distance."""
