@@ -317,7 +317,8 @@ def build_parser() -> argparse.ArgumentParser:
                         description="Rigid camera alignment and SH lighting of a capture (§4.1). "
                         "With second images <view>_stereo.jpg and cameras.json \"stereo\": "
                         "{\"baseline_m\": B} (a dual camera; mitsuface synth --stereo) the head "
-                        "and cameras also get their metric scale (identity.json \"scale\").")
+                        "and cameras also get their metric scale (identity.json \"scale\") and each "
+                        "camera its view's stereo depth (metric_scale.json).")
     al.add_argument("capture", help="synthetic subject folder, its capture/, or images + cameras.json")
     al.add_argument("--out", required=True, help="run folder (resumed if unfinished, never overwritten)")
     al.add_argument("--template", default="makehuman")
