@@ -126,7 +126,13 @@ def cmd_evaluate(args) -> int:
                 print(json.dumps({"alignment": run}, indent=2))
                 return 0
             for v, r in run["views"].items():
-                print(f"{v}: rotation {r['rotation_error_deg']:.2f} deg, translation {r['translation_error_mm']:.1f} mm, camera centre {r['position_error_mm']:.1f} mm")
+                line = (f"{v}: rotation {r['rotation_error_deg']:.2f} deg, translation "
+                        f"{r['translation_error_mm']:.1f} mm, camera centre {r['position_error_mm']:.1f} mm")
+                if "translation_error_mm_head_aligned" in r:
+                    line += (f"; relative to the fitted head {r['rotation_error_deg_head_aligned']:.2f} deg, "
+                             f"{r['translation_error_mm_head_aligned']:.1f} mm, "
+                             f"{r['position_error_mm_head_aligned']:.1f} mm")
+                print(line)
             return 0
     res = evaluate_cli(args.pred, truth, pred_albedo=args.pred_albedo,
                        pred_landmarks=args.pred_landmarks, heatmap_png=args.heatmap)

@@ -173,8 +173,16 @@ def test_pose_errors_against_truth(capture):
         assert ev[view]["translation_error_mm"] <= 40.0, ev[view]
         # camera-centre error ≈ rotation error × 0.5–0.6 m distance (rotation about the head)
         assert ev[view]["position_error_mm"] <= 100.0, ev[view]
-
-
+    # the text report gives both frames, with the numbers evaluate_run computed
+    res = subprocess.run([sys.executable, "-m", "mitsuface", "evaluate", "--run", str(run),
+                          "--truth", str(subj)], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    lines = {ln.split(":")[0]: ln for ln in res.stdout.splitlines()}
+    for view in ("front", "left45"):
+        r = ev[view]
+        assert f"translation {r['translation_error_mm']:.1f} mm" in lines[view]
+        assert (f"relative to the fitted head {r['rotation_error_deg_head_aligned']:.2f} deg, "
+                f"{r['translation_error_mm_head_aligned']:.1f} mm") in lines[view]
 
 
 def test_own_view_texture_keeps_the_pose_true_texture_corrects_it(template):
