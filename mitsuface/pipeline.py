@@ -128,7 +128,7 @@ def demo(out="runs/demo", size=384, spp=32, template="makehuman", refine=True):
 
     Refinement: :data:`~mitsuface.refine_run.DEMO_SUBJECT` synthesized into ``RUN/subject``,
     :func:`~mitsuface.refine_run.refine_capture` with :data:`~mitsuface.refine_run.DEMO_CONFIG`
-    into ``RUN/refine``, and :func:`~mitsuface.refine_run.refine_report` → ``RUN/report.html``
+    (a stage config TOML) into ``RUN/refine``, and :func:`~mitsuface.refine_run.refine_report` → ``RUN/report.html``
     (before/after scan-to-mesh error maps from front and side, the numbers, the renders).
     Never overwrites: if ``out`` exists and is not empty, results go to ``out-2``, ``out-3``...
     Returns the run folder.
@@ -157,7 +157,7 @@ def demo(out="runs/demo", size=384, spp=32, template="makehuman", refine=True):
         t1 = time.time()
         d = DEMO_SUBJECT
         synthesize(d["seed"], run / "subject", views=d["views"], size=d["size"], spp=d["spp"],
-                   progress=False)
+                   stereo=d.get("stereo", False), progress=False)
         refine_capture(run / "subject", run / "refine", DEMO_CONFIG)
         numbers = refine_report(run / "refine", run / "subject", run / "report.html",
                                 title=f"mitsuface refine: synthetic subject {d['seed']}")

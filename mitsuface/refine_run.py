@@ -784,8 +784,12 @@ Scan-to-mesh error (mm, face crop, truth points to the mesh; <code>mitsuface eva
     return numbers
 
 
-#: `make demo`'s refinement: one small synthetic subject (a seed not used in development or in
-#: benchmarks/refine.py), three views, two outer iterations; a few minutes on 2 cores at most.
-DEMO_SUBJECT = {"seed": 31, "size": 256, "spp": 16, "views": ("front", "left45", "right45")}
-DEMO_CONFIG = RefineConfig(outer=2, iters=10, size=160, spp=4, texture_size=512,
-                           views=DEMO_SUBJECT["views"], render_spp=8, realign_iters=1)
+#: `make demo`'s refinement: one synthetic subject (a seed not used in development or in
+#: benchmarks/refine.py) at 512 px with its dual-camera second images (metric scale and per-view
+#: stereo depth, :mod:`mitsuface.metric_scale`), three views, refined with the preset measured
+#: best on held-out subjects, ``scenes/refine_xview.toml`` (README: geometry refinement); about
+#: 2 minutes on 2 cores. (Before 2026-12-13: 256 px, no stereo, the paper's loss set at 160 px,
+#: 2 × 10 steps, which made this subject worse: 0.6185 → 0.6494 mm.)
+DEMO_SUBJECT = {"seed": 31, "size": 512, "spp": 16, "views": ("front", "left45", "right45"),
+                "stereo": True}
+DEMO_CONFIG = DEFAULT_CONFIG.with_name("refine_xview.toml")
