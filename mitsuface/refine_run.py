@@ -78,7 +78,9 @@ class RefineConfig:
     (:func:`mitsuface.resolve_intersections.resolve_intersections`; its counts before and after
     go to ``history.json`` as ``repair``); xview_pairs: the L_xview pairs "src->dst" (e.g.
     ``["front->left45"]``; empty = every neighbour pair of :data:`mitsuface.cross_view.PAIRS`;
-    used only when [weights] xview > 0); regularize_to: the mesh L_edge and L_laplace compare
+    used only when [weights] xview > 0); xview_pnp: before the L_xview terms, re-place every
+    other view's camera by PnP on the front view's L_xview correspondences (:func:`xview_pnp`;
+    the cameras of L_xview's triangulation only); regularize_to: the mesh L_edge and L_laplace compare
     v with in outer iteration k — "outer" = v^k, the mesh that iteration starts from (each outer
     iteration may deform the head as far again), "start" = v⁰, the landmark-fitted start (the
     regularizers bound the total deformation); weights: {Weights field: value} (from the paper names L_photo, L_sem, L_edge,
@@ -103,6 +105,7 @@ class RefineConfig:
     sem_exclude: tuple = ()
     sem_edges: str = "all"
     xview_pairs: tuple = ()
+    xview_pnp: bool = False
     front_first: bool = True
     resolve_intersections: bool = True
     regularize_to: str = "outer"
@@ -123,7 +126,7 @@ _TABLES = {
     "run": {"outer": int, "iters": int, "size": int, "spp": int, "texture_size": int,
             "views": list, "front": str, "seed": int, "template": str, "render_spp": int,
             "sem_band_px": float, "sem_exclude": list, "sem_edges": str,
-            "xview_pairs": list, "front_first": bool,
+            "xview_pairs": list, "xview_pnp": bool, "front_first": bool,
             "resolve_intersections": bool, "regularize_to": str},
     "align": {"realign_iters": int, "dense_align": bool},
     "ablation": {"warp": bool, "sem": bool, "front_only": bool},
@@ -394,6 +397,52 @@ def prepare_view(t, mesh: Mesh, photo: _Photo, cam_full: Camera, cfg: RefineConf
             "seg_render": seg_render, "info": info}
 
 
+#: :func:`xview_pnp`: RANSAC reprojection threshold (px at 512 px), the least inlier fraction and
+#: the largest rotation change (degrees) for the new camera to be taken.
+XVIEW_PNP_PX, XVIEW_PNP_MIN_INLIERS, XVIEW_PNP_MAX_DEG = 2.0, 0.4, 5.0
+
+
+def xview_pnp(mesh: Mesh, front: str, small: dict, texture_size: int) -> tuple:
+    """Camera of every view d ≠ ``front`` re-placed from the front photo's texture: the L_xview
+    correspondences front → d (:func:`mitsuface.cross_view.pair_terms`: surface points of v^k
+    where photo front's texture lands, and the pixels of photo d the flow matches them to) give
+    2-D/3-D pairs; OpenCV PnP (RANSAC, started from the current camera) solves camera d. Taken
+    when at least :data:`XVIEW_PNP_MIN_INLIERS` of the pairs are inliers and the rotation moves
+    by at most :data:`XVIEW_PNP_MAX_DEG`. small: {view: (photo, camera, face mask)} at the
+    refinement size. Returns ``(small with the new cameras, info per view)``."""
+    import cv2
+    from mitsuface.cross_view import pair_terms
+    out, info = dict(small), {}
+    if front not in small:
+        return out, info
+    img_f, cam_f, _ = small[front]
+    V, F = np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces)
+    for d, (img_d, cam_d, face_d) in small.items():
+        if d == front:
+            continue
+        pr = pair_terms(mesh, img_f, cam_f, img_d, cam_d, face_d, texture_size)
+        sm = pr.samples
+        if len(sm.face) < 50:
+            info[d] = {"taken": False, "reason": f"{len(sm.face)} pairs"}
+            continue
+        X = (V[F[sm.face]] * np.asarray(sm.bary, np.float64)[:, :, None]).sum(1)
+        r0, _ = cv2.Rodrigues(cam_d.R)
+        ok, rvec, tvec, inl = cv2.solvePnPRansac(
+            X, pr.target_k.astype(np.float64), cam_d.K, None, r0.copy(),
+            cam_d.t.reshape(3, 1).copy(), useExtrinsicGuess=True, iterationsCount=200,
+            reprojectionError=XVIEW_PNP_PX * cam_d.width / 512.0)
+        frac = 0.0 if inl is None else len(inl) / len(X)
+        R = cv2.Rodrigues(rvec)[0] if ok else cam_d.R
+        dr = float(np.degrees(np.arccos(np.clip((np.trace(R @ cam_d.R.T) - 1) / 2, -1, 1))))
+        taken = bool(ok and frac >= XVIEW_PNP_MIN_INLIERS and dr <= XVIEW_PNP_MAX_DEG)
+        info[d] = {"taken": taken, "pairs": int(len(X)), "inliers": round(frac, 3),
+                   "rotation_change_deg": round(dr, 3),
+                   "translation_change_mm": round(float(1e3 * np.linalg.norm(tvec.ravel() - cam_d.t)), 2)}
+        if taken:
+            out[d] = (img_d, Camera(cam_d.K, cam_d.width, cam_d.height, R, tvec.ravel()), face_d)
+    return out, info
+
+
 def _with_xview(mesh: Mesh, used, rviews, small, cfg, progress: bool, k: int):
     """The views of refine_k with their L_xview terms (:mod:`mitsuface.cross_view`): for every
     pair (j → d) of ``cfg.xview_pairs`` (empty: each used view j and its used neighbours d of
@@ -601,7 +650,11 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
                 small[v] = (img, cam, seg > 0)
             xview_info = None
             if weights_of(cfg).xview > 0 and len(used) > 1:
-                rviews, xview_info = _with_xview(mesh, used, rviews, small, cfg, progress, k)
+                xsmall, pnp_info = (xview_pnp(mesh, cfg.front, small, cfg.texture_size)
+                                    if cfg.xview_pnp else (small, None))
+                rviews, xview_info = _with_xview(mesh, used, rviews, xsmall, cfg, progress, k)
+                if pnp_info is not None:
+                    xview_info = {**xview_info, "pnp": pnp_info}
             t1 = time.perf_counter()
             res = refine_views(mesh, rviews, cfg.iters, weights_of(cfg), spp=cfg.spp,
                                seed=cfg.seed + 100000 * k, camera_fixed=used.index(cfg.front)

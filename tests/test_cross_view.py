@@ -104,3 +104,35 @@ def test_refine_views_with_xview_moves_the_plane_to_the_true_depth():
     # off (xview = 0) the same views leave the plane where it was
     still = refine_views(start, views, 5, Weights(photo=0.0, sem=0.0, lr=2e-4))
     assert np.abs(still.mesh.vertices - start.vertices).max() == 0.0
+
+
+def test_xview_pnp_puts_a_turned_camera_back():
+    """A curved speckled surface seen from −20° and +20°; the +20° camera is placed 2° too far
+    round. PnP on the front photo's L_xview correspondences (exact geometry) puts it back."""
+    from mitsuface.refine_run import render_view, xview_pnp
+    tex = speckle()
+    m = grid_plane(n=32)
+    V = m.vertices.copy()
+    V[:, 2] = -3.0 * (V[:, 0] ** 2 + V[:, 1] ** 2)           # a bowl, 19 mm deep at the corners
+    surf = m.with_vertices(V.astype(np.float32))
+
+    def cam(y):
+        r = np.radians(y)
+        return Camera.look_at((0.5 * np.sin(r), 0.0, 0.5 * np.cos(r)), (0, 0, 0), fov_deg=22.0,
+                              width=192, height=192)
+    truth = {"front": cam(-20.0), "side": cam(20.0)}
+    photos = {v: render_view(surf, tex, c, spp=16) for v, c in truth.items()}
+    face = {v: render_view(surf, np.ones_like(tex), c, spp=4).mean(-1) > 0.5 for v, c in truth.items()}
+    wrong = cam(22.0)
+    small = {"front": (photos["front"], truth["front"], face["front"]),
+             "side": (photos["side"], wrong, face["side"])}
+
+    def err(c):
+        R = c.R @ truth["side"].R.T
+        return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
+    assert err(wrong) > 1.9
+    out, info = xview_pnp(surf, "front", small, 512)
+    assert info["side"]["taken"], info
+    assert err(out["side"][1]) < 0.3, (err(out["side"][1]), info)
+    assert 1e3 * np.linalg.norm(out["side"][1].center - truth["side"].center) < 3.0, info
+    assert out["front"][1] is truth["front"]                  # the front camera is the gauge
