@@ -409,7 +409,12 @@ def xview_pnp(mesh: Mesh, front: str, small: dict, texture_size: int) -> tuple:
     2-D/3-D pairs; OpenCV PnP (RANSAC, started from the current camera) solves camera d. Taken
     when at least :data:`XVIEW_PNP_MIN_INLIERS` of the pairs are inliers and the rotation moves
     by at most :data:`XVIEW_PNP_MAX_DEG`. small: {view: (photo, camera, face mask)} at the
-    refinement size. Returns ``(small with the new cameras, info per view)``."""
+    refinement size. Returns ``(small with the new cameras, info per view)``.
+
+    Measured (development seeds 21–25, ``scenes/refine_xview.toml``,
+    benchmarks/results/refine_stereo_dev_xview_pnp.json): worse than the aligned cameras on 4 of
+    5 subjects (median change −15.6 % vs −18.4 % L_xview alone): the 2-D/3-D pairs sit on the
+    start mesh, whose error they carry; hence off by default."""
     import cv2
     from mitsuface.cross_view import pair_terms
     out, info = dict(small), {}
