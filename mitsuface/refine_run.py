@@ -412,8 +412,8 @@ def xview_pnp(mesh: Mesh, front: str, small: dict, texture_size: int) -> tuple:
     refinement size. Returns ``(small with the new cameras, info per view)``.
 
     Measured (development seeds 21–25, ``scenes/refine_xview.toml``,
-    benchmarks/results/refine_stereo_dev_xview_pnp.json): worse than the aligned cameras on 4 of
-    5 subjects (median change −15.6 % vs −18.4 % L_xview alone): the 2-D/3-D pairs sit on the
+    benchmarks/results/refine_stereo_dev_xview_pnp.json): worse than the aligned cameras on 3 of
+    5 subjects with L_xview alone (median change −15.6 % vs −18.4 %), 4 of 5 with the full preset: the 2-D/3-D pairs sit on the
     start mesh, whose error they carry; hence off by default."""
     import cv2
     from mitsuface.cross_view import pair_terms
