@@ -131,7 +131,8 @@ def estimate_stereo_scale(views, scale_range=SCALE_RANGE, scale_from=None) -> tu
     pick = [k for k in used if scale_from is None or k in set(scale_from)]
     info = {"views": per, "used": used, "scale_used": pick, "range": [lo, hi]}
     if not pick:
-        return None, {**info, "reason": "no view's cost curve has a minimum inside the range "
+        which = "view's" if scale_from is None else "scale view's"
+        return None, {**info, "reason": f"no {which} cost curve has a minimum inside the range "
                                         f"{lo}–{hi} (contrast ≥ {MIN_CONTRAST})"}
     sk = np.array([per[k]["s_view"] for k in pick])
     info["spread"] = round(float(sk.max() - sk.min()), 5)

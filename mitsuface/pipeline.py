@@ -238,8 +238,8 @@ def _metric_scale(out: Path, capture: Path, t, ident: dict, views, progress: boo
     every aligned view with a ``<view>_stereo`` image, applied to the run: ``identity.json``
     gets ``"scale": s`` (the fitted head is s × template shape, :func:`fitted_head`) and every
     pose t → s t, moved further along its face's ray to the depth that view's own stereo scale
-    s_k shows where its cost curve counted (:func:`mitsuface.metric_scale.view_cameras`). Idempotent and resumable: s and the unscaled poses go to
-    ``metric_scale.json`` first, the poses are rewritten from there, ``identity.json`` last.
+    s_k shows where its cost curve counted (:func:`mitsuface.metric_scale.view_cameras`).
+    Idempotent and resumable: s and the unscaled poses go to ``metric_scale.json`` first, the poses are rewritten from there, ``identity.json`` last.
     Without stereo images or baseline the run is left as it is (``"scale"`` absent)."""
     from mitsuface.camera import Camera
     from mitsuface.detect_landmarks import load_rgb8
@@ -256,8 +256,9 @@ def _metric_scale(out: Path, capture: Path, t, ident: dict, views, progress: boo
             second = [p for p in folder.glob(f"{v}_stereo.*") if p.suffix.lower() in (".jpg", ".jpeg", ".png")]
             if second:
                 pairs[v] = second[0]
-        # the views placed from their landmarks; a profile placed from a pose prior only when
-        # no other view has a pair (its depth map is the least reliable: README, alignment)
+        # s from the views placed by their landmarks (a profile placed from a pose prior has the
+        # least reliable depth map: README, alignment) unless none has a pair; every counted view
+        # gets its own depth (STEREO_DEPTH_ALL_VIEWS)
         lm_views = {v for v in pairs
                     if json.loads((out / "poses" / f"{v}.info.json").read_text()).get("source") == "landmarks"}
         if not STEREO_DEPTH_ALL_VIEWS and lm_views:

@@ -80,8 +80,8 @@ class RefineConfig:
     ``["front->left45"]``; empty = every neighbour pair of :data:`mitsuface.cross_view.PAIRS`;
     used only when [weights] xview > 0); xview_pnp: before the L_xview terms, re-place every
     other view's camera by PnP on the front view's L_xview correspondences (:func:`xview_pnp`;
-    the cameras of L_xview's triangulation only); regularize_to: the mesh L_edge and L_laplace compare
-    v with in outer iteration k — "outer" = v^k, the mesh that iteration starts from (each outer
+    the cameras of L_xview's triangulation only); regularize_to: the mesh L_edge and L_laplace
+    compare v with in outer iteration k — "outer" = v^k, the mesh that iteration starts from (each outer
     iteration may deform the head as far again), "start" = v⁰, the landmark-fitted start (the
     regularizers bound the total deformation); weights: {Weights field: value} (from the paper names L_photo, L_sem, L_edge,
     L_laplace, plus lr and the other :class:`~mitsuface.refine_geometry.Weights` fields);
@@ -413,8 +413,8 @@ def xview_pnp(mesh: Mesh, front: str, small: dict, texture_size: int) -> tuple:
 
     Measured (development seeds 21–25, ``scenes/refine_xview.toml``,
     benchmarks/results/refine_stereo_dev_xview_pnp.json): worse than the aligned cameras on 3 of
-    5 subjects with L_xview alone (median change −15.6 % vs −18.4 %), 4 of 5 with the full preset: the 2-D/3-D pairs sit on the
-    start mesh, whose error they carry; hence off by default."""
+    5 subjects with L_xview alone (median change −15.6 % vs −18.4 %), 4 of 5 with the full
+    preset: the 2-D/3-D pairs sit on the start mesh, whose error they carry; hence off."""
     import cv2
     from mitsuface.cross_view import pair_terms
     out, info = dict(small), {}
