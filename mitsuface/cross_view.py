@@ -137,16 +137,45 @@ def texture_flow(a: np.ndarray, b: np.ndarray) -> tuple:
     return fw, ok
 
 
+#: Clamped-cosine convolution of order-2 SH (irradiance E = Σ Â_l c_lm Y_lm(n)).
+_SH_IRRADIANCE = np.array([np.pi] + [2 * np.pi / 3] * 3 + [np.pi / 4] * 5)
+
+
+def relight_ratio(mesh: Mesh, rc: dict, sh_from: np.ndarray, sh_to: np.ndarray) -> np.ndarray:
+    """(H, W, 3) E_to(n) / E_from(n) at the hit pixels of ``rc`` (:func:`mitsuface.render.raycast`
+    of ``mesh``; 1 elsewhere): n the interpolated vertex normal, E the diffuse irradiance of the
+    head-frame SH coefficients ``sh_from`` / ``sh_to`` (9, 3) (no shadowing). Multiplying photo
+    j's projected texture by it re-lights it from view j's lighting to view k's (the light stays in
+    the world while the head turns), so only the albedo pattern is left for the flow to match."""
+    from mitsuface.scene import vertex_normals
+    from mitsuface.sh import sh_basis
+    hit = rc["mask"]
+    out = np.ones(hit.shape + (3,), np.float64)
+    if not hit.any():
+        return out
+    vn = vertex_normals(np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces))
+    f = np.asarray(mesh.faces)[rc["face_id"][hit]]
+    n = (vn[f] * rc["bary"][hit][:, :, None]).sum(1)
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    B = sh_basis(n) * _SH_IRRADIANCE
+    e_from, e_to = B @ np.asarray(sh_from, np.float64), B @ np.asarray(sh_to, np.float64)
+    floor = 1e-3 * max(float(np.abs(e_from).max()), 1e-12)
+    out[hit] = np.maximum(e_to, 0.0) / np.maximum(e_from, floor)
+    return out
+
+
 def pair_terms(mesh: Mesh, photo_j: np.ndarray, cam_j: Camera, photo_k: np.ndarray,
                cam_k: Camera, face_k: np.ndarray, texture_size: int, stride: int = 2,
                spp: int = 16, texture_j: np.ndarray | None = None,
-               src: str = "j", dst: str = "k") -> XViewPair:
+               src: str = "j", dst: str = "k", relight=None) -> XViewPair:
     """The L_xview samples and targets of the pair (j → k) on v^k = ``mesh`` (module docstring).
 
     photo_j, photo_k: (h, w, 3) float32 linear RGB at the cameras' size; cam_j, cam_k: the
     views' cameras (same frame as ``mesh``); face_k: (h, w) bool, not background in photo k's
     segmentation; texture_size: T of T'_j; stride: every stride-th pixel row and column is a
-    sample; texture_j: T'_j if already projected (it only depends on photo j, v^k and cam_j).
+    sample; texture_j: T'_j if already projected (it only depends on photo j, v^k and cam_j);
+    relight: None or (sh_j, sh_k) head-frame SH (9, 3) of the two views: the render of T'_j is
+    re-lit from j's lighting to k's (:func:`relight_ratio`) before the flow.
     """
     import cv2
     from mitsuface.project_photons import project_photons
@@ -157,6 +186,8 @@ def pair_terms(mesh: Mesh, photo_j: np.ndarray, cam_j: Camera, photo_k: np.ndarr
         texture_j, _ = project_photons(photo_j, mesh, cam_j, texture_size)
     img = render_view(mesh, texture_j, cam_k, spp)
     rc = raycast(mesh, cam_k)
+    if relight is not None:
+        img = (img * relight_ratio(mesh, rc, relight[0], relight[1])).astype(np.float32)
     s = CONTRAST_SIGMA_PX * cam_k.width / 512.0
     ma = rc["mask"]
     mb = np.asarray(face_k, bool)

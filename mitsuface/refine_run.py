@@ -80,7 +80,9 @@ class RefineConfig:
     ``["front->left45"]``; empty = every neighbour pair of :data:`mitsuface.cross_view.PAIRS`;
     used only when [weights] xview > 0); xview_pnp: before the L_xview terms, re-place every
     other view's camera by PnP on the front view's L_xview correspondences (:func:`xview_pnp`;
-    the cameras of L_xview's triangulation only); regularize_to: the mesh L_edge and L_laplace
+    the cameras of L_xview's triangulation only); xview_relight: re-light each projected photo
+    from its view's SH lighting (``align/lighting.json``) to the destination view's before the
+    L_xview flow (:func:`mitsuface.cross_view.relight_ratio`); regularize_to: the mesh L_edge and L_laplace
     compare v with in outer iteration k — "outer" = v^k, the mesh that iteration starts from (each outer
     iteration may deform the head as far again), "start" = v⁰, the landmark-fitted start (the
     regularizers bound the total deformation); weights: {Weights field: value} (from the paper names L_photo, L_sem, L_edge,
@@ -106,6 +108,7 @@ class RefineConfig:
     sem_edges: str = "all"
     xview_pairs: tuple = ()
     xview_pnp: bool = False
+    xview_relight: bool = False
     front_first: bool = True
     resolve_intersections: bool = True
     regularize_to: str = "outer"
@@ -126,7 +129,7 @@ _TABLES = {
     "run": {"outer": int, "iters": int, "size": int, "spp": int, "texture_size": int,
             "views": list, "front": str, "seed": int, "template": str, "render_spp": int,
             "sem_band_px": float, "sem_exclude": list, "sem_edges": str,
-            "xview_pairs": list, "xview_pnp": bool, "front_first": bool,
+            "xview_pairs": list, "xview_pnp": bool, "xview_relight": bool, "front_first": bool,
             "resolve_intersections": bool, "regularize_to": str},
     "align": {"realign_iters": int, "dense_align": bool},
     "ablation": {"warp": bool, "sem": bool, "front_only": bool},
@@ -448,7 +451,19 @@ def xview_pnp(mesh: Mesh, front: str, small: dict, texture_size: int) -> tuple:
     return out, info
 
 
-def _with_xview(mesh: Mesh, used, rviews, small, cfg, progress: bool, k: int):
+def view_lighting(align_dir: Path, cams: dict) -> dict | None:
+    """{view: (9, 3) head-frame SH} from ``align_dir/lighting.json`` (world SH, each view's head
+    yaw from its camera, :func:`mitsuface.estimate_lighting.head_rotation`), None without it."""
+    from mitsuface.align_rigid import head_yaw_from_camera
+    from mitsuface.estimate_lighting import head_rotation
+    f = Path(align_dir) / "lighting.json"
+    if not f.is_file():
+        return None
+    world = np.asarray(json.loads(f.read_text())["sh_world"], np.float64)
+    return {v: head_rotation(head_yaw_from_camera(c)) @ world for v, c in cams.items()}
+
+
+def _with_xview(mesh: Mesh, used, rviews, small, cfg, progress: bool, k: int, light=None):
     """The views of refine_k with their L_xview terms (:mod:`mitsuface.cross_view`): for every
     pair (j → d) of ``cfg.xview_pairs`` (empty: each used view j and its used neighbours d of
     :data:`~mitsuface.cross_view.PAIRS`) photo j projected onto v^k and seen from camera d; the
@@ -470,7 +485,8 @@ def _with_xview(mesh: Mesh, used, rviews, small, cfg, progress: bool, k: int):
         if j not in tex:
             tex[j] = project_photons(img_j, mesh, cam_j, cfg.texture_size)[0]
         pr = pair_terms(mesh, img_j, cam_j, img_d, cam_d, face_d, cfg.texture_size,
-                        texture_j=tex[j], src=j, dst=d)
+                        texture_j=tex[j], src=j, dst=d,
+                        relight=None if light is None else (light[j], light[d]))
         if len(pr.samples.face):
             terms[d].append(pr.term())
         info[f"{j}->{d}"] = {**pr.info, "seconds": round(time.perf_counter() - t0, 2)}
@@ -657,7 +673,10 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
             if weights_of(cfg).xview > 0 and len(used) > 1:
                 xsmall, pnp_info = (xview_pnp(mesh, cfg.front, small, cfg.texture_size)
                                     if cfg.xview_pnp else (small, None))
-                rviews, xview_info = _with_xview(mesh, used, rviews, xsmall, cfg, progress, k)
+                light = (view_lighting(align_dir, {v: xsmall[v][1] for v in used})
+                         if cfg.xview_relight else None)
+                rviews, xview_info = _with_xview(mesh, used, rviews, xsmall, cfg, progress, k,
+                                                 light)
                 if pnp_info is not None:
                     xview_info = {**xview_info, "pnp": pnp_info}
             t1 = time.perf_counter()

@@ -136,3 +136,31 @@ def test_xview_pnp_puts_a_turned_camera_back():
     assert err(out["side"][1]) < 0.3, (err(out["side"][1]), info)
     assert 1e3 * np.linalg.norm(out["side"][1].center - truth["side"].center) < 3.0, info
     assert out["front"][1] is truth["front"]                  # the front camera is the gauge
+
+
+def test_relight_ratio_matches_the_renderer():
+    """A white dome rendered under two SH lightings (Mitsuba path tracer): the ratio of the
+    renders is relight_ratio's E_to / E_from of the dome's normals."""
+    from mitsuface.cross_view import relight_ratio
+    from mitsuface.estimate_lighting import head_rotation
+    from mitsuface.render import raycast, render
+    from mitsuface.types import LightingSH
+    m = grid_plane(n=40)
+    V = m.vertices.copy()
+    V[:, 2] = -3.0 * (V[:, 0] ** 2 + V[:, 1] ** 2)
+    dome = m.with_vertices(V.astype(np.float32))
+    cam = Camera.look_at((0.0, 0.0, 0.5), (0, 0, 0), fov_deg=22.0, width=96, height=96)
+    a = np.zeros((9, 3), np.float32)
+    a[0], a[2], a[3] = 0.8, 0.15, 0.1                       # ambient + a light from +z and +x
+    b = (head_rotation(60.0) @ a).astype(np.float32)          # the head turned 60°
+    white = np.ones((64, 64, 3), np.float32)
+    ia = render(dome, white, cam, LightingSH(a), spp=256)
+    ib = render(dome, white, cam, LightingSH(b), spp=256)
+    rc = raycast(dome, cam)
+    inner = rc["mask"] & (np.hypot(*np.meshgrid(np.arange(96) - 47.5, np.arange(96) - 47.5)) < 30)
+    want = (ib / np.maximum(ia, 1e-6))[inner].mean(-1)
+    got = relight_ratio(dome, rc, a, b)[inner].mean(-1)
+    assert np.ptp(got) > 0.1                                  # the ratio varies over the dome
+    assert np.median(np.abs(got / want - 1)) < 0.03, (np.median(got), np.median(want))
+    assert np.allclose(relight_ratio(dome, rc, a, a)[rc["mask"]], 1.0)
+    assert (relight_ratio(dome, rc, a, b)[~rc["mask"]] == 1.0).all()
