@@ -146,7 +146,9 @@ def relight_ratio(mesh: Mesh, rc: dict, sh_from: np.ndarray, sh_to: np.ndarray) 
     of ``mesh``; 1 elsewhere): n the interpolated vertex normal, E the diffuse irradiance of the
     head-frame SH coefficients ``sh_from`` / ``sh_to`` (9, 3) (no shadowing). Multiplying photo
     j's projected texture by it re-lights it from view j's lighting to view k's (the light stays in
-    the world while the head turns), so only the albedo pattern is left for the flow to match."""
+    the world while the head turns), so only the albedo pattern is left for the flow to match.
+    Measured in the refinement (``[run] xview_relight``, README): no better on the development
+    seeds, so off by default."""
     from mitsuface.scene import vertex_normals
     from mitsuface.sh import sh_basis
     hit = rc["mask"]
