@@ -301,11 +301,17 @@ def _metric_scale(out: Path, capture: Path, t, ident: dict, views, progress: boo
         print(f"mitsuface: align: no metric scale ({rec.get('reason')}); the head keeps the "
               "template prior's size", file=sys.stderr)
     else:
+        moved = {}
         for v, cam in view_cameras(rec).items():
             _write_json_atomic(out / "poses" / f"{v}.json", json.loads(cam.to_json()))
+            plain = s * np.asarray(rec["unscaled_poses"][v]["t"], np.float64)
+            moved[v] = round(float(1e3 * np.linalg.norm(cam.t - plain)), 2)
         if progress:
-            print(f"mitsuface: align: metric scale {s:.4f} from {len(rec['stereo_views'])} "
-                  f"stereo pair(s)", file=sys.stderr)
+            own = ", ".join(f"{v} {mm:.1f} mm" for v, mm in moved.items() if mm > 0)
+            n = len(rec.get("scale_used", rec.get("used", [])))
+            print(f"mitsuface: align: metric scale {s:.4f} from {n} stereo pair(s)"
+                  + (f"; own stereo depth moved {own}" if own else ""), file=sys.stderr)
+        _write_json_atomic(pending, {**rec, "own_depth_moved_mm": moved})
     ident = {**ident, "scale": s, "scale_method": "mitsuface.metric_scale (dual-camera disparity)"}
     _write_json_atomic(out / "identity.json", ident)
     return ident
@@ -580,6 +586,9 @@ def align_capture(capture, out, template="makehuman", iters=0, refine="none", pr
     summary = {"capture": str(capture), "template": t.name, "views": sorted(views),
                "messages": messages, "segmentation": seg is not None,
                "metric_scale": ident.get("scale") if ident is not None else None,
+               "stereo_depth_moved_mm": (json.loads((out / "metric_scale.json").read_text())
+                                         .get("own_depth_moved_mm")
+                                         if (out / "metric_scale.json").is_file() else None),
                "seconds": round(time.time() - t0, 2)}
     _write_json_atomic(out / "summary.json", summary)
     return summary

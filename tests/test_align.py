@@ -123,6 +123,8 @@ def test_stereo_pairs_give_the_run_its_metric_scale(capture, template):
         else:
             ref_t = ref.t
         assert np.allclose(cam.t, ref_t) and np.allclose(cam.R, ref.R)
+        moved = json.loads((run / "summary.json").read_text())["stereo_depth_moved_mm"][view]
+        assert abs(moved - 1e3 * np.linalg.norm(ref_t - ref.t)) < 0.01
     # the fitted head has the truth's size: the similarity onto the truth face needs ~no scale
     # (this seed's prior-sized fit is already within 0.3 %; the benchmark has the harder ones)
     truth = np.asarray(load_mesh_file(subj / "truth" / "mesh.ply").vertices, np.float64)
