@@ -119,14 +119,30 @@ def local_contrast(img: np.ndarray, mask: np.ndarray, sigma: float) -> np.ndarra
     return np.nan_to_num(np.where(m, d / (s + eps), 0)).astype(np.float32)
 
 
-def texture_flow(a: np.ndarray, b: np.ndarray) -> tuple:
-    """DIS optical flow (OpenCV, medium preset) from image ``a`` to ``b`` ((H, W) float32 local
-    contrast), with a forward–backward check. Returns ``(g (H, W, 2) float32 px, b(p + g(p)) ≈
-    a(p), ok (H, W) bool)``."""
+#: DIS settings of :func:`texture_flow`: "medium" = OpenCV's medium preset; "fine" = that preset
+#: down to the finest scale, 8 px patches every 2 px, 50 gradient-descent and 10 variational
+#: iterations. On seeds 21–22 (truth cameras, start mesh; README) "fine" triangulates the depth
+#: change with median errors 0.197 / 0.182 / 0.262 / 0.242 mm against 0.209 / 0.182 / 0.283 /
+#: 0.286 mm ("medium"), from fewer samples (its forward–backward check passes fewer).
+FLOW_SETTINGS = ("medium", "fine")
+
+
+def texture_flow(a: np.ndarray, b: np.ndarray, settings: str = "medium") -> tuple:
+    """DIS optical flow (OpenCV; :data:`FLOW_SETTINGS`) from image ``a`` to ``b`` ((H, W) float32
+    local contrast), with a forward–backward check. Returns ``(g (H, W, 2) float32 px,
+    b(p + g(p)) ≈ a(p), ok (H, W) bool)``."""
     import cv2
+    if settings not in FLOW_SETTINGS:
+        raise ValueError(f"texture_flow(): settings {settings!r} not in {FLOW_SETTINGS}")
     to8 = lambda x: np.clip(x * 40.0 + 128.0, 0, 255).astype(np.uint8)  # noqa: E731
     A, B = to8(a), to8(b)
     dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+    if settings == "fine":
+        dis.setFinestScale(0)
+        dis.setPatchSize(8)
+        dis.setPatchStride(2)
+        dis.setGradientDescentIterations(50)
+        dis.setVariationalRefinementIterations(10)
     fw = dis.calc(A, B, None)
     bw = dis.calc(B, A, None)
     h, w = a.shape
@@ -169,7 +185,7 @@ def relight_ratio(mesh: Mesh, rc: dict, sh_from: np.ndarray, sh_to: np.ndarray) 
 def pair_terms(mesh: Mesh, photo_j: np.ndarray, cam_j: Camera, photo_k: np.ndarray,
                cam_k: Camera, face_k: np.ndarray, texture_size: int, stride: int = 2,
                spp: int = 16, texture_j: np.ndarray | None = None,
-               src: str = "j", dst: str = "k", relight=None) -> XViewPair:
+               src: str = "j", dst: str = "k", relight=None, flow: str = "medium") -> XViewPair:
     """The L_xview samples and targets of the pair (j → k) on v^k = ``mesh`` (module docstring).
 
     photo_j, photo_k: (h, w, 3) float32 linear RGB at the cameras' size; cam_j, cam_k: the
@@ -177,7 +193,8 @@ def pair_terms(mesh: Mesh, photo_j: np.ndarray, cam_j: Camera, photo_k: np.ndarr
     segmentation; texture_size: T of T'_j; stride: every stride-th pixel row and column is a
     sample; texture_j: T'_j if already projected (it only depends on photo j, v^k and cam_j);
     relight: None or (sh_j, sh_k) head-frame SH (9, 3) of the two views: the render of T'_j is
-    re-lit from j's lighting to k's (:func:`relight_ratio`) before the flow.
+    re-lit from j's lighting to k's (:func:`relight_ratio`) before the flow; flow: the
+    :func:`texture_flow` settings.
     """
     import cv2
     from mitsuface.project_photons import project_photons
@@ -193,7 +210,7 @@ def pair_terms(mesh: Mesh, photo_j: np.ndarray, cam_j: Camera, photo_k: np.ndarr
     s = CONTRAST_SIGMA_PX * cam_k.width / 512.0
     ma = rc["mask"]
     mb = np.asarray(face_k, bool)
-    g, ok = texture_flow(local_contrast(img, ma, s), local_contrast(photo_k, mb, s))
+    g, ok = texture_flow(local_contrast(img, ma, s), local_contrast(photo_k, mb, s), flow)
     grid = np.zeros_like(ma)
     grid[::stride, ::stride] = True
     inner = cv2.erode((ma & mb).astype(np.uint8), np.ones((7, 7), np.uint8)).astype(bool)

@@ -82,7 +82,8 @@ class RefineConfig:
     other view's camera by PnP on the front view's L_xview correspondences (:func:`xview_pnp`;
     the cameras of L_xview's triangulation only); xview_relight: re-light each projected photo
     from its view's SH lighting (``align/lighting.json``) to the destination view's before the
-    L_xview flow (:func:`mitsuface.cross_view.relight_ratio`); regularize_to: the mesh L_edge and L_laplace
+    L_xview flow (:func:`mitsuface.cross_view.relight_ratio`); xview_flow: the DIS settings of
+    that flow (:data:`mitsuface.cross_view.FLOW_SETTINGS`); regularize_to: the mesh L_edge and L_laplace
     compare v with in outer iteration k — "outer" = v^k, the mesh that iteration starts from (each outer
     iteration may deform the head as far again), "start" = v⁰, the landmark-fitted start (the
     regularizers bound the total deformation); weights: {Weights field: value} (from the paper names L_photo, L_sem, L_edge,
@@ -109,6 +110,7 @@ class RefineConfig:
     xview_pairs: tuple = ()
     xview_pnp: bool = False
     xview_relight: bool = False
+    xview_flow: str = "medium"
     front_first: bool = True
     resolve_intersections: bool = True
     regularize_to: str = "outer"
@@ -129,7 +131,8 @@ _TABLES = {
     "run": {"outer": int, "iters": int, "size": int, "spp": int, "texture_size": int,
             "views": list, "front": str, "seed": int, "template": str, "render_spp": int,
             "sem_band_px": float, "sem_exclude": list, "sem_edges": str,
-            "xview_pairs": list, "xview_pnp": bool, "xview_relight": bool, "front_first": bool,
+            "xview_pairs": list, "xview_pnp": bool, "xview_relight": bool,
+            "xview_flow": str, "front_first": bool,
             "resolve_intersections": bool, "regularize_to": str},
     "align": {"realign_iters": int, "dense_align": bool},
     "ablation": {"warp": bool, "sem": bool, "front_only": bool},
@@ -212,6 +215,10 @@ def _check_config(c: RefineConfig, path) -> None:
     from mitsuface.refine_geometry import SEM_EDGES
     if c.sem_edges not in SEM_EDGES:
         raise InputError(f"{where}: sem_edges must be one of {', '.join(SEM_EDGES)}, got {c.sem_edges!r}")
+    from mitsuface.cross_view import FLOW_SETTINGS
+    if c.xview_flow not in FLOW_SETTINGS:
+        raise InputError(f"{where}: xview_flow must be one of {', '.join(FLOW_SETTINGS)}, "
+                         f"got {c.xview_flow!r}")
     if c.regularize_to not in ("outer", "start"):
         raise InputError(f"{where}: regularize_to must be \"outer\" or \"start\", got {c.regularize_to!r}")
 
@@ -486,7 +493,8 @@ def _with_xview(mesh: Mesh, used, rviews, small, cfg, progress: bool, k: int, li
             tex[j] = project_photons(img_j, mesh, cam_j, cfg.texture_size)[0]
         pr = pair_terms(mesh, img_j, cam_j, img_d, cam_d, face_d, cfg.texture_size,
                         texture_j=tex[j], src=j, dst=d,
-                        relight=None if light is None else (light[j], light[d]))
+                        relight=None if light is None else (light[j], light[d]),
+                        flow=cfg.xview_flow)
         if len(pr.samples.face):
             terms[d].append(pr.term())
         info[f"{j}->{d}"] = {**pr.info, "seconds": round(time.perf_counter() - t0, 2)}

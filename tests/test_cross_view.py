@@ -39,8 +39,8 @@ def _triangulate(cj: Camera, uj: np.ndarray, ck: Camera, uk: np.ndarray) -> np.n
     return 0.5 * ((oj + s[:, None] * dj) + (ok + t[:, None] * dk))
 
 
-@pytest.mark.parametrize("dz", [0.004, -0.003])
-def test_pair_terms_triangulate_the_true_depth(dz):
+@pytest.mark.parametrize("dz,flow", [(0.004, "medium"), (-0.003, "medium"), (0.004, "fine")])
+def test_pair_terms_triangulate_the_true_depth(dz, flow):
     """Photos of a speckled plane at Z = dz; the start mesh is the plane at Z = 0. The two
     targets of each sample (photo k's flow, photo j's source pixel) triangulate to Z ≈ dz."""
     from mitsuface.cross_view import pair_terms
@@ -51,7 +51,8 @@ def test_pair_terms_triangulate_the_true_depth(dz):
                               (0, 0, 0), fov_deg=22.0, width=192, height=192) for y in (-20, 20)}
     photos = {y: render_view(truth, tex, c, spp=16) for y, c in cams.items()}
     face = render_view(truth, np.ones_like(tex), cams[20], spp=4).mean(-1) > 0.5
-    pr = pair_terms(start, photos[-20], cams[-20], photos[20], cams[20], face, 512, stride=3)
+    pr = pair_terms(start, photos[-20], cams[-20], photos[20], cams[20], face, 512, stride=3,
+                    flow=flow)
     assert pr.info["samples"] > 300
     X = _triangulate(cams[-20], pr.target_j, cams[20], pr.target_k)
     z = np.median(X[:, 2])
