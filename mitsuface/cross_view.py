@@ -123,7 +123,8 @@ def local_contrast(img: np.ndarray, mask: np.ndarray, sigma: float) -> np.ndarra
 #: down to the finest scale, 8 px patches every 2 px, 50 gradient-descent and 10 variational
 #: iterations. On seeds 21–22 (truth cameras, start mesh; README) "fine" triangulates the depth
 #: change with median errors 0.197 / 0.182 / 0.262 / 0.242 mm against 0.209 / 0.182 / 0.283 /
-#: 0.286 mm ("medium"), from fewer samples (its forward–backward check passes fewer).
+#: 0.286 mm ("medium"), from fewer samples (its forward–backward check passes fewer); in the
+#: refinement with aligned cameras it is no better (README), so "medium" stays the default.
 FLOW_SETTINGS = ("medium", "fine")
 
 
