@@ -8,7 +8,7 @@ per flow (DIS medium, DIS fine = cross_view "fine", Farneback) the correlation a
 absolute error of the triangulated depth change n.(X* - x0) against the true one (truth surface
 along the start normal, rigidly aligned on the face crop).
 """
-import json, sys
+import sys
 from pathlib import Path
 import numpy as np, cv2
 import mitsuface.cross_view as cv
