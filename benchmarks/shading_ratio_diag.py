@@ -16,14 +16,13 @@ import json, sys
 from pathlib import Path
 import numpy as np
 from mitsuface.camera import Camera
-from mitsuface.cross_view import _SH_IRRADIANCE
 from mitsuface.evaluate import load_mesh_file
 from mitsuface.imageio import srgb_decode
 from mitsuface.project_photons import fitted_head
 from mitsuface.refine_run import view_lighting
 from mitsuface.render import raycast, raycast_pixels
 from mitsuface.scene import vertex_normals
-from mitsuface.sh import sh_basis
+from mitsuface.sh import sh_irradiance
 from mitsuface.template import load_template
 import cv2
 t = load_template("makehuman")
@@ -58,8 +57,8 @@ for seed in eval(sys.argv[1]):
         Ij = cv2.remap(gj, uj[:, 0].astype(np.float32).reshape(-1, 1), uj[:, 1].astype(np.float32).reshape(-1, 1), cv2.INTER_LINEAR).ravel()
         def logratio(vn):
             n = (vn[F[fid]] * bary[:, :, None]).sum(1); n /= np.linalg.norm(n, axis=1, keepdims=True)
-            B = sh_basis(n) * _SH_IRRADIANCE
-            return np.log((B @ light[j]).mean(1)) - np.log((B @ light[k]).mean(1))
+            return (np.log(sh_irradiance(light[j], n).mean(1))
+                    - np.log(sh_irradiance(light[k], n).mean(1)))
         obs = np.log(np.maximum(Ij, 1e-4)) - np.log(np.maximum(Ik, 1e-4))
         rt, rs = obs - logratio(vn_t), obs - logratio(vn_s)
         # remove a constant (white balance / exposure) offset

@@ -154,10 +154,6 @@ def texture_flow(a: np.ndarray, b: np.ndarray, settings: str = "medium") -> tupl
     return fw, ok
 
 
-#: Clamped-cosine convolution of order-2 SH (irradiance E = Σ Â_l c_lm Y_lm(n)).
-_SH_IRRADIANCE = np.array([np.pi] + [2 * np.pi / 3] * 3 + [np.pi / 4] * 5)
-
-
 def relight_ratio(mesh: Mesh, rc: dict, sh_from: np.ndarray, sh_to: np.ndarray) -> np.ndarray:
     """(H, W, 3) E_to(n) / E_from(n) at the hit pixels of ``rc`` (:func:`mitsuface.render.raycast`
     of ``mesh``; 1 elsewhere): n the interpolated vertex normal, E the diffuse irradiance of the
@@ -166,18 +162,14 @@ def relight_ratio(mesh: Mesh, rc: dict, sh_from: np.ndarray, sh_to: np.ndarray) 
     the world while the head turns), so only the albedo pattern is left for the flow to match.
     Measured in the refinement (``[run] xview_relight``, README): no better on the development
     seeds, so off by default."""
-    from mitsuface.scene import vertex_normals
-    from mitsuface.sh import sh_basis
+    from mitsuface.project_photons import _interp, _unit, _vertex_normals
+    from mitsuface.sh import sh_irradiance
     hit = rc["mask"]
     out = np.ones(hit.shape + (3,), np.float64)
     if not hit.any():
         return out
-    vn = vertex_normals(np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces))
-    f = np.asarray(mesh.faces)[rc["face_id"][hit]]
-    n = (vn[f] * rc["bary"][hit][:, :, None]).sum(1)
-    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-    B = sh_basis(n) * _SH_IRRADIANCE
-    e_from, e_to = B @ np.asarray(sh_from, np.float64), B @ np.asarray(sh_to, np.float64)
+    n = _unit(_interp(_vertex_normals(mesh), mesh, rc["face_id"][hit], rc["bary"][hit]))
+    e_from, e_to = sh_irradiance(sh_from, n), sh_irradiance(sh_to, n)
     floor = 1e-3 * max(float(np.abs(e_from).max()), 1e-12)
     out[hit] = np.maximum(e_to, 0.0) / np.maximum(e_from, floor)
     return out

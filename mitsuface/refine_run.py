@@ -427,11 +427,11 @@ def xview_pnp(mesh: Mesh, front: str, small: dict, texture_size: int) -> tuple:
     preset: the 2-D/3-D pairs sit on the start mesh, whose error they carry; hence off."""
     import cv2
     from mitsuface.cross_view import pair_terms
+    from mitsuface.project_photons import _interp
     out, info = dict(small), {}
     if front not in small:
         return out, info
     img_f, cam_f, _ = small[front]
-    V, F = np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces)
     for d, (img_d, cam_d, face_d) in small.items():
         if d == front:
             continue
@@ -440,7 +440,7 @@ def xview_pnp(mesh: Mesh, front: str, small: dict, texture_size: int) -> tuple:
         if len(sm.face) < 50:
             info[d] = {"taken": False, "reason": f"{len(sm.face)} pairs"}
             continue
-        X = (V[F[sm.face]] * np.asarray(sm.bary, np.float64)[:, :, None]).sum(1)
+        X = _interp(mesh.vertices.astype(np.float64), mesh, sm.face, sm.bary)
         r0, _ = cv2.Rodrigues(cam_d.R)
         ok, rvec, tvec, inl = cv2.solvePnPRansac(
             X, pr.target_k.astype(np.float64), cam_d.K, None, r0.copy(),

@@ -57,6 +57,16 @@ def sh_eval(coeffs: np.ndarray, dirs: np.ndarray) -> np.ndarray:
     return sh_basis(dirs) @ check_coeffs(coeffs, "sh_eval()")
 
 
+#: Clamped-cosine convolution of order-2 SH per band l (Ramamoorthi & Hanrahan): π, 2π/3, π/4.
+_IRRADIANCE_BAND = np.array([np.pi] + [2 * np.pi / 3] * 3 + [np.pi / 4] * 5)
+
+
+def sh_irradiance(coeffs: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """Diffuse irradiance E(n) = Σ Â_l c_lm Y_lm(n) (N, 3) of SH radiance coeffs (9, 3) at unit
+    normals (N, 3) (no shadowing; a white diffuse surface has radiance E / π)."""
+    return (sh_basis(normals) * _IRRADIANCE_BAND) @ check_coeffs(coeffs, "sh_irradiance()")
+
+
 def sh_to_envmap(coeffs: np.ndarray, height: int = 64) -> np.ndarray:
     """SH coeffs (9, 3) → lat-long envmap (H, 2H, 3) float32, Mitsuba orientation, unclamped.
 
