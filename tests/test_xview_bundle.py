@@ -1,0 +1,88 @@
+"""Bundle adjustment on L_xview correspondences (mitsuface.xview_bundle): exact correspondences of
+a known surface seen by known cameras bring perturbed cameras back to the truth."""
+import numpy as np
+import pytest
+
+from mitsuface.camera import Camera
+from tests.meshes_for_tests import uv_sphere
+
+YAWS = {"front": 0.0, "left45": 45.0, "right45": -45.0}
+
+
+def _head(n_lat: int = 24, n_lon: int = 32):
+    """A head-sized triaxial ellipsoid with a nose bump: no continuous symmetry, so the mesh prior
+    fixes the similarity gauge when no camera is held fixed."""
+    from mitsuface.types import Mesh
+    m = uv_sphere(n_lat, n_lon, radius=1.0)
+    V = m.vertices.astype(np.float64) * (0.075, 0.11, 0.095)
+    V[:, 2] += 0.025 * np.exp(-(V[:, 0] ** 2 + V[:, 1] ** 2) / 0.03 ** 2) * (V[:, 2] > 0)
+    return Mesh(V.astype(np.float32), m.faces, m.uv, m.face_uv)
+
+
+def _pairs(mesh, truth: dict, cams: dict, n: int = 1500, seed: int = 0):
+    """XViewPairs of points on ``mesh`` seen by both truth cameras of each pair, with their exact
+    pixels; points / normals as pair_terms gives them (triangulated with ``cams``)."""
+    from mitsuface.cross_view import XViewPair, triangulate
+    from mitsuface.refine_geometry import SemSamples
+    rng = np.random.default_rng(seed)
+    V, F = mesh.vertices.astype(np.float64), mesh.faces
+    fn = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    fn /= np.linalg.norm(fn, axis=1, keepdims=True)
+    out = []
+    for j, k in (("front", "left45"), ("left45", "front"), ("front", "right45"), ("right45", "front")):
+        face = rng.integers(0, len(F), 20 * n)
+        b = rng.dirichlet(np.ones(3), 20 * n)
+        X = np.einsum("nk,nkd->nd", b, V[F[face]])
+        seen = np.ones(len(X), bool)
+        for v in (j, k):  # facing both cameras (a convex surface: no other occlusion)
+            seen &= ((truth[v].center - X) * fn[face]).sum(1) > 0.2 * np.linalg.norm(truth[v].center - X, axis=1)
+        face, b, X = face[seen][:n], b[seen][:n], X[seen][:n]
+        uj, uk = truth[j].project(X), truth[k].project(X)
+        pts = triangulate(cams[j], uj, cams[k], uk)[0]
+        out.append(XViewPair(j, k, SemSamples(face.astype(np.int32), b.astype(np.float32), uk), uk, uj,
+                             pts, fn[face], np.full(len(X), truth[k].fx / 0.5), {}))
+    return out
+
+
+def _perturbed(cam: Camera, yaw_deg: float, shift_m) -> Camera:
+    from mitsuface.xview_bundle import corrected
+    return corrected(cam, np.r_[0.0, np.radians(yaw_deg), 0.0, np.asarray(shift_m, float)])
+
+
+def _rot_err(a: Camera, b: Camera) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(a.R @ b.R.T) - 1) / 2, -1, 1))))
+
+
+@pytest.mark.parametrize("fixed", [("front",), ()])
+def test_bundle_adjust_recovers_the_cameras(fixed):
+    """±45° cameras off by 1.5–2° yaw and 4–6 mm; front exact (and fixed, or free with the mesh
+    prior as the only gauge). Exact correspondences and the true surface as the gauge prior: the
+    adjusted cameras are within 0.05° and 0.5 mm of the truth, and the reprojection falls to
+    ~0 px."""
+    from mitsuface.xview_bundle import bundle_adjust
+    mesh = _head()
+    truth = {v: Camera.orbit(y, 0.0, 0.5, fov_deg=30, width=512, height=512) for v, y in YAWS.items()}
+    cams = {"front": truth["front"], "left45": _perturbed(truth["left45"], 1.5, (0.004, -0.002, 0.003)),
+            "right45": _perturbed(truth["right45"], -2.0, (-0.003, 0.002, -0.005))}
+    pairs = _pairs(mesh, truth, cams)
+    for v in ("left45", "right45"):
+        assert _rot_err(cams[v], truth[v]) > 1.4
+    out, info = bundle_adjust(cams, pairs, mesh, fixed=fixed, iters=40)
+    assert info["reprojection_median_px"][0] > 1.0
+    assert info["reprojection_median_px"][1] < 0.02
+    for v in YAWS:
+        assert _rot_err(out[v], truth[v]) < 0.05, (v, _rot_err(out[v], truth[v]))
+        assert np.linalg.norm(out[v].center - truth[v].center) < 5e-4
+    if fixed:
+        assert set(info["views"]) == {"left45", "right45"}
+        assert out["front"] is cams["front"]
+
+
+def test_bundle_adjust_without_free_views_or_points_is_the_identity():
+    from mitsuface.xview_bundle import bundle_adjust
+    mesh = _head(12, 16)
+    truth = {v: Camera.orbit(y, 0.0, 0.5, width=256, height=256) for v, y in YAWS.items()}
+    out, info = bundle_adjust(truth, [], mesh)
+    assert info["points"] == 0 and all(out[v] is truth[v] for v in YAWS)
+    out, info = bundle_adjust(truth, _pairs(mesh, truth, truth, n=200), mesh, fixed=tuple(YAWS))
+    assert info["views"] == {} and all(out[v] is truth[v] for v in YAWS)
