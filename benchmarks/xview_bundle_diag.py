@@ -74,6 +74,9 @@ def main():
     ap.add_argument("--fixed", default="", help="comma-separated views kept fixed")
     ap.add_argument("--rounds", type=int, default=1, help="pair terms → BA rounds")
     ap.add_argument("--iters", type=int, default=30, help="LM steps per round")
+    ap.add_argument("--sigma-mesh", type=float, default=None,
+                    help="gauge prior σ (m; default xview_bundle.SIGMA_MESH_M)")
+    ap.add_argument("--merge", action="store_true", help="join the pairs into tracks")
     ap.add_argument("--write-align", default=None,
                     help="folder: copy each alignment run there (seedNNNN) with the adjusted poses")
     a = ap.parse_args()
@@ -115,8 +118,9 @@ def main():
                      for j in VIEWS for d in PAIRS[j] if d in VIEWS]
             if not infos:
                 first_pairs = pairs
+            kw = {} if a.sigma_mesh is None else {"sigma_mesh_m": a.sigma_mesh}
             cams, info = bundle_adjust(cams, pairs, mesh, fixed=[v for v in a.fixed.split(",") if v],
-                                       iters=a.iters)
+                                       iters=a.iters, merge=a.merge, **kw)
             infos.append(info)
         after = errors(cams, truth)
         # structure quality on the first round's correspondences: triangulated with the aligned,
@@ -156,7 +160,8 @@ def main():
         summary[f"structure.{k}"] = round(float(np.median([r["structure_median_mm"][k]
                                                             for r in rows])), 4)
     Path(a.out).write_text(json.dumps({"seeds": a.seeds, "fixed": a.fixed, "rounds": a.rounds,
-                                       "iters": a.iters, "median_over_seeds": summary,
+                                       "iters": a.iters, "sigma_mesh_m": a.sigma_mesh,
+                                       "merge": a.merge, "median_over_seeds": summary,
                                        "rows": rows}, indent=1))
     print(json.dumps(summary, indent=1))
 

@@ -16,8 +16,18 @@ a 3-D point X_i per correspondence. Residuals (dimensionless, robust Huber at 1)
 - gauge: n_i · (X_i − x⁰_i) / σ_mesh (n_i the start normal): the structure as a whole sits on the
   current mesh. Reprojections are blind to one similarity of cameras + points together (7
   degrees of freedom); this weak prior puts that similarity where the points fit the mesh best
-  (what "the cameras in the fitted head's frame" means), without bending individual points;
+  (what "the cameras in the fitted head's frame" means), without bending individual points.
+  Views turned about one vertical axis (front, ±45°) also leave a soft direction: the pair's
+  relative rotation trades against the depth of the relief (near-affine cameras at 0.5 m). A
+  tight prior resolves it with the start mesh's (wrong) relief, so σ_mesh is loose, and the
+  pairs into the same view that share a sample pixel are joined into tracks (front ← left45 and
+  front ← right45 on the central face: three views, which fix the relief);
 - camera prior: ω / σ_ω and τ / σ_τ, very weak (keeps a view with few correspondences in place).
+
+Measured (development seeds 21–25, ``benchmarks/xview_bundle_diag.py``, README): the cameras
+relative to the front one and the triangulated structure get closer to the truth, but the
+refinement with the adjusted cameras is not better than with the aligned ones, so the pipeline
+does not use this module (a diagnostic, and a start for a joint camera/structure solve).
 
 Solved by Levenberg–Marquardt with the points eliminated (each point's 3 × 3 block; the reduced
 system has 6 unknowns per view), Huber weights on the reprojections. Units: px at the pair's camera size, metres, radians.
@@ -29,7 +39,10 @@ import numpy as np
 from mitsuface.camera import Camera
 
 #: Reprojection σ (px at 512 px), gauge σ (m), camera prior σ (rad, m); most points per pair.
-SIGMA_PX, SIGMA_MESH_M, SIGMA_OMEGA, SIGMA_TAU_M = 1.0, 5e-3, np.radians(5.0), 0.02
+#: σ_mesh 50 mm, not 5 mm: the start mesh's relief is wrong, and a tight prior puts that relief
+#: into the cameras (test_xview_bundle; development seeds 21–25, README: triangulated-structure
+#: median 0.244 mm with 50 mm and tracks, 0.316 mm with 5 mm, 0.354 mm with the aligned cameras).
+SIGMA_PX, SIGMA_MESH_M, SIGMA_OMEGA, SIGMA_TAU_M = 1.0, 5e-2, np.radians(5.0), 0.02
 MAX_POINTS = 4000
 
 
@@ -80,9 +93,55 @@ def _obs_jacobians(R, t, K, X, u):
     return r, Jc, P @ R
 
 
+def _tracks(pairs, cams: dict, views: list, mesh, max_points: int, salt: int, merge: bool) -> tuple:
+    """Points and observations of the pairs. Each correspondence is one point with two
+    observations (view j at target_j, view k at target_k); with ``merge`` the correspondences of
+    different pairs that share their destination view k and their sample pixel (the same surface
+    point x⁰_i, e.g. front ← left45 and front ← right45 on the front's sample grid) become one
+    point seen by all of their views (a track: three views of the central face instead of two).
+    Returns (obs_point (O,), obs_view (O,), obs_u (O, 2), X (P, 3) start points, XS (P, 3) mesh
+    points x⁰, N (P, 3) normals)."""
+    from mitsuface.project_photons import _interp
+    key_to_pt, Xs, XSs, Ns = {}, [], [], []
+    op, ov, ou = [], [], []
+    V64 = mesh.vertices.astype(np.float64)
+    for p in pairs:
+        if p.src not in cams or p.dst not in cams or not len(p.points):
+            continue
+        J = len(p.points)
+        px = np.asarray(p.samples.pixel, np.float64)
+        if J > max_points:
+            # a pseudo-random subset keyed by the sample pixel, so that pairs with the same
+            # destination keep the same pixels (and their tracks survive the subsetting)
+            h = (np.floor(px[:, 0] * 8).astype(np.int64) * 73856093
+                 ^ np.floor(px[:, 1] * 8).astype(np.int64) * 19349663 ^ salt) % 1000003
+            sel = np.sort(np.argsort(h, kind="stable")[:max_points])
+        else:
+            sel = np.arange(J)
+        xs = _interp(V64, mesh, p.samples.face[sel], p.samples.bary[sel])
+        px = px[sel]
+        for n, i in enumerate(sel):
+            key = (p.dst, round(float(px[n, 0]), 3), round(float(px[n, 1]), 3)) if merge else None
+            pt = key_to_pt.get(key) if merge else None
+            if pt is None:
+                pt = len(Xs)
+                Xs.append(p.points[i])
+                XSs.append(xs[n])
+                Ns.append(p.normals[i])
+                if merge:
+                    key_to_pt[key] = pt
+            op += [pt, pt]
+            ov += [views.index(p.src), views.index(p.dst)]
+            ou += [p.target_j[i], p.target_k[i]]
+    if not Xs:
+        return (np.zeros(0, int),) * 2 + (np.zeros((0, 2)),) + (np.zeros((0, 3)),) * 3
+    return (np.array(op), np.array(ov), np.asarray(ou, np.float64), np.asarray(Xs, np.float64),
+            np.asarray(XSs, np.float64), np.asarray(Ns, np.float64))
+
+
 def bundle_adjust(cams: dict, pairs, mesh, fixed=(), sigma_px: float = SIGMA_PX,
                   sigma_mesh_m: float = SIGMA_MESH_M, max_points: int = MAX_POINTS,
-                  seed: int = 0, iters: int = 30, huber: float = 1.0) -> tuple:
+                  seed: int = 0, iters: int = 30, huber: float = 1.0, merge: bool = True) -> tuple:
     """Cameras re-solved on the L_xview correspondences (module docstring).
 
     cams: {view: :class:`Camera`} at the size the pairs were computed at; pairs: iterable of
@@ -90,34 +149,18 @@ def bundle_adjust(cams: dict, pairs, mesh, fixed=(), sigma_px: float = SIGMA_PX,
     target_j (J, 2) px in j, target_k (J, 2) px in k, points (J, 3) m triangulated, normals);
     mesh: the current :class:`Mesh` (the gauge); fixed: views whose camera stays as given (with
     none fixed the mesh prior sets the gauge); max_points: at most this many correspondences per
-    pair (a seeded random subset); iters: Levenberg–Marquardt steps (Gauss–Newton on the
-    cameras with the points eliminated by their 3 × 3 blocks, Huber weights at ``huber`` σ).
+    pair (a pseudo-random subset keyed by the sample pixel and ``seed``); iters: Levenberg–Marquardt steps (Gauss–Newton on the
+    cameras with the points eliminated by their 3 × 3 blocks, Huber weights at ``huber`` σ);
+    merge: join the pairs' correspondences into tracks (:func:`_tracks`).
     Returns ``(cams, info)``: the new cameras (same sizes) and per view the rotation (deg) and
     centre (mm) change, with the residual statistics before and after.
     """
-    from mitsuface.project_photons import _interp
     views = sorted(cams)
     free = [v for v in views if v not in set(fixed)]
-    rng = np.random.default_rng(seed)
-    A, B, UA, UB, X0, XS, N = [], [], [], [], [], [], []
-    for p in pairs:
-        if p.src not in cams or p.dst not in cams or not len(p.points):
-            continue
-        J = len(p.points)
-        sel = np.sort(rng.choice(J, max_points, replace=False)) if J > max_points else np.arange(J)
-        A += [views.index(p.src)] * len(sel)
-        B += [views.index(p.dst)] * len(sel)
-        UA.append(p.target_j[sel])
-        UB.append(p.target_k[sel])
-        XS.append(_interp(mesh.vertices.astype(np.float64), mesh, p.samples.face[sel],
-                          p.samples.bary[sel]))
-        X0.append(p.points[sel])
-        N.append(p.normals[sel])
-    n = len(A)
+    opt, ovw, UO, X, XS, N = _tracks(pairs, cams, views, mesh, max_points, int(seed), merge)
+    n = len(X)
     if n == 0 or not free:
         return dict(cams), {"points": n, "views": {}}
-    UA, UB, X, XS, N = (np.concatenate(x).astype(np.float64) for x in (UA, UB, X0, XS, N))
-    va, vb = np.array(A), np.array(B)
     V = len(views)
     R = np.stack([cams[v].R for v in views])
     t = np.stack([cams[v].t for v in views])
@@ -126,74 +169,74 @@ def bundle_adjust(cams: dict, pairs, mesh, fixed=(), sigma_px: float = SIGMA_PX,
     isfree = np.array([v in free for v in views])
     q = np.zeros((V, 6))  # accumulated corrections (small-angle sum), for the camera prior
     prior_w = np.array([1 / SIGMA_OMEGA ** 2] * 3 + [1 / SIGMA_TAU_M ** 2] * 3)
+    # ordered pairs of observations of the same point (the Schur complement's camera blocks)
+    order = np.argsort(opt, kind="stable")
+    counts = np.bincount(opt, minlength=n)
+    first = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    o1, o2 = [], []
+    for m in np.unique(counts):
+        pts = np.nonzero(counts == m)[0]
+        base = first[pts]
+        for a in range(m):
+            for b in range(m):
+                o1.append(order[base + a])
+                o2.append(order[base + b])
+    o1, o2 = np.concatenate(o1), np.concatenate(o2)
+    blk_index = ovw[o1] * V + ovw[o2]
 
     def residuals(R, t, X):
-        ra, Ja, Pa = _obs_jacobians(R[va], t[va], Kv[va], X, UA)
-        rb, Jb, Pb = _obs_jacobians(R[vb], t[vb], Kv[vb], X, UB)
+        r, Jc, Jp = _obs_jacobians(R[ovw], t[ovw], Kv[ovw], X[opt], UO)
         rm = ((X - XS) * N).sum(1)
-        return ra, Ja, Pa, rb, Jb, Pb, rm
+        return r, Jc, Jp, rm
 
     def weights(r):
         e = np.linalg.norm(r, axis=1) / sigma_px
         return np.where(e <= huber, 1.0, huber / np.maximum(e, 1e-12)) / sigma_px ** 2
 
-    def cost(ra, rb, rm, q):
-        def h(r):
-            e = np.linalg.norm(r, axis=1) / sigma_px
-            return np.where(e <= huber, 0.5 * e ** 2, huber * e - 0.5 * huber ** 2).sum()
-        return h(ra) + h(rb) + 0.5 * (rm ** 2).sum() / sigma_mesh_m ** 2 + \
-            0.5 * (q[isfree] ** 2 * prior_w).sum()
+    def cost(r, rm, q):
+        e = np.linalg.norm(r, axis=1) / sigma_px
+        h = np.where(e <= huber, 0.5 * e ** 2, huber * e - 0.5 * huber ** 2).sum()
+        return h + 0.5 * (rm ** 2).sum() / sigma_mesh_m ** 2 + 0.5 * (q[isfree] ** 2 * prior_w).sum()
 
     res = residuals(R, t, X)
-    c = cost(res[0], res[3], res[6], q)
-    rep0 = np.concatenate([np.linalg.norm(res[0], axis=1), np.linalg.norm(res[3], axis=1)])
+    c = cost(res[0], res[3], q)
+    rep0 = np.linalg.norm(res[0], axis=1)
     lam, steps = 1e-3, 0
+    wm = 1.0 / sigma_mesh_m ** 2
     for _ in range(iters):
-        ra, Ja, Pa, rb, Jb, Pb, rm = res
-        wa, wb = weights(ra), weights(rb)
-        wm = 1.0 / sigma_mesh_m ** 2
-        # point blocks H_pp (N, 3, 3), g_p (N, 3); camera–point blocks H_cp per observation
-        Hpp = np.einsum("nki,nkj->nij", Pa, Pa) * wa[:, None, None] + \
-            np.einsum("nki,nkj->nij", Pb, Pb) * wb[:, None, None] + wm * N[:, :, None] * N[:, None, :]
-        gp = np.einsum("nki,nk->ni", Pa, ra) * wa[:, None] + np.einsum("nki,nk->ni", Pb, rb) * wb[:, None] + \
-            wm * N * rm[:, None]
+        r, Jc, Jp, rm = res
+        w = weights(r)
+        Hpp = wm * N[:, :, None] * N[:, None, :]
+        np.add.at(Hpp, opt, np.einsum("nki,nkj->nij", Jp, Jp) * w[:, None, None])
+        gp = wm * N * rm[:, None]
+        np.add.at(gp, opt, np.einsum("nki,nk->ni", Jp, r) * w[:, None])
         Hpp = Hpp + lam * np.eye(3) * np.trace(Hpp, axis1=1, axis2=2)[:, None, None] / 3
         Hinv = np.linalg.inv(Hpp)
-        Hcc = np.zeros((V * 6, V * 6))
-        gc = np.zeros(V * 6)
-        Ma = np.einsum("nki,nkj->nij", Ja, Pa) * wa[:, None, None]  # (N, 6, 3) H_cp of view a
-        Mb = np.einsum("nki,nkj->nij", Jb, Pb) * wb[:, None, None]
-        Haa = np.einsum("nki,nkj->nij", Ja, Ja) * wa[:, None, None]
-        Hbb = np.einsum("nki,nkj->nij", Jb, Jb) * wb[:, None, None]
-        ga = np.einsum("nki,nk->ni", Ja, ra) * wa[:, None]
-        gb = np.einsum("nki,nk->ni", Jb, rb) * wb[:, None]
-        MaH, MbH = Ma @ Hinv, Mb @ Hinv
-        for vi in range(V):
-            sa, sb = va == vi, vb == vi
-            Hcc[6 * vi:6 * vi + 6, 6 * vi:6 * vi + 6] += Haa[sa].sum(0) + Hbb[sb].sum(0) \
-                - np.einsum("nij,nkj->ik", MaH[sa], Ma[sa]) - np.einsum("nij,nkj->ik", MbH[sb], Mb[sb])
-            gc[6 * vi:6 * vi + 6] += ga[sa].sum(0) + gb[sb].sum(0) \
-                - np.einsum("nij,nj->i", MaH[sa], gp[sa]) - np.einsum("nij,nj->i", MbH[sb], gp[sb])
-            for vj in range(V):
-                s_ab = sa & (vb == vj)
-                if s_ab.any():
-                    blk = -np.einsum("nij,nkj->ik", MaH[s_ab], Mb[s_ab])
-                    Hcc[6 * vi:6 * vi + 6, 6 * vj:6 * vj + 6] += blk
-                    Hcc[6 * vj:6 * vj + 6, 6 * vi:6 * vi + 6] += blk.T
-        Hcc += np.diag(np.tile(prior_w, V))
-        gc += (q * prior_w).ravel()
+        M = np.einsum("nki,nkj->nij", Jc, Jp) * w[:, None, None]          # (O, 6, 3) H_cp
+        MH = M @ Hinv[opt]                                                 # (O, 6, 3)
+        blocks = np.zeros((V * V, 6, 6))
+        np.add.at(blocks, ovw * V + ovw, np.einsum("nki,nkj->nij", Jc, Jc) * w[:, None, None])
+        np.add.at(blocks, blk_index, -np.einsum("nij,nkj->nik", MH[o1], M[o2]))
+        Hcc = blocks.reshape(V, V, 6, 6).transpose(0, 2, 1, 3).reshape(V * 6, V * 6)
+        gcv = np.zeros((V, 6))
+        np.add.at(gcv, ovw, np.einsum("nki,nk->ni", Jc, r) * w[:, None]
+                  - np.einsum("nij,nj->ni", MH, gp[opt]))
+        gc = gcv.ravel()
+        Hcc = Hcc + np.diag(np.tile(prior_w, V))
+        gc = gc + (q * prior_w).ravel()
         Hcc += lam * np.diag(np.diag(Hcc))
         keep = np.repeat(isfree, 6)
         dc = np.zeros(V * 6)
         dc[keep] = np.linalg.solve(Hcc[np.ix_(keep, keep)], -gc[keep])
         d = dc.reshape(V, 6)
-        dX = -np.einsum("nij,nj->ni", Hinv, gp + np.einsum("nji,nj->ni", Ma, d[va])
-                        + np.einsum("nji,nj->ni", Mb, d[vb]))
+        back = gp.copy()
+        np.add.at(back, opt, np.einsum("nji,nj->ni", M, d[ovw]))
+        dX = -np.einsum("nij,nj->ni", Hinv, back)
         dR = _rot(d[:, :3])
         R1 = dR @ R
         t1 = np.einsum("vij,vj->vi", dR, t) + d[:, 3:]
         res1 = residuals(R1, t1, X + dX)
-        c1 = cost(res1[0], res1[3], res1[6], q + d)
+        c1 = cost(res1[0], res1[3], q + d)
         if c1 < c:
             R, t, X, q, res, lam, steps = R1, t1, X + dX, q + d, res1, lam / 3, steps + 1
             done = c - c1 < 1e-9 * c
@@ -204,9 +247,10 @@ def bundle_adjust(cams: dict, pairs, mesh, fixed=(), sigma_px: float = SIGMA_PX,
             lam *= 10
             if lam > 1e6:
                 break
-    ra, rb, rm = res[0], res[3], res[6]
-    rep1 = np.concatenate([np.linalg.norm(ra, axis=1), np.linalg.norm(rb, axis=1)])
-    out, info = dict(cams), {"points": n, "steps": steps, "views": {}}
+    r, rm = res[0], res[3]
+    rep1 = np.linalg.norm(r, axis=1)
+    out, info = dict(cams), {"points": n, "observations": len(opt), "steps": steps, "views": {}}
+    info["points_by_views"] = {int(m): int((counts == m).sum()) for m in np.unique(counts)}
     info["reprojection_median_px"] = [round(float(np.median(rep0)), 4), round(float(np.median(rep1)), 4)]
     info["point_to_mesh_median_mm"] = round(float(1e3 * np.median(np.abs(rm))), 4)
     for v in free:
@@ -215,6 +259,6 @@ def bundle_adjust(cams: dict, pairs, mesh, fixed=(), sigma_px: float = SIGMA_PX,
         dr = float(np.degrees(np.arccos(np.clip((np.trace(R[i] @ R0[i].T) - 1) / 2, -1, 1))))
         info["views"][v] = {"rotation_change_deg": round(dr, 4),
                             "centre_change_mm": round(float(1e3 * np.linalg.norm(new.center - C0[i])), 3),
-                            "points": int(((va == i) | (vb == i)).sum())}
+                            "observations": int((ovw == i).sum())}
         out[v] = new
     return out, info

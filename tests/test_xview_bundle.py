@@ -19,7 +19,7 @@ def _head(n_lat: int = 24, n_lon: int = 32):
     return Mesh(V.astype(np.float32), m.faces, m.uv, m.face_uv)
 
 
-def _pairs(mesh, truth: dict, cams: dict, n: int = 1500, seed: int = 0):
+def _pairs(mesh, truth: dict, cams: dict, n: int = 1500, seed: int = 0, shared: bool = False):
     """XViewPairs of points on ``mesh`` seen by both truth cameras of each pair, with their exact
     pixels; points / normals as pair_terms gives them (triangulated with ``cams``)."""
     from mitsuface.cross_view import XViewPair, triangulate
@@ -29,9 +29,12 @@ def _pairs(mesh, truth: dict, cams: dict, n: int = 1500, seed: int = 0):
     fn = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
     fn /= np.linalg.norm(fn, axis=1, keepdims=True)
     out = []
+    face0, b0 = rng.integers(0, len(F), 20 * n), rng.dirichlet(np.ones(3), 20 * n)
     for j, k in (("front", "left45"), ("left45", "front"), ("front", "right45"), ("right45", "front")):
-        face = rng.integers(0, len(F), 20 * n)
-        b = rng.dirichlet(np.ones(3), 20 * n)
+        # the same candidate points for every pair when shared (pairs into one view then share
+        # sample pixels, as pair_terms' samples on the destination's pixel grid do)
+        face, b = (face0, b0) if shared else (rng.integers(0, len(F), 20 * n),
+                                              rng.dirichlet(np.ones(3), 20 * n))
         X = np.einsum("nk,nkd->nd", b, V[F[face]])
         seen = np.ones(len(X), bool)
         for v in (j, k):  # facing both cameras (a convex surface: no other occlusion)
@@ -53,8 +56,8 @@ def _rot_err(a: Camera, b: Camera) -> float:
     return float(np.degrees(np.arccos(np.clip((np.trace(a.R @ b.R.T) - 1) / 2, -1, 1))))
 
 
-@pytest.mark.parametrize("fixed", [("front",), ()])
-def test_bundle_adjust_recovers_the_cameras(fixed):
+@pytest.mark.parametrize("fixed,merge", [(("front",), False), ((), False), (("front",), True)])
+def test_bundle_adjust_recovers_the_cameras(fixed, merge):
     """±45° cameras off by 1.5–2° yaw and 4–6 mm; front exact (and fixed, or free with the mesh
     prior as the only gauge). Exact correspondences and the true surface as the gauge prior: the
     adjusted cameras are within 0.05° and 0.5 mm of the truth, and the reprojection falls to
@@ -64,10 +67,15 @@ def test_bundle_adjust_recovers_the_cameras(fixed):
     truth = {v: Camera.orbit(y, 0.0, 0.5, fov_deg=30, width=512, height=512) for v, y in YAWS.items()}
     cams = {"front": truth["front"], "left45": _perturbed(truth["left45"], 1.5, (0.004, -0.002, 0.003)),
             "right45": _perturbed(truth["right45"], -2.0, (-0.003, 0.002, -0.005))}
-    pairs = _pairs(mesh, truth, cams)
+    pairs = _pairs(mesh, truth, cams, shared=merge)
     for v in ("left45", "right45"):
         assert _rot_err(cams[v], truth[v]) > 1.4
-    out, info = bundle_adjust(cams, pairs, mesh, fixed=fixed, iters=40)
+    # the true surface as the gauge: a tight prior may hold it (with none fixed it is the only
+    # gauge, and the loose default lets the camera priors of the perturbed views pull it ~0.15°)
+    out, info = bundle_adjust(cams, pairs, mesh, fixed=fixed, iters=40, sigma_mesh_m=0.005,
+                              merge=merge)
+    # tracks: the points front ← left45 and front ← right45 share become one point of 3 views
+    assert (info["points_by_views"].get(4, 0) > 100) == merge
     assert info["reprojection_median_px"][0] > 1.0
     assert info["reprojection_median_px"][1] < 0.02
     for v in YAWS:
@@ -86,3 +94,35 @@ def test_bundle_adjust_without_free_views_or_points_is_the_identity():
     assert info["points"] == 0 and all(out[v] is truth[v] for v in YAWS)
     out, info = bundle_adjust(truth, _pairs(mesh, truth, truth, n=200), mesh, fixed=tuple(YAWS))
     assert info["views"] == {} and all(out[v] is truth[v] for v in YAWS)
+
+
+def _direction_err_deg(a: Camera, b: Camera, ref_a: Camera, ref_b: Camera) -> float:
+    """Angle (deg) between the baselines a − ref_a and b − ref_b (camera centres): the relative
+    position up to the scale, which photos cannot fix."""
+    u, w = a.center - ref_a.center, b.center - ref_b.center
+    return float(np.degrees(np.arccos(np.clip(u @ w / np.linalg.norm(u) / np.linalg.norm(w), -1, 1))))
+
+
+def test_a_loose_mesh_prior_keeps_a_wrong_relief_out_of_the_cameras():
+    """The gauge prior's mesh has its relief 15 % too deep (a start mesh is never the truth).
+    Exact correspondences, front fixed. At σ_mesh 5 mm the prior's relief bends the ±45° cameras
+    (> 0.3° off: two views about one axis leave rotation and relief in a soft trade-off); at
+    50 mm the correspondences rule: rotations within 0.05°, baselines' directions within 0.1°
+    (their length is the scale, which the photos cannot fix)."""
+    from mitsuface.types import Mesh
+    from mitsuface.xview_bundle import bundle_adjust
+    mesh = _head()
+    V = mesh.vertices.astype(np.float64).copy()
+    V[:, 2] *= 1.15
+    deep = Mesh(V.astype(np.float32), mesh.faces, mesh.uv, mesh.face_uv)
+    truth = {v: Camera.orbit(y, 0.0, 0.5, fov_deg=30, width=512, height=512) for v, y in YAWS.items()}
+    cams = {"front": truth["front"], "left45": _perturbed(truth["left45"], 1.5, (0.004, -0.002, 0.003)),
+            "right45": _perturbed(truth["right45"], -2.0, (-0.003, 0.002, -0.005))}
+    pairs = _pairs(mesh, truth, cams)
+    tight, _ = bundle_adjust(cams, pairs, deep, fixed=("front",), iters=60, sigma_mesh_m=0.005, merge=False)
+    loose, info = bundle_adjust(cams, pairs, deep, fixed=("front",), iters=60, sigma_mesh_m=0.05, merge=False)
+    assert info["reprojection_median_px"][1] < 0.01
+    for v in ("left45", "right45"):
+        assert _rot_err(tight[v], truth[v]) > 0.3
+        assert _rot_err(loose[v], truth[v]) < 0.05
+        assert _direction_err_deg(loose[v], truth[v], loose["front"], truth["front"]) < 0.1
