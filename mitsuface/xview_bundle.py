@@ -262,3 +262,42 @@ def bundle_adjust(cams: dict, pairs, mesh, fixed=(), sigma_px: float = SIGMA_PX,
                             "observations": int((ovw == i).sum())}
         out[v] = new
     return out, info
+
+
+def regauge(cams: dict, ref: dict, points: np.ndarray, scale: bool = True) -> tuple:
+    """``cams`` moved by the one similarity (rotation, translation, and with ``scale`` a scale
+    about the origin) that makes ``points`` (N, 3) m project, over all views, where the ``ref``
+    cameras project them (least squares in px).
+
+    The bundle's gauge is the structure's best fit to the start mesh; the refinement, though,
+    starts from that mesh as the alignment placed it in each photo (landmarks, silhouettes).
+    Re-gauging keeps what the bundle changed between the cameras (their relative poses) and puts
+    the head back where the aligned cameras show it, on average over the views. Camera x =
+    K (R (s R_S X + t_S) + t) → R' = R R_S, t' = (R t_S + t) / s. Returns (cams, info: the
+    similarity and the median px change of ``points`` against ``ref`` before / after).
+    """
+    from scipy.optimize import least_squares
+    views = [v for v in cams if v in ref]
+    X = np.asarray(points, np.float64)
+    target = {v: ref[v].project(X) for v in views}
+
+    def moved(p):
+        RS = _rot(p[:3])
+        s = float(np.exp(p[6])) if scale else 1.0
+        return {v: Camera(cams[v].K, cams[v].width, cams[v].height, cams[v].R @ RS,
+                          (cams[v].R @ p[3:6] + cams[v].t) / s) for v in views}
+
+    def res(p):
+        m = moved(p)
+        return np.concatenate([(m[v].project(X) - target[v]).ravel() for v in views])
+
+    e0 = np.median(np.linalg.norm(res(np.zeros(7)).reshape(-1, 2), axis=1))
+    sol = least_squares(res, np.zeros(7), x_scale=np.array([1e-2] * 3 + [1e-2] * 3 + [1e-2]),
+                        method="lm")
+    out = dict(cams)
+    out.update(moved(sol.x))
+    e1 = np.median(np.linalg.norm(res(sol.x).reshape(-1, 2), axis=1))
+    return out, {"rotation_deg": round(float(np.degrees(np.linalg.norm(sol.x[:3]))), 4),
+                 "translation_mm": round(float(1e3 * np.linalg.norm(sol.x[3:6])), 3),
+                 "scale": round(float(np.exp(sol.x[6])) if scale else 1.0, 5),
+                 "px_to_ref_median": [round(float(e0), 4), round(float(e1), 4)]}

@@ -126,3 +126,19 @@ def test_a_loose_mesh_prior_keeps_a_wrong_relief_out_of_the_cameras():
         assert _rot_err(tight[v], truth[v]) > 0.3
         assert _rot_err(loose[v], truth[v]) < 0.05
         assert _direction_err_deg(loose[v], truth[v], loose["front"], truth["front"]) < 0.1
+
+
+def test_regauge_undoes_a_similarity_of_all_cameras():
+    """Every camera moved by one similarity of the world (0.8°, 6 mm, scale 1.02): regauge onto
+    the original cameras over the head's points brings each back (≤ 0.01 px, ≤ 0.01°)."""
+    from mitsuface.xview_bundle import _rot, regauge
+    X = _head(12, 16).vertices.astype(np.float64)
+    ref = {v: Camera.orbit(y, 0.0, 0.5, width=512, height=512) for v, y in YAWS.items()}
+    RS, tS, s = _rot(np.radians([0.3, -0.7, 0.2])), np.array([0.004, -0.003, 0.003]), 1.02
+    # x = K (R X + t) of the head moved by S⁻¹: cameras R' = R RSᵀ, t' = s t − R RSᵀ tS
+    moved = {v: Camera(c.K, c.width, c.height, c.R @ RS.T, s * c.t - c.R @ RS.T @ tS) for v, c in ref.items()}
+    out, info = regauge(moved, ref, X)
+    assert info["px_to_ref_median"][0] > 3.0 and info["px_to_ref_median"][1] < 0.01
+    for v in YAWS:
+        assert _rot_err(out[v], ref[v]) < 0.01
+        assert np.abs(out[v].project(X) - ref[v].project(X)).max() < 0.01
