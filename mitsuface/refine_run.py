@@ -80,7 +80,10 @@ class RefineConfig:
     ``["front->left45"]``; empty = every neighbour pair of :data:`mitsuface.cross_view.PAIRS`;
     used only when [weights] xview > 0); xview_pnp: before the L_xview terms, re-place every
     other view's camera by PnP on the front view's L_xview correspondences (:func:`xview_pnp`;
-    the cameras of L_xview's triangulation only); xview_relight: re-light each projected photo
+    the cameras of L_xview's triangulation only); xview_bundle: after the start geometry, re-solve
+    every camera by bundle adjustment on the L_xview correspondences among the used views and
+    re-gauge them onto the aligned ones (:func:`mitsuface.xview_bundle.bundle_cameras`; stage
+    ``bundle``, its poses replace the alignment's for every later stage); xview_relight: re-light each projected photo
     from its view's SH lighting (``align/lighting.json``) to the destination view's before the
     L_xview flow (:func:`mitsuface.cross_view.relight_ratio`); xview_flow: the DIS settings of
     that flow (:data:`mitsuface.cross_view.FLOW_SETTINGS`); regularize_to: the mesh L_edge and L_laplace
@@ -109,6 +112,7 @@ class RefineConfig:
     sem_edges: str = "all"
     xview_pairs: tuple = ()
     xview_pnp: bool = False
+    xview_bundle: bool = False
     xview_relight: bool = False
     xview_flow: str = "medium"
     front_first: bool = True
@@ -131,7 +135,7 @@ _TABLES = {
     "run": {"outer": int, "iters": int, "size": int, "spp": int, "texture_size": int,
             "views": list, "front": str, "seed": int, "template": str, "render_spp": int,
             "sem_band_px": float, "sem_exclude": list, "sem_edges": str,
-            "xview_pairs": list, "xview_pnp": bool, "xview_relight": bool,
+            "xview_pairs": list, "xview_pnp": bool, "xview_bundle": bool, "xview_relight": bool,
             "xview_flow": str, "front_first": bool,
             "resolve_intersections": bool, "regularize_to": str},
     "align": {"realign_iters": int, "dense_align": bool},
@@ -564,7 +568,7 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
         raise InputError(f"sem_exclude: unknown template region(s) {', '.join(bad)} (known: "
                          f"{', '.join(t.region_names)})")
     run = _Run(out, capture, cfg, resume)
-    stages = ["align", "start"] + [s for k in range(cfg.outer) for s in (f"prepare_{k}", f"refine_{k}")] + ["report"]
+    stages = ["align", "start"] + (["bundle"] if cfg.xview_bundle else []) + [s for k in range(cfg.outer) for s in (f"prepare_{k}", f"refine_{k}")] + ["report"]
     if stop_after is not None and stop_after not in stages:
         raise ValueError(f"refine_capture(): stop_after {stop_after!r} is not a stage ({', '.join(stages)})")
     bar = tqdm(stages, desc="refine stages", unit="stage", disable=not progress)
@@ -617,6 +621,31 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
     mesh, cams, textures = mesh0, {}, {}
     for v in views_all:
         cams[v] = Camera.from_json((align_dir / "poses" / f"{v}.json").read_text())
+
+    # ---- bundle (opt-in): every camera re-solved on the L_xview correspondences
+    if cfg.xview_bundle:
+        if not run.done("bundle"):
+            t0 = time.perf_counter()
+            part = run.partial("bundle")
+            from mitsuface.xview_bundle import bundle_cameras
+            small = {}
+            for v in views_all:
+                cam = scale_camera(cams[v], cfg.size)
+                img, seg = _small(photos[v], cam)
+                small[v] = (img, cam, seg > 0)
+            pairs = ([tuple(x.split("->")) for x in cfg.xview_pairs] if cfg.xview_pairs else None)
+            new, info = bundle_cameras(mesh0, small, cfg.texture_size, pairs, cfg.xview_flow)
+            (part / "poses").mkdir()
+            for v in views_all:
+                full = Camera(cams[v].K, cams[v].width, cams[v].height, new[v].R, new[v].t)
+                _json_atomic(part / "poses" / f"{v}.json", json.loads(full.to_json()))
+            _json_atomic(part / "bundle.json", info)
+            run.finish("bundle", time.perf_counter() - t0)
+        bar.update()
+        for v in views_all:
+            cams[v] = Camera.from_json((out / "bundle" / "poses" / f"{v}.json").read_text())
+        if stopped("bundle"):
+            return {"stopped_after": "bundle"}
 
     for k in range(cfg.outer):
         used = [cfg.front] if ((k == 0 and cfg.front_first) or cfg.front_only) else views_all

@@ -301,3 +301,32 @@ def regauge(cams: dict, ref: dict, points: np.ndarray, scale: bool = True) -> tu
                  "translation_mm": round(float(1e3 * np.linalg.norm(sol.x[3:6])), 3),
                  "scale": round(float(np.exp(sol.x[6])) if scale else 1.0, 5),
                  "px_to_ref_median": [round(float(e0), 4), round(float(e1), 4)]}
+
+
+def bundle_cameras(mesh, small: dict, texture_size: int, pairs=None, flow: str = "medium") -> tuple:
+    """The refinement's entry: the L_xview pairs among ``small`` ({view: (photo (h, w, 3) linear,
+    camera, face mask)} at the refinement size; ``pairs`` [(j, k)] or every neighbour pair of
+    :data:`mitsuface.cross_view.PAIRS`), :func:`bundle_adjust` (tracks, loose gauge), then
+    :func:`regauge` onto the input cameras over the pairs' start-surface points x⁰. Returns
+    ``({view: Camera} at the size of ``small``, info)``."""
+    from mitsuface.cross_view import PAIRS, pair_terms
+    from mitsuface.project_photons import _interp, project_photons
+    views = list(small)
+    if pairs is None:
+        pairs = [(j, d) for j in views for d in PAIRS.get(j, ()) if d in small]
+    tex, prs = {}, []
+    for j, d in pairs:
+        img_j, cam_j, _ = small[j]
+        img_d, cam_d, face_d = small[d]
+        if j not in tex:
+            tex[j] = project_photons(img_j, mesh, cam_j, texture_size)[0]
+        prs.append(pair_terms(mesh, img_j, cam_j, img_d, cam_d, face_d, texture_size,
+                              texture_j=tex[j], src=j, dst=d, flow=flow))
+    cams = {v: small[v][1] for v in views}
+    adjusted, info = bundle_adjust(cams, prs, mesh)
+    pts = [_interp(mesh.vertices.astype(np.float64), mesh, p.samples.face, p.samples.bary)
+           for p in prs if len(p.samples.face)]
+    if not pts or not info.get("views"):
+        return cams, {**info, "regauge": None}
+    out, rg = regauge(adjusted, cams, np.concatenate(pts)[::4])
+    return out, {**info, "regauge": rg}

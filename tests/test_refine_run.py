@@ -272,3 +272,27 @@ def test_shipped_configs_parse_and_the_default_is_the_builtin():
     xv = load_config(scenes / "refine_xview.toml")
     assert xv.sem_edges == "contour" and xv.views == ("front", "left45", "right45")
     assert weights_of(xv).xview == 0.01 and xv.outer == 1 and not xv.warp
+
+
+def test_xview_bundle_stage_replaces_the_cameras_and_resumes(run, tmp_path):
+    """[run] xview_bundle: a ``bundle`` stage after ``start`` writes every view's re-solved pose
+    (full size, the alignment's intrinsics) and its statistics; prepare_0 uses those poses, and a
+    resumed run recomputes nothing."""
+    from mitsuface.camera import Camera
+    subj, out, _ = run
+    cfg = RefineConfig(**{**TINY, "outer": 1, "front_first": False, "xview_bundle": True},
+                       weights={"xview": 0.01})
+    r = tmp_path / "bundle"
+    refine_capture(subj, r, cfg, progress=False, align_run=out / "align")
+    info = json.loads((r / "bundle" / "bundle.json").read_text())
+    assert info["points"] > 50 and info["regauge"] is not None
+    assert info["reprojection_median_px"][1] <= info["reprojection_median_px"][0]
+    for v in ("front", "left45"):
+        a = Camera.from_json((out / "align" / "poses" / f"{v}.json").read_text())
+        b = Camera.from_json((r / "bundle" / "poses" / f"{v}.json").read_text())
+        p = Camera.from_json((r / "prepare_0" / f"{v}_camera.json").read_text())
+        assert (a.width, a.height) == (b.width, b.height) and np.array_equal(a.K, b.K)
+        assert np.array_equal(p.R, b.R) and np.array_equal(p.t, b.t)
+    before = _mtimes(r)
+    refine_capture(subj, r, cfg, progress=False, align_run=out / "align", resume=True)
+    assert _mtimes(r) == before
