@@ -83,7 +83,8 @@ class RefineConfig:
     the cameras of L_xview's triangulation only); xview_bundle: after the start geometry, re-solve
     every camera by bundle adjustment on the L_xview correspondences among the used views and
     re-gauge them onto the aligned ones (:func:`mitsuface.xview_bundle.bundle_cameras`; stage
-    ``bundle``, its poses replace the alignment's for every later stage); xview_relight: re-light each projected photo
+    ``bundle``, its poses replace the alignment's for every later stage; opt-in: lower on 12 of
+    20 benchmark runs, much worse on one, README); xview_relight: re-light each projected photo
     from its view's SH lighting (``align/lighting.json``) to the destination view's before the
     L_xview flow (:func:`mitsuface.cross_view.relight_ratio`); xview_flow: the DIS settings of
     that flow (:data:`mitsuface.cross_view.FLOW_SETTINGS`); regularize_to: the mesh L_edge and L_laplace

@@ -24,10 +24,11 @@ a 3-D point X_i per correspondence. Residuals (dimensionless, robust Huber at 1)
   front ← right45 on the central face: three views, which fix the relief);
 - camera prior: ω / σ_ω and τ / σ_τ, very weak (keeps a view with few correspondences in place).
 
-Measured (development seeds 21–25, ``benchmarks/xview_bundle_diag.py``, README): the cameras
-relative to the front one and the triangulated structure get closer to the truth, but the
-refinement with the adjusted cameras is not better than with the aligned ones, so the pipeline
-does not use this module (a diagnostic, and a start for a joint camera/structure solve).
+Measured (``benchmarks/xview_bundle_diag.py``, ``benchmarks/results/refine_xview_bundle.json``,
+README): on the development seeds the cameras relative to the front one and the triangulated
+structure get closer to the truth (structure 0.354 → 0.248 mm median, truth cameras 0.227 mm);
+the refinement with them (``[run] xview_bundle``) is lower on 12 of 20 runs over development and
+held-out seeds but much worse on one (a 45° camera moved 3.9°), so the presets leave it off.
 
 Solved by Levenberg–Marquardt with the points eliminated (each point's 3 × 3 block; the reduced
 system has 6 unknowns per view), Huber weights on the reprojections. Units: px at the pair's camera size, metres, radians.
