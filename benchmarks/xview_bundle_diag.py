@@ -11,7 +11,8 @@ pairs among front / left45 / right45 (:func:`mitsuface.cross_view.pair_terms`), 
 moved into the fitted head's frame (:func:`mitsuface.evaluate.head_gauge`, as
 benchmarks/truth_cameras.py): rotation (deg) and camera-centre (mm) error, and the gauge-free
 relative pose of every ±45° camera to the front one (rotation deg, centre offset mm), before and
-after. Reads truth for the comparison only.
+after. Reads truth for the comparison only. ``benchmarks/results/xview_bundle_diag.json`` holds
+five runs of it (σ_mesh 5 / 50 mm, tracks or not, front fixed), one per key of "settings".
 """
 import argparse
 import json
