@@ -475,16 +475,16 @@ def view_lighting(align_dir: Path, cams: dict) -> dict | None:
     return {v: head_rotation(head_yaw_from_camera(c)) @ world for v, c in cams.items()}
 
 
-def _with_xview(mesh: Mesh, used, rviews, small, cfg, progress: bool, k: int, light=None):
-    """The views of refine_k with their L_xview terms (:mod:`mitsuface.cross_view`): for every
-    pair (j → d) of ``cfg.xview_pairs`` (empty: each used view j and its used neighbours d of
-    :data:`~mitsuface.cross_view.PAIRS`) photo j projected onto v^k and seen from camera d; the
-    term goes to view d. Returns ``(views, info)`` (info per pair: samples, parallax, seconds)."""
+def _xview_pairs(mesh: Mesh, used, small, cfg, progress: bool, k: int, light=None) -> tuple:
+    """The L_xview pairs (:mod:`mitsuface.cross_view`): for every pair (j → d) of
+    ``cfg.xview_pairs`` (empty: each used view j and its used neighbours d of
+    :data:`~mitsuface.cross_view.PAIRS`) photo j projected onto ``mesh`` and seen from camera d.
+    small: {view: (photo, camera, face mask)}. Returns ``([XViewPair], info)`` (info per pair:
+    samples, parallax, seconds)."""
     from tqdm import tqdm
     from mitsuface.cross_view import PAIRS, pair_terms
     from mitsuface.project_photons import project_photons
-    terms = {v: [] for v in used}
-    info = {}
+    info, out = {}, []
     pairs = ([tuple(x.split("->")) for x in cfg.xview_pairs] if cfg.xview_pairs else
              [(j, d) for j in used for d in PAIRS.get(j, ())])
     pairs = [(j, d) for j, d in pairs if j in used and d in used]
@@ -500,9 +500,16 @@ def _with_xview(mesh: Mesh, used, rviews, small, cfg, progress: bool, k: int, li
                         texture_j=tex[j], src=j, dst=d,
                         relight=None if light is None else (light[j], light[d]),
                         flow=cfg.xview_flow)
-        if len(pr.samples.face):
-            terms[d].append(pr.term())
+        out.append(pr)
         info[f"{j}->{d}"] = {**pr.info, "seconds": round(time.perf_counter() - t0, 2)}
+    return out, info
+
+
+def _with_xview(mesh: Mesh, used, rviews, small, cfg, progress: bool, k: int, light=None):
+    """The views of refine_k with their L_xview terms (:func:`_xview_pairs`; each pair's term goes
+    to its destination view d). Returns ``(views, info)``."""
+    prs, info = _xview_pairs(mesh, used, small, cfg, progress, k, light)
+    terms = {v: [pr.term() for pr in prs if pr.dst == v and len(pr.samples.face)] for v in used}
     return [replace(rv, xview=tuple(terms[v])) for v, rv in zip(used, rviews)], info
 
 
@@ -634,8 +641,8 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
                 cam = scale_camera(cams[v], cfg.size)
                 img, seg = _small(photos[v], cam)
                 small[v] = (img, cam, seg > 0)
-            pairs = ([tuple(x.split("->")) for x in cfg.xview_pairs] if cfg.xview_pairs else None)
-            new, info = bundle_cameras(mesh0, small, cfg.texture_size, pairs, cfg.xview_flow)
+            prs, _ = _xview_pairs(mesh0, views_all, small, cfg, progress, 0)
+            new, info = bundle_cameras(mesh0, {v: c for v, (_, c, _) in small.items()}, prs)
             (part / "poses").mkdir()
             for v in views_all:
                 full = Camera(cams[v].K, cams[v].width, cams[v].height, new[v].R, new[v].t)

@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from mitsuface.align_rigid import _skew
 from mitsuface.camera import Camera
 
 #: Reprojection σ (px at 512 px), gauge σ (m), camera prior σ (rad, m); most points per pair.
@@ -48,36 +49,16 @@ MAX_POINTS = 4000
 
 
 def _rot(w: np.ndarray) -> np.ndarray:
-    """(..., 3) rotation vectors → (..., 3, 3) matrices (Rodrigues)."""
+    """(..., 3) rotation vectors → (..., 3, 3) matrices."""
+    from scipy.spatial.transform import Rotation
     w = np.asarray(w, np.float64)
-    th = np.linalg.norm(w, axis=-1)[..., None, None]
-    k = w / np.maximum(th[..., 0], 1e-300)
-    K = np.zeros(w.shape[:-1] + (3, 3))
-    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -k[..., 2], k[..., 1], -k[..., 0]
-    K[..., 1, 0], K[..., 2, 0], K[..., 2, 1] = k[..., 2], -k[..., 1], k[..., 0]
-    s, c = np.sin(th), np.cos(th)
-    return np.eye(3) + s * K + (1 - c) * (K @ K)
+    return Rotation.from_rotvec(w.reshape(-1, 3)).as_matrix().reshape(w.shape[:-1] + (3, 3))
 
 
 def corrected(cam: Camera, q: np.ndarray) -> Camera:
     """``cam`` with the correction q = (ω, τ) (6,): R' = ΔR(ω) R, t' = ΔR(ω) t + τ."""
     dR = _rot(np.asarray(q[:3], np.float64))
     return Camera(cam.K, cam.width, cam.height, dR @ cam.R, dR @ cam.t + np.asarray(q[3:], np.float64))
-
-
-def _project(R, t, K, X):
-    """Pinhole projection of (N, 3) points with per-point (N, 3, 3) R, (N, 3) t, (N, 3, 3) K."""
-    xc = np.einsum("nij,nj->ni", R, X) + t
-    z = np.where(np.abs(xc[:, 2]) < 1e-9, 1e-9, xc[:, 2])
-    return np.stack([K[:, 0, 0] * xc[:, 0] / z + K[:, 0, 2], K[:, 1, 1] * xc[:, 1] / z + K[:, 1, 2]], 1)
-
-
-def _skew(v: np.ndarray) -> np.ndarray:
-    """(N, 3) → (N, 3, 3) cross-product matrices [v]×."""
-    S = np.zeros(v.shape[:-1] + (3, 3))
-    S[..., 0, 1], S[..., 0, 2], S[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
-    S[..., 1, 0], S[..., 2, 0], S[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
-    return S
 
 
 def _obs_jacobians(R, t, K, X, u):
@@ -292,7 +273,8 @@ def regauge(cams: dict, ref: dict, points: np.ndarray, scale: bool = True) -> tu
         m = moved(p)
         return np.concatenate([(m[v].project(X) - target[v]).ravel() for v in views])
 
-    e0 = np.median(np.linalg.norm(res(np.zeros(7)).reshape(-1, 2), axis=1))
+    r0 = res(np.zeros(7))
+    e0 = np.median(np.linalg.norm(r0.reshape(-1, 2), axis=1))
     sol = least_squares(res, np.zeros(7), x_scale=np.array([1e-2] * 3 + [1e-2] * 3 + [1e-2]),
                         method="lm")
     out = dict(cams)
@@ -304,30 +286,17 @@ def regauge(cams: dict, ref: dict, points: np.ndarray, scale: bool = True) -> tu
                  "px_to_ref_median": [round(float(e0), 4), round(float(e1), 4)]}
 
 
-def bundle_cameras(mesh, small: dict, texture_size: int, pairs=None, flow: str = "medium") -> tuple:
-    """The refinement's entry: the L_xview pairs among ``small`` ({view: (photo (h, w, 3) linear,
-    camera, face mask)} at the refinement size; ``pairs`` [(j, k)] or every neighbour pair of
-    :data:`mitsuface.cross_view.PAIRS`), :func:`bundle_adjust` (tracks, loose gauge), then
-    :func:`regauge` onto the input cameras over the pairs' start-surface points x⁰. Returns
-    ``({view: Camera} at the size of ``small``, info)``."""
-    from mitsuface.cross_view import PAIRS, pair_terms
-    from mitsuface.project_photons import _interp, project_photons
-    views = list(small)
-    if pairs is None:
-        pairs = [(j, d) for j in views for d in PAIRS.get(j, ()) if d in small]
-    tex, prs = {}, []
-    for j, d in pairs:
-        img_j, cam_j, _ = small[j]
-        img_d, cam_d, face_d = small[d]
-        if j not in tex:
-            tex[j] = project_photons(img_j, mesh, cam_j, texture_size)[0]
-        prs.append(pair_terms(mesh, img_j, cam_j, img_d, cam_d, face_d, texture_size,
-                              texture_j=tex[j], src=j, dst=d, flow=flow))
-    cams = {v: small[v][1] for v in views}
-    adjusted, info = bundle_adjust(cams, prs, mesh)
+def bundle_cameras(mesh, cams: dict, pairs) -> tuple:
+    """The refinement's entry: :func:`bundle_adjust` of ``cams`` ({view: Camera} at the size the
+    ``pairs`` were computed at; ``pairs`` the :class:`~mitsuface.cross_view.XViewPair` among them,
+    e.g. from :func:`mitsuface.refine_run._xview_pairs`) with tracks and the loose gauge, then
+    :func:`regauge` onto the input cameras over the pairs' start-surface points x⁰ (every fourth).
+    Returns ``({view: Camera}, info)``."""
+    from mitsuface.project_photons import _interp
+    adjusted, info = bundle_adjust(cams, pairs, mesh)
     pts = [_interp(mesh.vertices.astype(np.float64), mesh, p.samples.face, p.samples.bary)
-           for p in prs if len(p.samples.face)]
+           for p in pairs if len(p.samples.face)]
     if not pts or not info.get("views"):
-        return cams, {**info, "regauge": None}
+        return dict(cams), {**info, "regauge": None}
     out, rg = regauge(adjusted, cams, np.concatenate(pts)[::4])
     return out, {**info, "regauge": rg}
