@@ -877,6 +877,9 @@ def evaluate_run(run_dir, truth_dir) -> dict:
             names = [regions[str(i)] for i in range(len(regions) - 1)]
             pred = cv2.imread(str(sp), cv2.IMREAD_UNCHANGED)
             ref = seg.truth_to_seg(cv2.imread(str(tl), cv2.IMREAD_UNCHANGED), names)
+            if pred is None or pred.shape != ref.shape:
+                raise InputError(f"{sp}: segmentation {None if pred is None else pred.shape} does "
+                                 f"not match the truth label map {tl} {ref.shape} (another capture?)")
             iou = {}
             for k, name in enumerate(seg.SEG_CLASSES):
                 a, b = pred == k, ref == k

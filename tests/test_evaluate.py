@@ -338,3 +338,28 @@ def test_run_errors_head_aligned_undo_a_head_frame_offset(tmp_path):
     # no fitted head → no head-aligned keys (and no crash)
     (run / "identity.json").unlink()
     assert "rotation_error_deg_head_aligned" not in ev.evaluate_run(run, truth)["views"]["left30"]
+
+
+def test_run_segmentation_of_another_size_is_a_clear_input_error(tmp_path):
+    """A run evaluated against the truth of another capture size (512-px run, 1024-px truth)
+    names the file and the two shapes instead of a numpy broadcasting traceback."""
+    import cv2
+    from mitsuface.camera import Camera
+    from mitsuface.synth import write_mesh_files
+    from mitsuface.template import load_template
+    t = load_template("makehuman")
+    truth, run = tmp_path / "truth", tmp_path / "run"
+    truth.mkdir()
+    (run / "poses").mkdir(parents=True)
+    (run / "segmentation").mkdir()
+    write_mesh_files(t.mesh, truth)
+    tc = Camera.orbit(0.0, 0.0, 0.5, target=(0.0, 0.0, 0.03))
+    (truth / "views.json").write_text(json.dumps({"front": {"camera": json.loads(tc.to_json()),
+                                                            "head_yaw_deg": 0.0}}))
+    (run / "poses" / "front.json").write_text(tc.to_json())
+    (truth / "labels.json").write_text(json.dumps({"0": "skin", "1": "background"}))
+    cv2.imwrite(str(truth / "labels_front.png"), np.zeros((64, 64), np.uint8))
+    cv2.imwrite(str(run / "segmentation" / "front_photo.png"), np.zeros((32, 32), np.uint8))
+    with pytest.raises(InputError, match=r"front_photo.png: segmentation \(32, 32\) does not "
+                                         r"match the truth label map .*labels_front.png \(64, 64\)"):
+        ev.evaluate_run(run, truth)
