@@ -137,7 +137,28 @@ def run_variant(capture: Path, run: Path, cfg: Path, align_run: Path | None) -> 
                       "geometry": geometry(run / o["mesh"], truth)} for o in log["outer"]]}
     rec["after"] = rec["outer"][-1]["geometry"]
     rec["reduction"] = round(1 - rec["after"]["median_mm"] / rec["before"]["median_mm"], 4)
+    lf = landmark_fitted_start(align_run if align_run is not None else run / "align", run, truth)
+    if lf is not None:
+        rec["landmark_fitted_start"] = lf
+        rec["reduction_from_landmark_fitted"] = round(1 - rec["after"]["median_mm"] / lf["median_mm"], 4)
     return rec
+
+
+def landmark_fitted_start(align_run: Path, run: Path, truth: Path) -> dict | None:
+    """The issue's reference: the template fitted by its identity basis (``identity.json``)
+    *without* the metric scale of the dual camera (the start mesh v⁰ of the run is the scaled
+    one). Written to ``run/landmark_fitted_start.ply`` (and .obj) and measured like every other mesh; None
+    when the alignment has no identity fit."""
+    ident = align_run / "identity.json"
+    if not ident.is_file():
+        return None
+    from mitsuface.template import load_template
+    from mitsuface.synth import write_mesh_files
+    d = json.loads(ident.read_text())
+    t = load_template(json.loads((align_run / "summary.json").read_text()).get("template", "makehuman"))
+    v = t.shape(identity=np.asarray(d["identity"], np.float32)).astype(np.float32)
+    write_mesh_files(t.mesh.with_vertices(v), run, stem="landmark_fitted_start")
+    return geometry(run / "landmark_fitted_start.ply", truth)
 
 
 def summarize(runs: list) -> dict:
@@ -156,6 +177,9 @@ def summarize(runs: list) -> dict:
                      "before_median_mm": round(float(np.median([r["before"]["median_mm"] for r in rs])), 4),
                      "after_median_mm": round(float(np.median([r["after"]["median_mm"] for r in rs])), 4),
                      "reduction_median": round(float(np.median([r["reduction"] for r in rs])), 4),
+                     **({"reduction_from_landmark_fitted_median": round(float(np.median(
+                         [r["reduction_from_landmark_fitted"] for r in rs])), 4)}
+                        if all("reduction_from_landmark_fitted" in r for r in rs) else {}),
                      "regions_not_improved_in_some_subject": worse,
                      "flipped_triangles_max": max(r["validity"]["flipped_triangles"] for r in rs),
                      "new_self_intersecting_pairs_max": max(r["validity"]["new_self_intersecting_pairs"] for r in rs),
