@@ -16,8 +16,9 @@ Error: ``evaluate_cli`` (= ``mitsuface evaluate``) of the start mesh (template f
 landmarks by its identity basis) and of each outer iteration's mesh: face-crop median and per
 region. Runs are resumable (a finished run is read back, not recomputed).
 
-``python benchmarks/refine.py [--seeds 21-25] [--size 512] [--outer 3] [--iters 40] [--smoke]``
-→ benchmarks/results/refine.json (rewritten after every run).
+``python benchmarks/refine.py [--seeds 21-25] [--size 512] [--stereo] [--outer 3] [--iters 40] [--smoke]``
+→ benchmarks/results/refine.json (rewritten after every run). Each run also reports the change
+from the landmark-fitted start without the metric scale (``reduction_from_landmark_fitted``).
 
 ``python benchmarks/refine.py --sem-diag --seeds 21,22 --size 256 --texture-size 512``: the
 SEM_LARGESTEPS preset (scenes/refine_sem_largesteps.toml, refined at 192 px) from the existing
@@ -95,11 +96,17 @@ def _code_state() -> dict:
             "uncommitted": git("status", "--porcelain", "--", "mitsuface", "scenes").splitlines()}
 
 
-def make_capture(seed: int, size: int, spp: int) -> Path:
+def make_capture(seed: int, size: int, spp: int, stereo: bool = False) -> Path:
+    """``mitsuface synth`` of one subject (reused when finished); ``stereo``: with the dual
+    camera's second images (``--stereo``), so the alignment gets its metric scale (§3)."""
     folder = CAPTURES / f"seed{seed:04d}_{size}"
     if not (folder / "truth" / "subject.json").is_file():
         subprocess.run([sys.executable, "-m", "mitsuface", "synth", "--seed", str(seed), "--out",
-                        str(folder), "--size", str(size), "--spp", str(spp)], check=True)
+                        str(folder), "--size", str(size), "--spp", str(spp)]
+                       + (["--stereo"] if stereo else []), check=True)
+    if stereo and not (folder / "capture" / "front_stereo.jpg").is_file():
+        raise SystemExit(f"--stereo: {folder} was made without the second images; remove it or "
+                         "leave --stereo out")
     return folder
 
 
@@ -531,6 +538,8 @@ def main():
     ap.add_argument("--seeds", default="21-25")
     ap.add_argument("--size", type=int, default=512, help="capture size (px) of mitsuface synth")
     ap.add_argument("--synth-spp", type=int, default=32)
+    ap.add_argument("--stereo", action="store_true",
+                    help="captures with the dual camera's second images (mitsuface synth --stereo)")
     ap.add_argument("--refine-size", type=int, default=None, help="[run] size (default: --size)")
     ap.add_argument("--outer", type=int, default=3)
     ap.add_argument("--iters", type=int, default=40)
@@ -603,7 +612,7 @@ def main():
     import mitsuba
     result = {"kind": "SMOKE RUN (small settings, proves the script works; not the benchmark)"
               if a.smoke else "benchmark", "smoke": a.smoke, "seeds": seeds, "capture_size": a.size,
-              "synth_spp": a.synth_spp, "run": run_cfg, "variants": variants, "tag": tag,
+              "synth_spp": a.synth_spp, "stereo": a.stereo, "run": run_cfg, "variants": variants, "tag": tag,
               "base_config": str(a.base_config or "scenes/refine.toml"), "set_weights": set_weights,
               "align_from": a.align_from or a.align_pattern,
               "machine": {"cpus": os.cpu_count(), "platform": platform.platform(),
@@ -620,7 +629,7 @@ def main():
         if old.get("tag") == tag:
             result["runs"] = old.get("runs", [])
     for seed in seeds:
-        capture = make_capture(seed, a.size, a.synth_spp)
+        capture = make_capture(seed, a.size, a.synth_spp, a.stereo)
         align_run = None
         if a.align_from:
             align_run = RUNS / a.align_from / "full" / f"seed{seed:04d}" / "align"
