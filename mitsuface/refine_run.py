@@ -83,8 +83,9 @@ class RefineConfig:
     the cameras of L_xview's triangulation only); xview_bundle: after the start geometry, re-solve
     every camera by bundle adjustment on the L_xview correspondences among the used views and
     re-gauge them onto the aligned ones (:func:`mitsuface.xview_bundle.bundle_cameras`; stage
-    ``bundle``, its poses replace the alignment's for every later stage; opt-in: lower on 12 of
-    20 benchmark runs, much worse on one, README); xview_relight: re-light each projected photo
+    ``bundle``, its poses replace the alignment's for every later stage; off by default, on in
+    ``scenes/refine_xview.toml``: lower on 12 of 20 runs of 512-px captures, much worse on one,
+    and on 9 of 10 runs of 1024-px captures, README); xview_relight: re-light each projected photo
     from its view's SH lighting (``align/lighting.json``) to the destination view's before the
     L_xview flow (:func:`mitsuface.cross_view.relight_ratio`); xview_flow: the DIS settings of
     that flow (:data:`mitsuface.cross_view.FLOW_SETTINGS`); regularize_to: the mesh L_edge and L_laplace
@@ -630,7 +631,7 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
     for v in views_all:
         cams[v] = Camera.from_json((align_dir / "poses" / f"{v}.json").read_text())
 
-    # ---- bundle (opt-in): every camera re-solved on the L_xview correspondences
+    # ---- bundle ([run] xview_bundle): every camera re-solved on the L_xview correspondences
     if cfg.xview_bundle:
         if not run.done("bundle"):
             t0 = time.perf_counter()

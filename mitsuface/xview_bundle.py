@@ -28,7 +28,9 @@ Measured (``benchmarks/xview_bundle_diag.py``, ``benchmarks/results/refine_xview
 README): on the development seeds the cameras relative to the front one and the triangulated
 structure get closer to the truth (structure 0.354 → 0.248 mm median, truth cameras 0.227 mm);
 the refinement with them (``[run] xview_bundle``) is lower on 12 of 20 runs over development and
-held-out seeds but much worse on one (a 45° camera moved 3.9°), so the presets leave it off.
+held-out seeds but much worse on one (a 45° camera moved 3.9°); with 1024-px captures (the
+alignment at 1024 px) it is lower on 9 of 10 (development 21–25 and fresh 37–41;
+``benchmarks/results/refine_capture1024.json``), so ``scenes/refine_xview.toml`` turns it on.
 
 Solved by Levenberg–Marquardt with the points eliminated (each point's 3 × 3 block; the reduced
 system has 6 unknowns per view), Huber weights on the reprojections. Units: px at the pair's camera size, metres, radians.
