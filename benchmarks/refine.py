@@ -156,15 +156,13 @@ def landmark_fitted_start(align_run: Path, run: Path, truth: Path) -> dict | Non
     *without* the metric scale of the dual camera (the start mesh v⁰ of the run is the scaled
     one). Written to ``run/landmark_fitted_start.ply`` (and .obj) and measured like every other mesh; None
     when the alignment has no identity fit."""
-    ident = align_run / "identity.json"
-    if not ident.is_file():
+    if not (align_run / "identity.json").is_file():
         return None
-    from mitsuface.template import load_template
+    from mitsuface.project_photons import fitted_head
     from mitsuface.synth import write_mesh_files
-    d = json.loads(ident.read_text())
+    from mitsuface.template import load_template
     t = load_template(json.loads((align_run / "summary.json").read_text()).get("template", "makehuman"))
-    v = t.shape(identity=np.asarray(d["identity"], np.float32)).astype(np.float32)
-    write_mesh_files(t.mesh.with_vertices(v), run, stem="landmark_fitted_start")
+    write_mesh_files(fitted_head(align_run, t, metric=False), run, stem="landmark_fitted_start")
     return geometry(run / "landmark_fitted_start.ply", truth)
 
 

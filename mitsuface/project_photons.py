@@ -331,15 +331,16 @@ def _photo_path(capture: Path, run: Path, view: str) -> Path:
     raise InputError(f"surrogate: no photo for view '{view}' in '{capture}'")
 
 
-def fitted_head(run: Path, t) -> Mesh:
+def fitted_head(run: Path, t, metric: bool = True) -> Mesh:
     """The head ``mitsuface align`` fitted (template + ``RUN/identity.json`` weights, if any),
-    times its metric ``"scale"`` (:mod:`mitsuface.metric_scale`) when the run has one."""
+    times its metric ``"scale"`` (:mod:`mitsuface.metric_scale`) when the run has one and
+    ``metric`` (False: the landmark-fitted head before the scale)."""
     ident = Path(run) / "identity.json"
     if not ident.is_file():
         return t.mesh
     d = json.loads(ident.read_text())
     wid = np.asarray(d["identity"], np.float32)
-    s = float(d.get("scale") or 1.0)
+    s = float(d.get("scale") or 1.0) if metric else 1.0
     return t.mesh.with_vertices((s * t.shape(identity=wid)).astype(np.float32))
 
 

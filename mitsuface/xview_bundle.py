@@ -275,8 +275,7 @@ def regauge(cams: dict, ref: dict, points: np.ndarray, scale: bool = True) -> tu
         m = moved(p)
         return np.concatenate([(m[v].project(X) - target[v]).ravel() for v in views])
 
-    r0 = res(np.zeros(7))
-    e0 = np.median(np.linalg.norm(r0.reshape(-1, 2), axis=1))
+    e0 = np.median(np.linalg.norm(res(np.zeros(7)).reshape(-1, 2), axis=1))
     sol = least_squares(res, np.zeros(7), x_scale=np.array([1e-2] * 3 + [1e-2] * 3 + [1e-2]),
                         method="lm")
     out = dict(cams)

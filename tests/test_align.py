@@ -132,6 +132,9 @@ def test_stereo_pairs_give_the_run_its_metric_scale(capture, template):
     fit = np.asarray(fitted_head(run, template).vertices, np.float64)
     k_after = align_rigid_landmarks(fit[crop], truth[crop], scale=True)[2]
     assert abs(k_after - 1) < 0.006, (s, k_after)
+    # metric=False: the landmark-fitted head before the scale (benchmarks' reference)
+    unscaled = np.asarray(fitted_head(run, template, metric=False).vertices, np.float64)
+    assert np.allclose(s * unscaled, fit, atol=1e-6) and abs(s - 1) > 1e-4
     # finished: applying it again changes nothing
     assert _metric_scale(run, subj, template, ident, ["front", "left45"], False) == ident
 
