@@ -85,7 +85,9 @@ class RefineConfig:
     re-gauge them onto the aligned ones (:func:`mitsuface.xview_bundle.bundle_cameras`; stage
     ``bundle``, its poses replace the alignment's for every later stage; off by default, on in
     ``scenes/refine_xview.toml``: lower on 12 of 20 runs of 512-px captures, much worse on one,
-    and on 9 of 10 runs of 1024-px captures, README); xview_relight: re-light each projected photo
+    and on 9 of 10 runs of 1024-px captures, README; in every later outer iteration k the
+    cameras are re-solved the same way on v^k's correspondences, in place of the sliding
+    re-alignment of ``realign_iters``); xview_relight: re-light each projected photo
     from its view's SH lighting (``align/lighting.json``) to the destination view's before the
     L_xview flow (:func:`mitsuface.cross_view.relight_ratio`); xview_flow: the DIS settings of
     that flow (:data:`mitsuface.cross_view.FLOW_SETTINGS`); regularize_to: the mesh L_edge and L_laplace
@@ -664,10 +666,23 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
             t0 = time.perf_counter()
             part = run.partial(stage)
             meta = {"views": used, "outer": k, "info": {}, "realign": {}}
+            rebundle = k > 0 and cfg.xview_bundle and len(used) > 1
+            if rebundle:  # the cameras re-solved on v^k's L_xview correspondences
+                from mitsuface.xview_bundle import bundle_cameras
+                small = {}
+                for v in used:
+                    cam = scale_camera(cams[v], cfg.size)
+                    img, seg = _small(photos[v], cam)
+                    small[v] = (img, cam, seg > 0)
+                prs, _ = _xview_pairs(mesh, used, small, cfg, progress, k)
+                new, binfo = bundle_cameras(mesh, {v: c for v, (_, c, _) in small.items()}, prs)
+                for v in used:
+                    cams[v] = Camera(cams[v].K, cams[v].width, cams[v].height, new[v].R, new[v].t)
+                meta["bundle"] = binfo
             for v in tqdm(used, desc=f"outer {k}: flow + texture", unit="view", leave=False,
                           disable=not progress):
                 cam = cams[v]
-                if k > 0:
+                if k > 0 and not rebundle:
                     ref_tex = textures.get(v, textures.get(cfg.front))
                     cam, diag = realign_view(mesh, photos[v], cam, ref_tex, cfg.realign_iters)
                     meta["realign"][v] = diag

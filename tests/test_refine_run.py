@@ -296,3 +296,25 @@ def test_xview_bundle_stage_replaces_the_cameras_and_resumes(run, tmp_path):
     before = _mtimes(r)
     refine_capture(subj, r, cfg, progress=False, align_run=out / "align", resume=True)
     assert _mtimes(r) == before
+
+
+def test_xview_bundle_resolves_the_cameras_again_in_later_outer_iterations(run, tmp_path):
+    """[run] xview_bundle with outer = 2: prepare_1 re-solves the cameras on v¹'s L_xview
+    correspondences (its prepare.json carries the bundle statistics, no sliding re-alignment),
+    and its poses differ from those refine_0 ended with while keeping the intrinsics."""
+    from mitsuface.camera import Camera
+    subj, out, _ = run
+    cfg = RefineConfig(**{**TINY, "outer": 2, "front_first": False, "xview_bundle": True,
+                          "realign_iters": 2}, weights={"xview": 0.01})
+    r = tmp_path / "rebundle"
+    refine_capture(subj, r, cfg, progress=False, align_run=out / "align")
+    meta = json.loads((r / "prepare_1" / "prepare.json").read_text())
+    assert meta["bundle"]["points"] > 50 and meta["bundle"]["regauge"] is not None
+    assert meta["realign"] == {}
+    moved = 0.0
+    for v in ("front", "left45"):
+        a = Camera.from_json((r / "refine_0" / "cameras" / f"{v}.json").read_text())
+        p = Camera.from_json((r / "prepare_1" / f"{v}_camera.json").read_text())
+        assert (a.width, a.height) == (p.width, p.height) and np.array_equal(a.K, p.K)
+        moved = max(moved, float(np.abs(a.t - p.t).max()), float(np.abs(a.R - p.R).max()))
+    assert moved > 0
