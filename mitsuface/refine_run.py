@@ -87,7 +87,7 @@ class RefineConfig:
     ``scenes/refine_xview.toml``: lower on 12 of 20 runs of 512-px captures, much worse on one,
     and on 9 of 10 runs of 1024-px captures, README; in every later outer iteration k the
     cameras are re-solved the same way on v^k's correspondences, in place of the sliding
-    re-alignment of ``realign_iters``); xview_relight: re-light each projected photo
+    re-alignment of ``realign_iters``, unless xview_rebundle = false); xview_relight: re-light each projected photo
     from its view's SH lighting (``align/lighting.json``) to the destination view's before the
     L_xview flow (:func:`mitsuface.cross_view.relight_ratio`); xview_flow: the DIS settings of
     that flow (:data:`mitsuface.cross_view.FLOW_SETTINGS`); regularize_to: the mesh L_edge and L_laplace
@@ -117,6 +117,7 @@ class RefineConfig:
     xview_pairs: tuple = ()
     xview_pnp: bool = False
     xview_bundle: bool = False
+    xview_rebundle: bool = True
     xview_relight: bool = False
     xview_flow: str = "medium"
     front_first: bool = True
@@ -139,7 +140,8 @@ _TABLES = {
     "run": {"outer": int, "iters": int, "size": int, "spp": int, "texture_size": int,
             "views": list, "front": str, "seed": int, "template": str, "render_spp": int,
             "sem_band_px": float, "sem_exclude": list, "sem_edges": str,
-            "xview_pairs": list, "xview_pnp": bool, "xview_bundle": bool, "xview_relight": bool,
+            "xview_pairs": list, "xview_pnp": bool, "xview_bundle": bool, "xview_rebundle": bool,
+            "xview_relight": bool,
             "xview_flow": str, "front_first": bool,
             "resolve_intersections": bool, "regularize_to": str},
     "align": {"realign_iters": int, "dense_align": bool},
@@ -666,7 +668,7 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
             t0 = time.perf_counter()
             part = run.partial(stage)
             meta = {"views": used, "outer": k, "info": {}, "realign": {}}
-            rebundle = k > 0 and cfg.xview_bundle and len(used) > 1
+            rebundle = k > 0 and cfg.xview_bundle and cfg.xview_rebundle and len(used) > 1
             if rebundle:  # the cameras re-solved on v^k's L_xview correspondences
                 from mitsuface.xview_bundle import bundle_cameras
                 small = {}

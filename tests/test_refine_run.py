@@ -271,7 +271,8 @@ def test_shipped_configs_parse_and_the_default_is_the_builtin():
     assert weights_of(ls).largesteps == 100.0 and weights_of(ls).photo == 0.0
     xv = load_config(scenes / "refine_xview.toml")
     assert xv.sem_edges == "contour" and xv.views == ("front", "left45", "right45")
-    assert weights_of(xv).xview == 0.01 and xv.outer == 1 and not xv.warp and xv.xview_bundle
+    assert weights_of(xv).xview == 0.01 and xv.outer == 2 and not xv.warp and xv.xview_bundle
+    assert xv.xview_rebundle
 
 
 def test_xview_bundle_stage_replaces_the_cameras_and_resumes(run, tmp_path):
