@@ -148,7 +148,45 @@ def run_variant(capture: Path, run: Path, cfg: Path, align_run: Path | None) -> 
     if lf is not None:
         rec["landmark_fitted_start"] = lf
         rec["reduction_from_landmark_fitted"] = round(1 - rec["after"]["median_mm"] / lf["median_mm"], 4)
+    cams = camera_pose_errors(run, align_run if align_run is not None else run / "align", truth)
+    if cams is not None:
+        rec["cameras"] = cams
     return rec
+
+
+def camera_pose_errors(run: Path, align_run: Path, truth: Path) -> dict | None:
+    """Per camera set the run used — ``aligned`` (the alignment's poses), ``bundle`` (the bundle
+    stage), ``prepare_k`` (the cameras outer iteration k rendered with: re-aligned or re-bundled)
+    — and view: rotation (deg), translation and camera-centre error (mm) against the truth camera,
+    in the truth head frame (``evaluate.head_gauge`` of the alignment's fitted head, as
+    ``mitsuface evaluate --run`` reports ``*_head_aligned``). None without truth cameras/gauge."""
+    from mitsuface.align_rigid import pose_change
+    from mitsuface.camera import Camera
+    from mitsuface.evaluate import gauge_camera, head_gauge
+    vj = truth / "views.json"
+    gauge = head_gauge(align_run, truth) if vj.is_file() else None
+    if gauge is None:
+        return None
+    tv = json.loads(vj.read_text())
+    sets = {"aligned": lambda v: align_run / "poses" / f"{v}.json",
+            "bundle": lambda v: run / "bundle" / "poses" / f"{v}.json"}
+    for d in sorted(run.glob("prepare_*")):
+        sets[d.name] = (lambda d: lambda v: d / f"{v}_camera.json")(d)
+    out = {}
+    for name, path in sets.items():
+        rec = {}
+        for v in tv:
+            f = path(v)
+            if not f.is_file():
+                continue
+            g = gauge_camera(Camera.from_json(f.read_text()), gauge["R"], gauge["t"])
+            tc = Camera.from_json(tv[v]["camera"])
+            deg, mm = pose_change(g, tc)
+            rec[v] = {"rotation_deg": round(deg, 3), "translation_mm": round(float(
+                np.linalg.norm(g.t - tc.t) * 1e3), 2), "position_mm": round(mm, 2)}
+        if rec:
+            out[name] = rec
+    return out
 
 
 def landmark_fitted_start(align_run: Path, run: Path, truth: Path) -> dict | None:
@@ -178,6 +216,10 @@ def summarize(runs: list) -> dict:
         worse = sorted({k for r in rs for k in regions
                         if r["after"]["regions_median_mm"].get(k, np.inf)
                         >= r["before"]["regions_median_mm"].get(k, -np.inf)})
+        lf = [r for r in rs if "landmark_fitted_start" in r]
+        worse_lf = sorted({f"{k} (seed {r['seed']})" for r in lf for k in regions
+                           if r["after"]["regions_median_mm"].get(k, np.inf)
+                           >= r["landmark_fitted_start"]["regions_median_mm"].get(k, -np.inf)})
         out[name] = {"subjects": len(rs),
                      "before_median_mm": round(float(np.median([r["before"]["median_mm"] for r in rs])), 4),
                      "after_median_mm": round(float(np.median([r["after"]["median_mm"] for r in rs])), 4),
@@ -186,6 +228,7 @@ def summarize(runs: list) -> dict:
                          [r["reduction_from_landmark_fitted"] for r in rs])), 4)}
                         if all("reduction_from_landmark_fitted" in r for r in rs) else {}),
                      "regions_not_improved_in_some_subject": worse,
+                     **({"regions_not_below_landmark_fitted": worse_lf} if lf else {}),
                      "flipped_triangles_max": max(r["validity"]["flipped_triangles"] for r in rs),
                      "new_self_intersecting_pairs_max": max(r["validity"]["new_self_intersecting_pairs"] for r in rs),
                      "s_per_iter_median": round(float(np.median([r["s_per_iter_median"] for r in rs])), 3),
