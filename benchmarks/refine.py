@@ -160,9 +160,8 @@ def camera_pose_errors(run: Path, align_run: Path, truth: Path) -> dict | None:
     — and view: rotation (deg), translation and camera-centre error (mm) against the truth camera,
     in the truth head frame (``evaluate.head_gauge`` of the alignment's fitted head, as
     ``mitsuface evaluate --run`` reports ``*_head_aligned``). None without truth cameras/gauge."""
-    from mitsuface.align_rigid import pose_change
     from mitsuface.camera import Camera
-    from mitsuface.evaluate import gauge_camera, head_gauge
+    from mitsuface.evaluate import gauge_camera, head_gauge, pose_errors
     vj = truth / "views.json"
     gauge = head_gauge(align_run, truth) if vj.is_file() else None
     if gauge is None:
@@ -180,10 +179,9 @@ def camera_pose_errors(run: Path, align_run: Path, truth: Path) -> dict | None:
             if not f.is_file():
                 continue
             g = gauge_camera(Camera.from_json(f.read_text()), gauge["R"], gauge["t"])
-            tc = Camera.from_json(tv[v]["camera"])
-            deg, mm = pose_change(g, tc)
-            rec[v] = {"rotation_deg": round(deg, 3), "translation_mm": round(float(
-                np.linalg.norm(g.t - tc.t) * 1e3), 2), "position_mm": round(mm, 2)}
+            deg, mm, t_mm = pose_errors(g, Camera.from_json(tv[v]["camera"]))
+            rec[v] = {"rotation_deg": round(deg, 3), "translation_mm": round(t_mm, 2),
+                      "position_mm": round(mm, 2)}
         if rec:
             out[name] = rec
     return out

@@ -835,7 +835,6 @@ def evaluate_run(run_dir, truth_dir) -> dict:
     camera relative to the head it was fitted with; ``head_gauge`` reports that map.
     """
     import cv2
-    from mitsuface.align_rigid import pose_change
     from mitsuface.camera import Camera
     run_dir, truth_dir = Path(run_dir), Path(truth_dir)
     vj = truth_dir / "views.json"
@@ -856,20 +855,16 @@ def evaluate_run(run_dir, truth_dir) -> dict:
         if view.endswith(".info") or view not in truth:
             continue
         est, tc = Camera.from_json(pf.read_text()), Camera.from_json(truth[view]["camera"])
-        d_deg, d_mm = pose_change(est, tc)
-        # translation error: |t_est − t_true|, the head origin in the camera frame (the usual pose
-        # error); position error: the camera centre in the head frame (≈ rotation error × distance)
-        t_mm = float(np.linalg.norm(est.t - tc.t) * 1e3)
+        d_deg, d_mm, t_mm = pose_errors(est, tc)
         rec = {"rotation_error_deg": round(d_deg, 4), "position_error_mm": round(d_mm, 3),
                "translation_error_mm": round(t_mm, 3),
                "head_yaw_truth_deg": round(float(truth[view]["head_yaw_deg"]), 3)}
         if gauge is not None:
             g = gauge_camera(est, gauge["R"], gauge["t"])
-            ga_deg, ga_mm = pose_change(g, tc)
+            ga_deg, ga_mm, ga_t_mm = pose_errors(g, tc)
             rec.update({"rotation_error_deg_head_aligned": round(ga_deg, 4),
                         "position_error_mm_head_aligned": round(ga_mm, 3),
-                        "translation_error_mm_head_aligned":
-                            round(float(np.linalg.norm(g.t - tc.t) * 1e3), 3),
+                        "translation_error_mm_head_aligned": round(ga_t_mm, 3),
                         "translation_error_xyz_mm_head_aligned":
                             [round(float(x), 3) for x in (g.t - tc.t) * 1e3]})
         sp, tl = run_dir / "segmentation" / f"{view}_photo.png", truth_dir / f"labels_{view}.png"
@@ -898,6 +893,16 @@ def evaluate_run(run_dir, truth_dir) -> dict:
         res["head_gauge"] = {"rotation_deg": gauge["rotation_deg"], "translation_mm": gauge["translation_mm"],
                              "n_vertices": gauge["n_vertices"]}
     return res
+
+
+def pose_errors(est, truth) -> tuple:
+    """Camera pose error of ``est`` against ``truth`` (both in the same head frame): rotation
+    (geodesic, deg), position = camera-centre distance (mm, ≈ rotation error × distance) and
+    translation = |t_est − t_true| (mm, the head origin in the camera frame: the usual pose
+    error). Returns ``(deg, position_mm, translation_mm)``."""
+    from mitsuface.align_rigid import pose_change
+    deg, mm = pose_change(est, truth)
+    return deg, mm, float(np.linalg.norm(est.t - truth.t) * 1e3)
 
 
 def gauge_camera(camera, R, t):

@@ -518,6 +518,23 @@ def _with_xview(mesh: Mesh, used, rviews, small, cfg, progress: bool, k: int, li
     return [replace(rv, xview=tuple(terms[v])) for v, rv in zip(used, rviews)], info
 
 
+def rebundle_cameras(mesh: Mesh, views, cams: dict, photos: dict, cfg, progress: bool, k: int):
+    """The cameras of ``views`` re-solved by bundle adjustment on ``mesh``'s L_xview
+    correspondences at ``cfg.size`` (:func:`_xview_pairs`,
+    :func:`mitsuface.xview_bundle.bundle_cameras`), returned at full size with the input
+    intrinsics: ``({view: Camera}, info)``."""
+    from mitsuface.xview_bundle import bundle_cameras
+    small = {}
+    for v in views:
+        cam = scale_camera(cams[v], cfg.size)
+        img, seg = _small(photos[v], cam)
+        small[v] = (img, cam, seg > 0)
+    prs, _ = _xview_pairs(mesh, views, small, cfg, progress, k)
+    new, info = bundle_cameras(mesh, {v: c for v, (_, c, _) in small.items()}, prs)
+    return {v: Camera(cams[v].K, cams[v].width, cams[v].height, new[v].R, new[v].t)
+            for v in views}, info
+
+
 def realign_view(mesh: Mesh, photo: _Photo, cam: Camera, texture: np.ndarray, iters: int):
     """§4.4 re-alignment of one view on the current geometry with a texture of the previous
     iteration (:func:`~mitsuface.align_rigid.refine_pose_sliding`, full-size photo). Views
@@ -640,18 +657,10 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
         if not run.done("bundle"):
             t0 = time.perf_counter()
             part = run.partial("bundle")
-            from mitsuface.xview_bundle import bundle_cameras
-            small = {}
-            for v in views_all:
-                cam = scale_camera(cams[v], cfg.size)
-                img, seg = _small(photos[v], cam)
-                small[v] = (img, cam, seg > 0)
-            prs, _ = _xview_pairs(mesh0, views_all, small, cfg, progress, 0)
-            new, info = bundle_cameras(mesh0, {v: c for v, (_, c, _) in small.items()}, prs)
+            new, info = rebundle_cameras(mesh0, views_all, cams, photos, cfg, progress, 0)
             (part / "poses").mkdir()
             for v in views_all:
-                full = Camera(cams[v].K, cams[v].width, cams[v].height, new[v].R, new[v].t)
-                _json_atomic(part / "poses" / f"{v}.json", json.loads(full.to_json()))
+                _json_atomic(part / "poses" / f"{v}.json", json.loads(new[v].to_json()))
             _json_atomic(part / "bundle.json", info)
             run.finish("bundle", time.perf_counter() - t0)
         bar.update()
@@ -670,17 +679,8 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
             meta = {"views": used, "outer": k, "info": {}, "realign": {}}
             rebundle = k > 0 and cfg.xview_bundle and cfg.xview_rebundle and len(used) > 1
             if rebundle:  # the cameras re-solved on v^k's L_xview correspondences
-                from mitsuface.xview_bundle import bundle_cameras
-                small = {}
-                for v in used:
-                    cam = scale_camera(cams[v], cfg.size)
-                    img, seg = _small(photos[v], cam)
-                    small[v] = (img, cam, seg > 0)
-                prs, _ = _xview_pairs(mesh, used, small, cfg, progress, k)
-                new, binfo = bundle_cameras(mesh, {v: c for v, (_, c, _) in small.items()}, prs)
-                for v in used:
-                    cams[v] = Camera(cams[v].K, cams[v].width, cams[v].height, new[v].R, new[v].t)
-                meta["bundle"] = binfo
+                new, meta["bundle"] = rebundle_cameras(mesh, used, cams, photos, cfg, progress, k)
+                cams.update(new)
             for v in tqdm(used, desc=f"outer {k}: flow + texture", unit="view", leave=False,
                           disable=not progress):
                 cam = cams[v]
