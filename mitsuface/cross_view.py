@@ -89,6 +89,15 @@ class XViewPair:
         return (self.samples, self.points, self.normals, self.px_per_m)
 
 
+def subset_pair(pr: XViewPair, keep: np.ndarray) -> XViewPair:
+    """``pr`` with only the samples where ``keep`` (J,) bool is True (info unchanged)."""
+    from mitsuface.refine_geometry import SemSamples
+    keep = np.asarray(keep, bool)
+    smp = SemSamples(pr.samples.face[keep], pr.samples.bary[keep], pr.samples.pixel[keep])
+    return XViewPair(pr.src, pr.dst, smp, pr.target_k[keep], pr.target_j[keep],
+                     pr.points[keep], pr.normals[keep], pr.px_per_m[keep], pr.info)
+
+
 def triangulate(cam_j: Camera, uv_j: np.ndarray, cam_k: Camera, uv_k: np.ndarray) -> tuple:
     """Midpoints (N, 3) m of the closest points of camera j's rays through ``uv_j`` (N, 2) px and
     camera k's through ``uv_k``, and the angle between the rays (N,) degrees."""

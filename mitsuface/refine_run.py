@@ -70,7 +70,9 @@ class RefineConfig:
     does not sample (:func:`~mitsuface.refine_geometry.sem_mask`; the band and the exclusion are
     recomputed on v^k in every outer iteration); sem_edges: the Seg(I^{S,k}) boundaries L_sem
     samples near — "all", "no_label" (not the chin/neck and hairline label edges) or "contour"
-    (only the occluding contour; :func:`~mitsuface.refine_geometry.sem_mask`);
+    (only the occluding contour; :func:`~mitsuface.refine_geometry.sem_mask`); xview_exclude:
+    template region names whose faces L_xview does not sample in the refinement (the bundle
+    adjustment still uses them);
     front_first: outer iteration 0 with the front view only (§4.4; False = all views from the
     start); resolve_intersections: after every refine_k, move the internal parts (eyeballs,
     teeth, tongue, mouth bag) rigidly with the skin around them until v^{k+1} has no
@@ -114,6 +116,7 @@ class RefineConfig:
     sem_band_px: float = 0.0
     sem_exclude: tuple = ()
     sem_edges: str = "all"
+    xview_exclude: tuple = ()
     xview_pairs: tuple = ()
     xview_pnp: bool = False
     xview_bundle: bool = False
@@ -132,6 +135,7 @@ class RefineConfig:
         d = asdict(self)
         d["views"] = list(self.views)
         d["sem_exclude"] = list(self.sem_exclude)
+        d["xview_exclude"] = list(self.xview_exclude)
         d["xview_pairs"] = list(self.xview_pairs)
         return d
 
@@ -139,7 +143,7 @@ class RefineConfig:
 _TABLES = {
     "run": {"outer": int, "iters": int, "size": int, "spp": int, "texture_size": int,
             "views": list, "front": str, "seed": int, "template": str, "render_spp": int,
-            "sem_band_px": float, "sem_exclude": list, "sem_edges": str,
+            "sem_band_px": float, "sem_exclude": list, "xview_exclude": list, "sem_edges": str,
             "xview_pairs": list, "xview_pnp": bool, "xview_bundle": bool, "xview_rebundle": bool,
             "xview_relight": bool,
             "xview_flow": str, "front_first": bool,
@@ -214,8 +218,9 @@ def _check_config(c: RefineConfig, path) -> None:
         raise InputError(f"{where}: size and texture_size must be <= 8192")
     if not c.views or not all(isinstance(v, str) and v for v in c.views):
         raise InputError(f"{where}: views must be a non-empty list of view names")
-    if not all(isinstance(v, str) and v for v in c.sem_exclude):
-        raise InputError(f"{where}: sem_exclude must be a list of template region names")
+    for name in ("sem_exclude", "xview_exclude"):
+        if not all(isinstance(v, str) and v for v in getattr(c, name)):
+            raise InputError(f"{where}: {name} must be a list of template region names")
     bad = [x for x in c.xview_pairs if not isinstance(x, str) or len(x.split("->")) != 2
            or not all(v in c.views for v in x.split("->"))]
     if bad:
@@ -510,10 +515,21 @@ def _xview_pairs(mesh: Mesh, used, small, cfg, progress: bool, k: int, light=Non
     return out, info
 
 
-def _with_xview(mesh: Mesh, used, rviews, small, cfg, progress: bool, k: int, light=None):
+def _with_xview(mesh: Mesh, used, rviews, small, cfg, progress: bool, k: int, light=None,
+                drop_faces=None):
     """The views of refine_k with their L_xview terms (:func:`_xview_pairs`; each pair's term goes
-    to its destination view d). Returns ``(views, info)``."""
+    to its destination view d). drop_faces: None or (F,) bool, faces whose samples are dropped
+    (``[run] xview_exclude``; the count per pair goes to info as ``samples_excluded``). Returns
+    ``(views, info)``."""
     prs, info = _xview_pairs(mesh, used, small, cfg, progress, k, light)
+    if drop_faces is not None:
+        from mitsuface.cross_view import subset_pair
+        kept = []
+        for pr in prs:
+            keep = ~drop_faces[pr.samples.face]
+            info[f"{pr.src}->{pr.dst}"]["samples_excluded"] = int((~keep).sum())
+            kept.append(subset_pair(pr, keep))
+        prs = kept
     terms = {v: [pr.term() for pr in prs if pr.dst == v and len(pr.samples.face)] for v in used}
     return [replace(rv, xview=tuple(terms[v])) for v, rv in zip(used, rviews)], info
 
@@ -593,10 +609,13 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
     if not capture.exists():
         raise InputError(f"'{capture}': capture folder not found")
     t = load_template(cfg.template)
-    bad = [n for n in cfg.sem_exclude if n not in t.region_names]
-    if bad:
-        raise InputError(f"sem_exclude: unknown template region(s) {', '.join(bad)} (known: "
-                         f"{', '.join(t.region_names)})")
+    for name in ("sem_exclude", "xview_exclude"):
+        bad = [n for n in getattr(cfg, name) if n not in t.region_names]
+        if bad:
+            raise InputError(f"{name}: unknown template region(s) {', '.join(bad)} (known: "
+                             f"{', '.join(t.region_names)})")
+    xview_drop = (np.isin(t.region, [t.region_id(n) for n in cfg.xview_exclude])
+                  if cfg.xview_exclude else None)
     run = _Run(out, capture, cfg, resume)
     stages = ["align", "start"] + (["bundle"] if cfg.xview_bundle else []) + [s for k in range(cfg.outer) for s in (f"prepare_{k}", f"refine_{k}")] + ["report"]
     if stop_after is not None and stop_after not in stages:
@@ -739,7 +758,7 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
                 light = (view_lighting(align_dir, {v: xsmall[v][1] for v in used})
                          if cfg.xview_relight else None)
                 rviews, xview_info = _with_xview(mesh, used, rviews, xsmall, cfg, progress, k,
-                                                 light)
+                                                 light, xview_drop)
                 if pnp_info is not None:
                     xview_info = {**xview_info, "pnp": pnp_info}
             t1 = time.perf_counter()

@@ -165,3 +165,34 @@ def test_relight_ratio_matches_the_renderer():
     assert np.median(np.abs(got / want - 1)) < 0.03, (np.median(got), np.median(want))
     assert np.allclose(relight_ratio(dome, rc, a, a)[rc["mask"]], 1.0)
     assert (relight_ratio(dome, rc, a, b)[~rc["mask"]] == 1.0).all()
+
+
+def test_xview_exclude_drops_the_samples_of_the_excluded_faces():
+    """[run] xview_exclude (refine_run._with_xview's drop_faces): the left half of the plane's
+    faces excluded, the L_xview terms keep exactly the samples on the other faces, unchanged."""
+    from mitsuface.refine_geometry import RefineView
+    from mitsuface.refine_run import RefineConfig, _with_xview, render_view
+    tex = speckle()
+    truth, start = grid_plane(z=0.004), grid_plane(z=0.0)
+    names = ("front", "left45")
+    cams = {v: Camera.look_at((0.5 * np.sin(np.radians(y)), 0.0, 0.5 * np.cos(np.radians(y))),
+                              (0, 0, 0), fov_deg=22.0, width=192, height=192)
+            for v, y in zip(names, (-20, 20))}
+    small = {v: (render_view(truth, tex, c, spp=16), c,
+                 render_view(truth, np.ones_like(tex), c, spp=4).mean(-1) > 0.5)
+             for v, c in cams.items()}
+    rviews = [RefineView(tex, cams[v], small[v][0], small[v][2]) for v in names]
+    cfg = RefineConfig(texture_size=512)
+    drop = start.vertices[start.faces].mean(1)[:, 0] < 0.0
+    full, _ = _with_xview(start, list(names), rviews, small, cfg, False, 0)
+    part, info = _with_xview(start, list(names), rviews, small, cfg, False, 0, drop_faces=drop)
+    for a, b, (j, d) in zip(full, part, (("left45", "front"), ("front", "left45"))):
+        (fa, Xa, na, sa), = a.xview
+        (fb, Xb, nb, sb), = b.xview
+        keep = ~drop[fa.face]
+        assert keep.sum() > 100 and (~keep).sum() > 100       # both halves were sampled
+        assert info[f"{j}->{d}"]["samples_excluded"] == int((~keep).sum())
+        assert not drop[fb.face].any()
+        assert np.array_equal(fb.face, fa.face[keep]) and np.array_equal(Xb, Xa[keep])
+        assert np.array_equal(nb, na[keep]) and np.array_equal(sb, sa[keep])
+        assert np.array_equal(fb.pixel, fa.pixel[keep]) and np.array_equal(fb.bary, fa.bary[keep])

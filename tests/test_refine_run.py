@@ -145,6 +145,8 @@ def test_stopped_run_resumes_from_the_last_finished_stage(run, tmp_path):
     ("[run\nouter = 2\n", ["bad.toml", "TOML"]),
     ("[run]\nsem_exclude = \"ears\"\n", ["bad.toml", "run.sem_exclude"]),
     ("[run]\nsem_exclude = [\"antlers\"]\n", ["sem_exclude", "antlers"]),
+    ("[run]\nxview_exclude = \"ears\"\n", ["bad.toml", "run.xview_exclude"]),
+    ("[run]\nxview_exclude = [\"antlers\"]\n", ["xview_exclude", "antlers"]),
     ("[weights]\ncamera_lr = -0.02\n", ["bad.toml", "camera_lr", ">= 0"]),
     ("[weights]\ncamera_lr = \"fast\"\n", ["bad.toml", "camera_lr", "wrong type"]),
     ("[weights]\ncamera_prior = nan\n", ["bad.toml", "camera_prior", "finite"]),
