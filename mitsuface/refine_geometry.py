@@ -100,6 +100,11 @@ class Weights:
     v^k), so a camera that is many px off is corrected before the geometry bends to it.
     xview: weight of L_xview, the cross-view texture parallax terms (px², like L_sem;
     :mod:`mitsuface.cross_view`, :attr:`RefineView.xview`); 0 = off.
+    head_lr: Adam step (px per iteration, roughly) of one rigid motion of the whole head g
+    (:func:`head_motion`; 0 = off, the default): the data terms see v' = ΔR(ω)(v − c) + c + τ,
+    the regularizers L_edge and L_laplace see v, so a rotation or shift of the whole head costs
+    nothing and the ears and the back of the head go with the face instead of the face bending
+    into the pose the cameras show.
     """
 
     photo: float = 1.0
@@ -114,6 +119,7 @@ class Weights:
     camera_prior: float = 1e-5
     camera_warmup: int = 0
     xview: float = 0.0
+    head_lr: float = 0.0
 
 
 #: The best configuration measured by benchmarks/refine_multiview.py (truth cameras, template
@@ -475,6 +481,27 @@ def corrected_camera(camera: Camera, q) -> Camera:
     return Camera(camera.K, camera.width, camera.height, dR @ camera.R, dR @ camera.t + tau)
 
 
+def head_motion(v, g, centre: np.ndarray, camera: Camera):
+    """The rigid head motion of :attr:`Weights.head_lr`: v' = ΔR(ω)(v − c) + c + τ.
+
+    v: flat ``mi.Float`` (3V,) positions (metres) or a numpy (V, 3) array; g: (6,) parameters
+    (ω_px, τ_px), ``mi.Float`` or numpy, in the px units of :func:`camera_correction` for
+    ``camera`` (the front view: one unit moves the head's image by about 1 px), ω and τ taken
+    as world-frame vectors; centre: (3,) c, metres (the centroid of the start mesh). Returns v'
+    in v's form."""
+    dR, tau = camera_correction(g, camera)
+    c = [float(x) for x in np.asarray(centre, np.float64).reshape(3)]
+    if not isinstance(v, np.ndarray):
+        import drjit as dr
+        mi = mitsuba()
+        p = dr.unravel(mi.Point3f, v)
+        d = [p.x - c[0], p.y - c[1], p.z - c[2]]
+        out = [dR[i][0] * d[0] + dR[i][1] * d[1] + dR[i][2] * d[2] + c[i] + tau[i] for i in range(3)]
+        return dr.ravel(mi.Point3f(*out))
+    x = np.asarray(v, np.float64)
+    return (x - c) @ np.asarray(dR).T + np.asarray(c) + np.asarray(tau)
+
+
 def camera_error(cam: Camera, ref: Camera, points: np.ndarray) -> dict:
     """How far ``cam`` is from ``ref`` (same frame): median / p95 distance (px) between the
     projections of ``points`` (N, 3) metres by both, the rotation angle of R_cam R_refᵀ (degrees)
@@ -708,6 +735,13 @@ def refine_views(mesh: Mesh, views, iters: int, weights: Weights = Weights(), sp
     opt_cam = mi.ad.Adam(lr=weights.camera_lr) if moving else None
     for k in moving:
         opt_cam[f"q{k}"] = dr.zeros(mi.Float, 6)
+    if weights.head_lr < 0 or not np.isfinite(weights.head_lr):
+        raise ValueError(f"refine_views(): head_lr must be finite and >= 0, got {weights.head_lr}")
+    head_cam = views[camera_fixed if camera_fixed is not None else 0].camera
+    centre = np.asarray(mesh.vertices, np.float64).mean(0)
+    opt_head = mi.ad.Adam(lr=weights.head_lr) if weights.head_lr > 0 else None
+    if opt_head is not None:
+        opt_head["g"] = dr.zeros(mi.Float, 6)
     hist = {k: [] for k in ("L_photo", "L_sem", "L_edge", "L_laplace", "E", "seconds")}
     use_xview = weights.xview != 0 and any(vw.xview for vw in views)
     xprep = [[_xview_prepare(mesh.faces, *term) for term in vw.xview] if use_xview else []
@@ -718,7 +752,8 @@ def refine_views(mesh: Mesh, views, iters: int, weights: Weights = Weights(), sp
         hist["L_camera"] = []
     for it in range(iters):
         t0 = time.perf_counter()
-        v = positions() if not (moving and it < weights.camera_warmup) else dr.detach(positions())
+        x = positions() if not (moving and it < weights.camera_warmup) else dr.detach(positions())
+        v = x if opt_head is None else head_motion(x, opt_head["g"], centre, head_cam)
         pos = dr.gather(mi.Float, v, idx)
         photo_sum, sem_sum, cam_sum, xv_sum = (mi.Float(0.0) for _ in range(4))
         for k, (vw, sc, pr) in enumerate(zip(views, scenes, params)):
@@ -735,8 +770,8 @@ def refine_views(mesh: Mesh, views, iters: int, weights: Weights = Weights(), sp
                 sem_sum += L_sem(v, mesh.faces, sem[k][0], vw.camera, sem[k][1], q)
             for prep in xprep[k]:
                 xv_sum += _L_xview_prepared(v, prep)
-        terms = {"L_photo": photo_sum, "L_sem": sem_sum, "L_edge": L_edge(v, vr, edges, scale),
-                 "L_laplace": L_laplace(v, vr, ring, scale)}
+        terms = {"L_photo": photo_sum, "L_sem": sem_sum, "L_edge": L_edge(x, vr, edges, scale),
+                 "L_laplace": L_laplace(x, vr, ring, scale)}
         E = (weights.photo * photo_sum + weights.sem * sem_sum
              + s_reg * (weights.edge * terms["L_edge"] + weights.laplace * terms["L_laplace"]))
         if moving:
@@ -750,11 +785,20 @@ def refine_views(mesh: Mesh, views, iters: int, weights: Weights = Weights(), sp
             opt.step()
         if opt_cam is not None:
             opt_cam.step()
-        for k, x in terms.items():
-            hist[k].append(float(x[0]))
+        if opt_head is not None:
+            opt_head.step()
+        for k, t in terms.items():
+            hist[k].append(float(t[0]))
         hist["E"].append(float(E[0]))
         hist["seconds"].append(time.perf_counter() - t0)
     out = np.array(dr.detach(positions()), np.float32).reshape(-1, 3)
+    if opt_head is not None:
+        g = np.array(dr.detach(opt_head["g"]), np.float64)
+        out = head_motion(out, g, centre, head_cam).astype(np.float32)
+        s_w, s_t = camera_scales(head_cam)
+        hist["head_motion"] = {"g_px": [round(float(x), 4) for x in g],
+                               "rotation_deg": round(float(np.degrees(np.linalg.norm(g[:3]) * s_w)), 4),
+                               "translation_mm": round(float(1e3 * np.linalg.norm(g[3:]) * s_t), 3)}
     qs = np.zeros((len(views), 6))
     for k in moving:
         qs[k] = np.array(dr.detach(opt_cam[f"q{k}"]), np.float64)

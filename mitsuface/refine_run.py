@@ -841,7 +841,9 @@ def _log(out: Path, cfg: RefineConfig, state: dict) -> dict:
         secs += h["history"].get("seconds", [])[1:]   # the first iteration includes the JIT
         first += h["history"].get("seconds", [])[:1]
         outer.append({"outer": k, "views": h["views"], "iters": h["iters"],
-                      "losses": {n: h["history"][n] for n in h["history"] if n != "seconds"},
+                      "losses": {n: h["history"][n] for n in h["history"]
+                                 if n not in ("seconds", "head_motion")},
+                      "head_motion": h["history"].get("head_motion"),
                       "seconds_per_iter": h["history"].get("seconds", []),
                       "s_per_iter_median": h["s_per_iter_median"], "refine_s": h["refine_s"],
                       "prepare": p["info"], "realign": p["realign"],

@@ -107,6 +107,47 @@ def test_refine_views_with_xview_moves_the_plane_to_the_true_depth():
     assert np.abs(still.mesh.vertices - start.vertices).max() == 0.0
 
 
+def test_head_motion_moves_the_whole_plane_at_no_regularizer_cost():
+    """Weights.head_lr: with the vertex step at 0 only the rigid head motion g can move the
+    plane; L_xview brings it to the photographed Z = 4 mm, L_edge / L_laplace stay 0 (they see
+    the vertices before g), and the numpy and Dr.Jit forms of head_motion agree."""
+    import drjit as dr
+    from mitsuface.backend import mitsuba
+    from mitsuface.cross_view import pair_terms
+    from mitsuface.refine_geometry import RefineView, Weights, head_motion, refine_views
+    from mitsuface.refine_run import render_view
+    dz = 0.004
+    tex = speckle()
+    truth, start = grid_plane(z=dz), grid_plane(z=0.0)
+    cams = [Camera.look_at((0.5 * np.sin(np.radians(y)), 0.0, 0.5 * np.cos(np.radians(y))),
+                           (0, 0, 0), fov_deg=22.0, width=192, height=192) for y in (-20, 20)]
+    photos = [render_view(truth, tex, c, spp=16) for c in cams]
+    faces = [render_view(truth, np.ones_like(tex), c, spp=4).mean(-1) > 0.5 for c in cams]
+    terms = [[], []]
+    for j, k in ((0, 1), (1, 0)):
+        pr = pair_terms(start, photos[j], cams[j], photos[k], cams[k], faces[k], 512, stride=3)
+        terms[k].append(pr.term())
+    views = [RefineView(tex, c, p, f, xview=tuple(t)) for c, p, f, t in zip(cams, photos, faces, terms)]
+    res = refine_views(start, views, 120, Weights(photo=0.0, sem=0.0, xview=1e-2, lr=0.0, head_lr=0.5))
+    d = res.mesh.vertices - start.vertices
+    assert abs(float(np.median(d[:, 2])) - dz) < 0.15 * dz, res.history["head_motion"]
+    assert max(res.history["L_laplace"]) == 0.0 and max(res.history["L_edge"]) == 0.0
+    assert res.history["L_xview"][-1] < 0.2 * res.history["L_xview"][0]
+    assert abs(res.history["head_motion"]["translation_mm"] - 4.0) < 0.6
+    # without it (head_lr = 0) and lr = 0 nothing moves
+    still = refine_views(start, views, 5, Weights(photo=0.0, sem=0.0, xview=1e-2, lr=0.0))
+    assert np.abs(still.mesh.vertices - start.vertices).max() == 0.0
+    mi = mitsuba()
+    g = np.array([3.0, -2.0, 1.5, 4.0, -1.0, 2.0])
+    c = start.vertices.mean(0)
+    a = head_motion(start.vertices.astype(np.float64), g, c, cams[0])
+    b = head_motion(mi.Float(start.vertices.astype(np.float32).ravel()), mi.Float(g), c, cams[0])
+    assert np.allclose(np.array(b).reshape(-1, 3), a, atol=1e-6)
+    R = head_motion(np.eye(3) + c, g, c, cams[0]) - head_motion(c[None], g, c, cams[0])
+    assert np.allclose(R @ R.T, np.eye(3), atol=1e-9)            # a rotation: rigid
+    assert float(dr.width(b)) == start.vertices.size
+
+
 def test_xview_pnp_puts_a_turned_camera_back():
     """A curved speckled surface seen from −20° and +20°; the +20° camera is placed 2° too far
     round. PnP on the front photo's L_xview correspondences (exact geometry) puts it back."""
