@@ -104,7 +104,8 @@ class Weights:
     (:func:`head_motion`; 0 = off, the default): the data terms see v' = ΔR(ω)(v − c) + c + τ,
     the regularizers L_edge and L_laplace see v, so a rotation or shift of the whole head costs
     nothing and the ears and the back of the head go with the face instead of the face bending
-    into the pose the cameras show.
+    into the pose the cameras show; head_warmup: the first head_warmup iterations of every
+    :func:`refine_views` call move only g (v held), so the pose is settled before the shape.
     """
 
     photo: float = 1.0
@@ -120,6 +121,7 @@ class Weights:
     camera_warmup: int = 0
     xview: float = 0.0
     head_lr: float = 0.0
+    head_warmup: int = 0
 
 
 #: The best configuration measured by benchmarks/refine_multiview.py (truth cameras, template
@@ -735,8 +737,9 @@ def refine_views(mesh: Mesh, views, iters: int, weights: Weights = Weights(), sp
     opt_cam = mi.ad.Adam(lr=weights.camera_lr) if moving else None
     for k in moving:
         opt_cam[f"q{k}"] = dr.zeros(mi.Float, 6)
-    if weights.head_lr < 0 or not np.isfinite(weights.head_lr):
-        raise ValueError(f"refine_views(): head_lr must be finite and >= 0, got {weights.head_lr}")
+    if weights.head_lr < 0 or not np.isfinite(weights.head_lr) or weights.head_warmup < 0:
+        raise ValueError(f"refine_views(): head_lr and head_warmup must be >= 0, got "
+                         f"{weights.head_lr}, {weights.head_warmup}")
     head_cam = views[camera_fixed if camera_fixed is not None else 0].camera
     centre = np.asarray(mesh.vertices, np.float64).mean(0)
     opt_head = mi.ad.Adam(lr=weights.head_lr) if weights.head_lr > 0 else None
@@ -752,7 +755,9 @@ def refine_views(mesh: Mesh, views, iters: int, weights: Weights = Weights(), sp
         hist["L_camera"] = []
     for it in range(iters):
         t0 = time.perf_counter()
-        x = positions() if not (moving and it < weights.camera_warmup) else dr.detach(positions())
+        hold = ((moving and it < weights.camera_warmup)
+                or (opt_head is not None and it < weights.head_warmup))
+        x = dr.detach(positions()) if hold else positions()
         v = x if opt_head is None else head_motion(x, opt_head["g"], centre, head_cam)
         pos = dr.gather(mi.Float, v, idx)
         photo_sum, sem_sum, cam_sum, xv_sum = (mi.Float(0.0) for _ in range(4))
@@ -781,7 +786,7 @@ def refine_views(mesh: Mesh, views, iters: int, weights: Weights = Weights(), sp
             terms["L_xview"] = xv_sum
             E = E + weights.xview * xv_sum
         dr.backward(E)
-        if not (moving and it < weights.camera_warmup):
+        if not hold:
             opt.step()
         if opt_cam is not None:
             opt_cam.step()

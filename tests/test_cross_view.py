@@ -134,6 +134,10 @@ def test_head_motion_moves_the_whole_plane_at_no_regularizer_cost():
     assert max(res.history["L_laplace"]) == 0.0 and max(res.history["L_edge"]) == 0.0
     assert res.history["L_xview"][-1] < 0.2 * res.history["L_xview"][0]
     assert abs(res.history["head_motion"]["translation_mm"] - 4.0) < 0.6
+    # head_warmup: for its first iterations only g moves, however large the vertex step
+    warm = refine_views(start, views, 30, Weights(photo=0.0, sem=0.0, xview=1e-2, lr=2e-4,
+                                                  head_lr=0.5, head_warmup=30))
+    assert max(warm.history["L_laplace"]) == 0.0 and warm.history["head_motion"]["translation_mm"] > 1.0
     # without it (head_lr = 0) and lr = 0 nothing moves
     still = refine_views(start, views, 5, Weights(photo=0.0, sem=0.0, xview=1e-2, lr=0.0))
     assert np.abs(still.mesh.vertices - start.vertices).max() == 0.0
