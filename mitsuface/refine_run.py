@@ -72,7 +72,9 @@ class RefineConfig:
     samples near — "all", "no_label" (not the chin/neck and hairline label edges) or "contour"
     (only the occluding contour; :func:`~mitsuface.refine_geometry.sem_mask`); xview_exclude:
     template region names whose faces L_xview does not sample in the refinement (the bundle
-    adjustment still uses them);
+    adjustment still uses them; ``["ears"]`` measured on seeds 37, 43, 44: the ears of seed 43
+    1.53 → 1.23 mm, still not below the landmark-fitted start, seed 37's ears and seed 44's
+    cheeks higher, ``benchmarks/results/refine_dev_ears_head.json``; off in every shipped config);
     front_first: outer iteration 0 with the front view only (§4.4; False = all views from the
     start); resolve_intersections: after every refine_k, move the internal parts (eyeballs,
     teeth, tongue, mouth bag) rigidly with the skin around them until v^{k+1} has no
