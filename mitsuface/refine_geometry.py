@@ -109,8 +109,8 @@ class Weights:
     With ``camera_fixed=None`` and camera_lr > 0, g and a common motion of all cameras are one
     gauge freedom (only the camera prior separates them). Measured in ``scenes/refine_xview.toml``
     on seeds 42–44 (``benchmarks/results/refine_dev_ears_head.json``): head_lr 0.1 moved the head
-    ≤ 0.13° (the vertices take the pose change first), with head_warmup 60 and head_lr 0.5
-    0.3–0.6°; the ears of seed 43 stayed above the landmark-fitted start and the medians moved
+    ≤ 0.23° per outer iteration (the vertices take the pose change first), with head_warmup 60
+    and head_lr 0.5 0.3–0.6°; the ears of seed 43 stayed above the landmark-fitted start and the medians moved
     within the run-to-run spread (one of three lower), so it is off in every shipped config.
     """
 
