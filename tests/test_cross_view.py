@@ -79,13 +79,12 @@ def test_local_contrast_removes_smooth_shading():
     assert np.corrcoef(a[inner].ravel(), b[inner].ravel())[0, 1] > 0.97
 
 
-def test_refine_views_with_xview_moves_the_plane_to_the_true_depth():
-    """refine_views with L_xview only (no L_photo, no L_sem): the start plane at Z = 0 moves to
-    the photographed plane's Z = 4 mm (L_edge / L_laplace do not resist a translation)."""
+def _plane_xview_views(dz: float) -> tuple:
+    """(start plane at Z = 0, [RefineView] of the speckled plane at Z = dz seen from ±20° with
+    their L_xview terms on the start, the two cameras)."""
     from mitsuface.cross_view import pair_terms
-    from mitsuface.refine_geometry import RefineView, Weights, refine_views
+    from mitsuface.refine_geometry import RefineView
     from mitsuface.refine_run import render_view
-    dz = 0.004
     tex = speckle()
     truth, start = grid_plane(z=dz), grid_plane(z=0.0)
     cams = [Camera.look_at((0.5 * np.sin(np.radians(y)), 0.0, 0.5 * np.cos(np.radians(y))),
@@ -96,7 +95,16 @@ def test_refine_views_with_xview_moves_the_plane_to_the_true_depth():
     for j, k in ((0, 1), (1, 0)):
         pr = pair_terms(start, photos[j], cams[j], photos[k], cams[k], faces[k], 512, stride=3)
         terms[k].append(pr.term())
-    views = [RefineView(tex, c, p, f, xview=tuple(t)) for c, p, f, t in zip(cams, photos, faces, terms)]
+    return start, [RefineView(tex, c, p, f, xview=tuple(t))
+                   for c, p, f, t in zip(cams, photos, faces, terms)], cams
+
+
+def test_refine_views_with_xview_moves_the_plane_to_the_true_depth():
+    """refine_views with L_xview only (no L_photo, no L_sem): the start plane at Z = 0 moves to
+    the photographed plane's Z = 4 mm (L_edge / L_laplace do not resist a translation)."""
+    from mitsuface.refine_geometry import Weights, refine_views
+    dz = 0.004
+    start, views, _ = _plane_xview_views(dz)
     w = Weights(photo=0.0, sem=0.0, xview=1e-2, lr=2e-4)
     res = refine_views(start, views, 120, w)
     z = float(np.median(res.mesh.vertices[:, 2]))
@@ -113,21 +121,9 @@ def test_head_motion_moves_the_whole_plane_at_no_regularizer_cost():
     the vertices before g), and the numpy and Dr.Jit forms of head_motion agree."""
     import drjit as dr
     from mitsuface.backend import mitsuba
-    from mitsuface.cross_view import pair_terms
-    from mitsuface.refine_geometry import RefineView, Weights, head_motion, refine_views
-    from mitsuface.refine_run import render_view
+    from mitsuface.refine_geometry import Weights, head_motion, refine_views
     dz = 0.004
-    tex = speckle()
-    truth, start = grid_plane(z=dz), grid_plane(z=0.0)
-    cams = [Camera.look_at((0.5 * np.sin(np.radians(y)), 0.0, 0.5 * np.cos(np.radians(y))),
-                           (0, 0, 0), fov_deg=22.0, width=192, height=192) for y in (-20, 20)]
-    photos = [render_view(truth, tex, c, spp=16) for c in cams]
-    faces = [render_view(truth, np.ones_like(tex), c, spp=4).mean(-1) > 0.5 for c in cams]
-    terms = [[], []]
-    for j, k in ((0, 1), (1, 0)):
-        pr = pair_terms(start, photos[j], cams[j], photos[k], cams[k], faces[k], 512, stride=3)
-        terms[k].append(pr.term())
-    views = [RefineView(tex, c, p, f, xview=tuple(t)) for c, p, f, t in zip(cams, photos, faces, terms)]
+    start, views, cams = _plane_xview_views(dz)
     res = refine_views(start, views, 120, Weights(photo=0.0, sem=0.0, xview=1e-2, lr=0.0, head_lr=0.5))
     d = res.mesh.vertices - start.vertices
     assert abs(float(np.median(d[:, 2])) - dz) < 0.15 * dz, res.history["head_motion"]
