@@ -91,7 +91,10 @@ class RefineConfig:
     ``scenes/refine_xview.toml``: lower on 12 of 20 runs of 512-px captures, much worse on one,
     and on 9 of 10 runs of 1024-px captures, README; in every later outer iteration k the
     cameras are re-solved the same way on v^k's correspondences, in place of the sliding
-    re-alignment of ``realign_iters``, unless xview_rebundle = false); xview_relight: re-light each projected photo
+    re-alignment of ``realign_iters``, unless xview_rebundle = false); xview_regauge: how the
+    bundle's cameras are put back onto the input ones — "similarity" (rotation, translation,
+    scale; the default) or "translation" (translation and scale: the bundle's own orientation of
+    the cameras against the mesh is kept; :func:`mitsuface.xview_bundle.regauge`); xview_relight: re-light each projected photo
     from its view's SH lighting (``align/lighting.json``) to the destination view's before the
     L_xview flow (:func:`mitsuface.cross_view.relight_ratio`); xview_flow: the DIS settings of
     that flow (:data:`mitsuface.cross_view.FLOW_SETTINGS`); regularize_to: the mesh L_edge and L_laplace
@@ -123,6 +126,7 @@ class RefineConfig:
     xview_pnp: bool = False
     xview_bundle: bool = False
     xview_rebundle: bool = True
+    xview_regauge: str = "similarity"
     xview_relight: bool = False
     xview_flow: str = "medium"
     front_first: bool = True
@@ -147,6 +151,7 @@ _TABLES = {
             "views": list, "front": str, "seed": int, "template": str, "render_spp": int,
             "sem_band_px": float, "sem_exclude": list, "xview_exclude": list, "sem_edges": str,
             "xview_pairs": list, "xview_pnp": bool, "xview_bundle": bool, "xview_rebundle": bool,
+            "xview_regauge": str,
             "xview_relight": bool,
             "xview_flow": str, "front_first": bool,
             "resolve_intersections": bool, "regularize_to": str},
@@ -233,6 +238,9 @@ def _check_config(c: RefineConfig, path) -> None:
     if c.sem_edges not in SEM_EDGES:
         raise InputError(f"{where}: sem_edges must be one of {', '.join(SEM_EDGES)}, got {c.sem_edges!r}")
     from mitsuface.cross_view import FLOW_SETTINGS
+    if c.xview_regauge not in ("similarity", "translation"):
+        raise InputError(f"{where}: xview_regauge must be \"similarity\" or \"translation\", "
+                         f"got {c.xview_regauge!r}")
     if c.xview_flow not in FLOW_SETTINGS:
         raise InputError(f"{where}: xview_flow must be one of {', '.join(FLOW_SETTINGS)}, "
                          f"got {c.xview_flow!r}")
@@ -548,7 +556,8 @@ def rebundle_cameras(mesh: Mesh, views, cams: dict, photos: dict, cfg, progress:
         img, seg = _small(photos[v], cam)
         small[v] = (img, cam, seg > 0)
     prs, _ = _xview_pairs(mesh, views, small, cfg, progress, k)
-    new, info = bundle_cameras(mesh, {v: c for v, (_, c, _) in small.items()}, prs)
+    new, info = bundle_cameras(mesh, {v: c for v, (_, c, _) in small.items()}, prs,
+                               regauge_rotation=cfg.xview_regauge == "similarity")
     return {v: Camera(cams[v].K, cams[v].width, cams[v].height, new[v].R, new[v].t)
             for v in views}, info
 

@@ -248,10 +248,12 @@ def bundle_adjust(cams: dict, pairs, mesh, fixed=(), sigma_px: float = SIGMA_PX,
     return out, info
 
 
-def regauge(cams: dict, ref: dict, points: np.ndarray, scale: bool = True) -> tuple:
+def regauge(cams: dict, ref: dict, points: np.ndarray, scale: bool = True,
+            rotation: bool = True) -> tuple:
     """``cams`` moved by the one similarity (rotation, translation, and with ``scale`` a scale
     about the origin) that makes ``points`` (N, 3) m project, over all views, where the ``ref``
-    cameras project them (least squares in px).
+    cameras project them (least squares in px). rotation=False: translation and scale only (the
+    bundle's own orientation of the cameras against the mesh is kept).
 
     The bundle's gauge is the structure's best fit to the start mesh; the refinement, though,
     starts from that mesh as the alignment placed it in each photo (landmarks, silhouettes).
@@ -276,28 +278,36 @@ def regauge(cams: dict, ref: dict, points: np.ndarray, scale: bool = True) -> tu
         return np.concatenate([(m[v].project(X) - target[v]).ravel() for v in views])
 
     e0 = np.median(np.linalg.norm(res(np.zeros(7)).reshape(-1, 2), axis=1))
-    sol = least_squares(res, np.zeros(7), x_scale=np.array([1e-2] * 3 + [1e-2] * 3 + [1e-2]),
-                        method="lm")
+    free = np.arange(7) if rotation else np.arange(3, 7)
+
+    def res_free(q):
+        p = np.zeros(7)
+        p[free] = q
+        return res(p)
+
+    x = np.zeros(7)
+    x[free] = least_squares(res_free, np.zeros(len(free)), x_scale=np.full(len(free), 1e-2),
+                            method="lm").x
     out = dict(cams)
-    out.update(moved(sol.x))
-    e1 = np.median(np.linalg.norm(res(sol.x).reshape(-1, 2), axis=1))
-    return out, {"rotation_deg": round(float(np.degrees(np.linalg.norm(sol.x[:3]))), 4),
-                 "translation_mm": round(float(1e3 * np.linalg.norm(sol.x[3:6])), 3),
-                 "scale": round(float(np.exp(sol.x[6])) if scale else 1.0, 5),
+    out.update(moved(x))
+    e1 = np.median(np.linalg.norm(res(x).reshape(-1, 2), axis=1))
+    return out, {"rotation_deg": round(float(np.degrees(np.linalg.norm(x[:3]))), 4),
+                 "translation_mm": round(float(1e3 * np.linalg.norm(x[3:6])), 3),
+                 "scale": round(float(np.exp(x[6])) if scale else 1.0, 5),
                  "px_to_ref_median": [round(float(e0), 4), round(float(e1), 4)]}
 
 
-def bundle_cameras(mesh, cams: dict, pairs) -> tuple:
+def bundle_cameras(mesh, cams: dict, pairs, regauge_rotation: bool = True) -> tuple:
     """The refinement's entry: :func:`bundle_adjust` of ``cams`` ({view: Camera} at the size the
     ``pairs`` were computed at; ``pairs`` the :class:`~mitsuface.cross_view.XViewPair` among them,
     e.g. from :func:`mitsuface.refine_run._xview_pairs`) with tracks and the loose gauge, then
-    :func:`regauge` onto the input cameras over the pairs' start-surface points x⁰ (every fourth).
-    Returns ``({view: Camera}, info)``."""
+    :func:`regauge` onto the input cameras over the pairs' start-surface points x⁰ (every fourth;
+    ``regauge_rotation=False``: translation and scale only). Returns ``({view: Camera}, info)``."""
     from mitsuface.project_photons import _interp
     adjusted, info = bundle_adjust(cams, pairs, mesh)
     pts = [_interp(mesh.vertices.astype(np.float64), mesh, p.samples.face, p.samples.bary)
            for p in pairs if len(p.samples.face)]
     if not pts or not info.get("views"):
         return dict(cams), {**info, "regauge": None}
-    out, rg = regauge(adjusted, cams, np.concatenate(pts)[::4])
+    out, rg = regauge(adjusted, cams, np.concatenate(pts)[::4], rotation=regauge_rotation)
     return out, {**info, "regauge": rg}

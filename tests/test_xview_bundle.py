@@ -142,3 +142,25 @@ def test_regauge_undoes_a_similarity_of_all_cameras():
     for v in YAWS:
         assert _rot_err(out[v], ref[v]) < 0.01
         assert np.abs(out[v].project(X) - ref[v].project(X)).max() < 0.01
+
+
+def test_regauge_translation_only_keeps_the_orientations():
+    """regauge(rotation=False): the same moved cameras keep their rotations exactly; a pure
+    shift and scale of the world is undone (≤ 0.01 px), a rotation is not (the px residual
+    stays)."""
+    from mitsuface.xview_bundle import _rot, regauge
+    X = _head(12, 16).vertices.astype(np.float64)
+    ref = {v: Camera.orbit(y, 0.0, 0.5, width=512, height=512) for v, y in YAWS.items()}
+    tS, s = np.array([0.004, -0.003, 0.003]), 1.02
+    shifted = {v: Camera(c.K, c.width, c.height, c.R, s * c.t - c.R @ tS) for v, c in ref.items()}
+    out, info = regauge(shifted, ref, X, rotation=False)
+    assert info["rotation_deg"] == 0.0 and info["px_to_ref_median"][1] < 0.01
+    for v in YAWS:
+        assert np.array_equal(out[v].R, shifted[v].R)
+        assert np.abs(out[v].project(X) - ref[v].project(X)).max() < 0.01
+    RS = _rot(np.radians([0.3, -0.7, 0.2]))
+    turned = {v: Camera(c.K, c.width, c.height, c.R @ RS.T, c.t) for v, c in ref.items()}
+    out, info = regauge(turned, ref, X, rotation=False)
+    for v in YAWS:
+        assert np.array_equal(out[v].R, turned[v].R)
+    assert info["px_to_ref_median"][1] > 0.5
