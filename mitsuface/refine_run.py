@@ -94,7 +94,9 @@ class RefineConfig:
     re-alignment of ``realign_iters``, unless xview_rebundle = false); xview_regauge: how the
     bundle's cameras are put back onto the input ones — "similarity" (rotation, translation,
     scale; the default) or "translation" (translation and scale: the bundle's own orientation of
-    the cameras against the mesh is kept; :func:`mitsuface.xview_bundle.regauge`); xview_relight: re-light each projected photo
+    the cameras against the mesh is kept; :func:`mitsuface.xview_bundle.regauge`; measured,
+    README: better cameras and meshes where the alignment is bad, worse where it is good, no
+    better over twenty subjects, so not in a shipped config); xview_relight: re-light each projected photo
     from its view's SH lighting (``align/lighting.json``) to the destination view's before the
     L_xview flow (:func:`mitsuface.cross_view.relight_ratio`); xview_flow: the DIS settings of
     that flow (:data:`mitsuface.cross_view.FLOW_SETTINGS`); regularize_to: the mesh L_edge and L_laplace
