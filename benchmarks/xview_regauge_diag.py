@@ -38,6 +38,8 @@ def main():
     ap.add_argument("--align", default="runs/bench/align1024/seed{seed:04d}")
     ap.add_argument("--config", default="scenes/refine_xview.toml")
     ap.add_argument("--out", required=True)
+    ap.add_argument("--keep", default=None,
+                    help="keep each bundle stage's cameras under KEEP/seed{S}/{mode}/ (poses/*.json, bundle.json)")
     a = ap.parse_args()
     per = {}
     for seed in _parse_seeds(a.seeds):
@@ -50,6 +52,11 @@ def main():
                 refine_capture(cap / "capture", run, cfg, progress=False, align_run=al,
                                stop_after="bundle")
                 e = camera_pose_errors(run, al, cap / "truth")
+                if a.keep:
+                    import shutil
+                    dst = Path(a.keep) / f"seed{seed:04d}" / mode
+                    shutil.rmtree(dst, ignore_errors=True)
+                    shutil.copytree(run / "bundle", dst)
             row.setdefault("aligned", e["aligned"])
             row[mode] = e["bundle"]
         per[str(seed)] = row

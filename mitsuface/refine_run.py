@@ -96,7 +96,10 @@ class RefineConfig:
     scale; the default) or "translation" (translation and scale: the bundle's own orientation of
     the cameras against the mesh is kept; :func:`mitsuface.xview_bundle.regauge`; measured,
     README: better cameras and meshes where the alignment is bad, worse where it is good, no
-    better over twenty subjects, so not in a shipped config); xview_relight: re-light each projected photo
+    better over twenty subjects) or "auto" (per bundle: the similarity unless its rotation, the
+    disagreement between the aligned cameras and the bundle's orientation, exceeds
+    :data:`mitsuface.xview_bundle.AUTO_REGAUGE_DEG`, then translation and scale; the mode used goes
+    to ``bundle.json`` / ``prepare.json``); xview_relight: re-light each projected photo
     from its view's SH lighting (``align/lighting.json``) to the destination view's before the
     L_xview flow (:func:`mitsuface.cross_view.relight_ratio`); xview_flow: the DIS settings of
     that flow (:data:`mitsuface.cross_view.FLOW_SETTINGS`); regularize_to: the mesh L_edge and L_laplace
@@ -240,8 +243,9 @@ def _check_config(c: RefineConfig, path) -> None:
     if c.sem_edges not in SEM_EDGES:
         raise InputError(f"{where}: sem_edges must be one of {', '.join(SEM_EDGES)}, got {c.sem_edges!r}")
     from mitsuface.cross_view import FLOW_SETTINGS
-    if c.xview_regauge not in ("similarity", "translation"):
-        raise InputError(f"{where}: xview_regauge must be \"similarity\" or \"translation\", "
+    from mitsuface.xview_bundle import REGAUGE_MODES
+    if c.xview_regauge not in REGAUGE_MODES:
+        raise InputError(f"{where}: xview_regauge must be one of {', '.join(REGAUGE_MODES)}, "
                          f"got {c.xview_regauge!r}")
     if c.xview_flow not in FLOW_SETTINGS:
         raise InputError(f"{where}: xview_flow must be one of {', '.join(FLOW_SETTINGS)}, "
@@ -559,7 +563,7 @@ def rebundle_cameras(mesh: Mesh, views, cams: dict, photos: dict, cfg, progress:
         small[v] = (img, cam, seg > 0)
     prs, _ = _xview_pairs(mesh, views, small, cfg, progress, k)
     new, info = bundle_cameras(mesh, {v: c for v, (_, c, _) in small.items()}, prs,
-                               regauge_rotation=cfg.xview_regauge == "similarity")
+                               regauge_mode=cfg.xview_regauge)
     return {v: Camera(cams[v].K, cams[v].width, cams[v].height, new[v].R, new[v].t)
             for v in views}, info
 

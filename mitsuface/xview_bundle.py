@@ -297,17 +297,55 @@ def regauge(cams: dict, ref: dict, points: np.ndarray, scale: bool = True,
                  "px_to_ref_median": [round(float(e0), 4), round(float(e1), 4)]}
 
 
-def bundle_cameras(mesh, cams: dict, pairs, regauge_rotation: bool = True) -> tuple:
+#: ``regauge="auto"``: the rotation (deg) of the full similarity onto the aligned cameras above
+#: which the bundle's own orientation is kept instead (translation and scale only). The rotation is
+#: the disagreement between the aligned cameras' mean orientation and the orientation the bundle's
+#: structure takes against the mesh. Chosen on seeds 21–25, 42–51 (cameras only,
+#: ``benchmarks/xview_regauge_diag.py``): their disagreements were 0.28–0.86° or 1.34–2.30°, and
+#: the four above the gap had similarity errors of 1.1–2.7° against 0.9–2.5° with their own
+#: orientation; README "Which re-gauge, per capture".
+AUTO_REGAUGE_DEG = 1.0
+REGAUGE_MODES = ("similarity", "translation", "auto")
+
+
+def bundle_cameras(mesh, cams: dict, pairs, regauge_mode: str = "similarity") -> tuple:
     """The refinement's entry: :func:`bundle_adjust` of ``cams`` ({view: Camera} at the size the
     ``pairs`` were computed at; ``pairs`` the :class:`~mitsuface.cross_view.XViewPair` among them,
     e.g. from :func:`mitsuface.refine_run._xview_pairs`) with tracks and the loose gauge, then
-    :func:`regauge` onto the input cameras over the pairs' start-surface points x⁰ (every fourth;
-    ``regauge_rotation=False``: translation and scale only). Returns ``({view: Camera}, info)``."""
+    :func:`regauge` onto the input cameras over the pairs' start-surface points x⁰ (every fourth).
+    regauge_mode: "similarity" (rotation, translation, scale), "translation" (translation and scale
+    only), "auto" (the similarity unless its rotation exceeds :data:`AUTO_REGAUGE_DEG`, then
+    translation and scale only). Returns ``({view: Camera}, info)``; ``info["regauge"]`` carries
+    the re-gauge used (``mode``; with "auto" also the full similarity's rotation,
+    ``similarity_rotation_deg``: :func:`regauge_auto`)."""
     from mitsuface.project_photons import _interp
+    if regauge_mode not in REGAUGE_MODES:
+        raise ValueError(f"bundle_cameras(): regauge_mode must be one of {', '.join(REGAUGE_MODES)}, "
+                         f"got {regauge_mode!r}")
     adjusted, info = bundle_adjust(cams, pairs, mesh)
     pts = [_interp(mesh.vertices.astype(np.float64), mesh, p.samples.face, p.samples.bary)
            for p in pairs if len(p.samples.face)]
     if not pts or not info.get("views"):
         return dict(cams), {**info, "regauge": None}
-    out, rg = regauge(adjusted, cams, np.concatenate(pts)[::4], rotation=regauge_rotation)
+    X = np.concatenate(pts)[::4]
+    if regauge_mode == "auto":
+        out, rg = regauge_auto(adjusted, cams, X)
+    else:
+        out, rg = regauge(adjusted, cams, X, rotation=regauge_mode == "similarity")
+        rg["mode"] = regauge_mode
     return out, {**info, "regauge": rg}
+
+
+def regauge_auto(cams: dict, ref: dict, points: np.ndarray,
+                 limit_deg: float = AUTO_REGAUGE_DEG) -> tuple:
+    """:func:`regauge` with the rotation where the full similarity turns the cameras by at most
+    ``limit_deg`` (the aligned cameras and the bundle agree: their mean orientation is kept),
+    translation and scale only where it turns them further (the bundle's own orientation against
+    the mesh is kept). Returns ``(cams, info)``: :func:`regauge`'s info with ``mode``
+    ("similarity" / "translation") and ``similarity_rotation_deg``."""
+    out, rg = regauge(cams, ref, points)
+    turn = rg["rotation_deg"]
+    mode = "translation" if turn > limit_deg else "similarity"
+    if mode == "translation":
+        out, rg = regauge(cams, ref, points, rotation=False)
+    return out, {**rg, "mode": mode, "similarity_rotation_deg": turn}

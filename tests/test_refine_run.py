@@ -156,7 +156,7 @@ def test_stopped_run_resumes_from_the_last_finished_stage(run, tmp_path):
     ("[run]\nsem_edges = 1\n", ["bad.toml", "run.sem_edges"]),
     ("[run]\nsem_edges = \"nose\"\n", ["bad.toml", "sem_edges", "contour"]),
     ("[run]\nxview_flow = \"coarse\"\n", ["bad.toml", "xview_flow", "fine"]),
-    ("[run]\nxview_regauge = \"rotation\"\n", ["bad.toml", "xview_regauge", "translation"]),
+    ("[run]\nxview_regauge = \"rotation\"\n", ["bad.toml", "xview_regauge", "auto"]),
 ])
 def test_bad_config_is_one_line_exit_2(tmp_path, text, words):
     cfg = tmp_path / "bad.toml"

@@ -164,3 +164,25 @@ def test_regauge_translation_only_keeps_the_orientations():
     for v in YAWS:
         assert np.array_equal(out[v].R, turned[v].R)
     assert info["px_to_ref_median"][1] > 0.5
+
+
+def test_regauge_auto_keeps_the_bundle_orientation_only_past_the_limit():
+    """regauge_auto: cameras turned together by 0.5° (under AUTO_REGAUGE_DEG = 1°) are turned
+    back like the similarity does; turned by 2° they keep their rotations exactly (translation and
+    scale only), and the info says which mode and how far the similarity would have turned."""
+    from mitsuface.xview_bundle import AUTO_REGAUGE_DEG, _rot, regauge_auto
+    X = _head(12, 16).vertices.astype(np.float64)
+    ref = {v: Camera.orbit(y, 0.0, 0.5, width=512, height=512) for v, y in YAWS.items()}
+    axis = np.array([0.3, -0.9, 0.3]) / np.linalg.norm([0.3, -0.9, 0.3])
+    for deg, mode in ((0.5, "similarity"), (2.0, "translation")):
+        RS = _rot(np.radians(deg) * axis)
+        turned = {v: Camera(c.K, c.width, c.height, c.R @ RS.T, c.t) for v, c in ref.items()}
+        out, info = regauge_auto(turned, ref, X)
+        assert info["mode"] == mode
+        assert abs(info["similarity_rotation_deg"] - deg) < 0.01
+        assert (info["similarity_rotation_deg"] > AUTO_REGAUGE_DEG) == (mode == "translation")
+        for v in YAWS:
+            if mode == "similarity":
+                assert _rot_err(out[v], ref[v]) < 0.01
+            else:
+                assert np.array_equal(out[v].R, turned[v].R)
