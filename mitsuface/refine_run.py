@@ -96,7 +96,8 @@ class RefineConfig:
     scale; the default) or "translation" (translation and scale: the bundle's own orientation of
     the cameras against the mesh is kept; :func:`mitsuface.xview_bundle.regauge`; measured,
     README: better cameras and meshes where the alignment is bad, worse where it is good, no
-    better over twenty subjects) or "auto" (per bundle: the similarity unless its rotation, the
+    better over twenty subjects), "average" (half the similarity's rotation: half way between the
+    aligned cameras' mean orientation and the bundle's own) or "auto" (per bundle: the similarity unless its rotation, the
     disagreement between the aligned cameras and the bundle's orientation, exceeds
     :data:`mitsuface.xview_bundle.AUTO_REGAUGE_DEG`, then translation and scale; the mode used goes
     to ``bundle.json`` / ``prepare.json``); xview_relight: re-light each projected photo

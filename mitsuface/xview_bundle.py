@@ -249,18 +249,22 @@ def bundle_adjust(cams: dict, pairs, mesh, fixed=(), sigma_px: float = SIGMA_PX,
 
 
 def regauge(cams: dict, ref: dict, points: np.ndarray, scale: bool = True,
-            rotation: bool = True) -> tuple:
+            rotation: float = 1.0) -> tuple:
     """``cams`` moved by the one similarity (rotation, translation, and with ``scale`` a scale
     about the origin) that makes ``points`` (N, 3) m project, over all views, where the ``ref``
-    cameras project them (least squares in px). rotation=False: translation and scale only (the
-    bundle's own orientation of the cameras against the mesh is kept).
+    cameras project them (least squares in px). rotation: the fraction α ∈ [0, 1] of the fitted
+    rotation ω applied — 1 (True): the full similarity; 0 (False): translation and scale only (the
+    bundle's own orientation of the cameras against the mesh is kept); in between: the rotation
+    α ω (the orientation that far from the bundle's towards the aligned cameras' mean), with
+    translation and scale fitted again under it.
 
     The bundle's gauge is the structure's best fit to the start mesh; the refinement, though,
     starts from that mesh as the alignment placed it in each photo (landmarks, silhouettes).
     Re-gauging keeps what the bundle changed between the cameras (their relative poses) and puts
     the head back where the aligned cameras show it, on average over the views. Camera x =
     K (R (s R_S X + t_S) + t) → R' = R R_S, t' = (R t_S + t) / s. Returns (cams, info: the
-    similarity and the median px change of ``points`` against ``ref`` before / after).
+    similarity applied, the full similarity's rotation ``similarity_rotation_deg`` where one was
+    fitted (rotation > 0), and the median px change of ``points`` against ``ref`` before / after).
     """
     from scipy.optimize import least_squares
     views = [v for v in cams if v in ref]
@@ -277,21 +281,29 @@ def regauge(cams: dict, ref: dict, points: np.ndarray, scale: bool = True,
         m = moved(p)
         return np.concatenate([(m[v].project(X) - target[v]).ravel() for v in views])
 
+    alpha = float(rotation)
+    if not 0.0 <= alpha <= 1.0:
+        raise ValueError(f"regauge(): rotation must be a fraction in [0, 1], got {rotation!r}")
     e0 = np.median(np.linalg.norm(res(np.zeros(7)).reshape(-1, 2), axis=1))
-    free = np.arange(7) if rotation else np.arange(3, 7)
 
-    def res_free(q):
-        p = np.zeros(7)
-        p[free] = q
-        return res(p)
+    def fit(free, x0):
+        def res_free(q):
+            p = x0.copy()
+            p[free] = q
+            return res(p)
+        x = x0.copy()
+        x[free] = least_squares(res_free, x0[free], x_scale=np.full(len(free), 1e-2), method="lm").x
+        return x
 
-    x = np.zeros(7)
-    x[free] = least_squares(res_free, np.zeros(len(free)), x_scale=np.full(len(free), 1e-2),
-                            method="lm").x
+    x = fit(np.arange(7) if alpha > 0 else np.arange(3, 7), np.zeros(7))
+    full = float(np.degrees(np.linalg.norm(x[:3])))
+    if 0.0 < alpha < 1.0:
+        x = fit(np.arange(3, 7), np.concatenate([alpha * x[:3], x[3:]]))
     out = dict(cams)
     out.update(moved(x))
     e1 = np.median(np.linalg.norm(res(x).reshape(-1, 2), axis=1))
-    return out, {"rotation_deg": round(float(np.degrees(np.linalg.norm(x[:3]))), 4),
+    extra = {"similarity_rotation_deg": round(full, 4)} if alpha > 0 else {}
+    return out, {"rotation_deg": round(float(np.degrees(np.linalg.norm(x[:3]))), 4), **extra,
                  "translation_mm": round(float(1e3 * np.linalg.norm(x[3:6])), 3),
                  "scale": round(float(np.exp(x[6])) if scale else 1.0, 5),
                  "px_to_ref_median": [round(float(e0), 4), round(float(e1), 4)]}
@@ -300,12 +312,18 @@ def regauge(cams: dict, ref: dict, points: np.ndarray, scale: bool = True,
 #: ``regauge="auto"``: the rotation (deg) of the full similarity onto the aligned cameras above
 #: which the bundle's own orientation is kept instead (translation and scale only). The rotation is
 #: the disagreement between the aligned cameras' mean orientation and the orientation the bundle's
-#: structure takes against the mesh. Chosen on seeds 21–25, 42–51 (cameras only,
-#: ``benchmarks/xview_regauge_diag.py``): their disagreements were 0.28–0.86° or 1.34–2.30°, and
-#: the four above the gap had similarity errors of 1.1–2.7° against 0.9–2.5° with their own
-#: orientation; README "Which re-gauge, per capture".
+#: structure takes against the mesh. Picked on seeds 21–25, 42–51 (cameras only,
+#: ``benchmarks/xview_regauge_diag.py``), whose disagreements were 0.28–0.86° or 1.34–2.30°; on
+#: seeds 37–41 (0.66–1.85°) there is no such gap. Over all twenty: mean rotation error 0.96°
+#: (similarity 1.11°, translation 1.00°, "average" 0.96°); README "Which re-gauge, per capture".
 AUTO_REGAUGE_DEG = 1.0
-REGAUGE_MODES = ("similarity", "translation", "auto")
+#: The fraction of the similarity's rotation each fixed mode applies (:func:`regauge`).
+#: "average": half way between the aligned cameras' mean orientation and the bundle's own, two
+#: estimates of the head's orientation with errors of the same size (seeds 21–25, 37–51:
+#: median 0.80 / 0.98 / 1.16° front / left 45° / right 45° with the similarity, 0.88 / 0.93 /
+#: 1.10° with translation only; README "Which re-gauge, per capture").
+REGAUGE_ROTATION = {"similarity": 1.0, "average": 0.5, "translation": 0.0}
+REGAUGE_MODES = ("similarity", "translation", "average", "auto")
 
 
 def bundle_cameras(mesh, cams: dict, pairs, regauge_mode: str = "similarity") -> tuple:
@@ -314,7 +332,7 @@ def bundle_cameras(mesh, cams: dict, pairs, regauge_mode: str = "similarity") ->
     e.g. from :func:`mitsuface.refine_run._xview_pairs`) with tracks and the loose gauge, then
     :func:`regauge` onto the input cameras over the pairs' start-surface points x⁰ (every fourth).
     regauge_mode: "similarity" (rotation, translation, scale), "translation" (translation and scale
-    only), "auto" (the similarity unless its rotation exceeds :data:`AUTO_REGAUGE_DEG`, then
+    only), "average" (half the similarity's rotation, translation and scale), "auto" (the similarity unless its rotation exceeds :data:`AUTO_REGAUGE_DEG`, then
     translation and scale only). Returns ``({view: Camera}, info)``; ``info["regauge"]`` carries
     the re-gauge used (``mode``; with "auto" also the full similarity's rotation,
     ``similarity_rotation_deg``: :func:`regauge_auto`)."""
@@ -331,7 +349,7 @@ def bundle_cameras(mesh, cams: dict, pairs, regauge_mode: str = "similarity") ->
     if regauge_mode == "auto":
         out, rg = regauge_auto(adjusted, cams, X)
     else:
-        out, rg = regauge(adjusted, cams, X, rotation=regauge_mode == "similarity")
+        out, rg = regauge(adjusted, cams, X, rotation=REGAUGE_ROTATION[regauge_mode])
         rg["mode"] = regauge_mode
     return out, {**info, "regauge": rg}
 
@@ -344,7 +362,7 @@ def regauge_auto(cams: dict, ref: dict, points: np.ndarray,
     the mesh is kept). Returns ``(cams, info)``: :func:`regauge`'s info with ``mode``
     ("similarity" / "translation") and ``similarity_rotation_deg``."""
     out, rg = regauge(cams, ref, points)
-    turn = rg["rotation_deg"]
+    turn = rg["similarity_rotation_deg"]
     mode = "translation" if turn > limit_deg else "similarity"
     if mode == "translation":
         out, rg = regauge(cams, ref, points, rotation=False)

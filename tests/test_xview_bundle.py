@@ -186,3 +186,25 @@ def test_regauge_auto_keeps_the_bundle_orientation_only_past_the_limit():
                 assert _rot_err(out[v], ref[v]) < 0.01
             else:
                 assert np.array_equal(out[v].R, turned[v].R)
+
+
+def test_regauge_average_turns_half_way():
+    """regauge(rotation=0.5): cameras turned together by 1.6° end turned by 0.8° (half the
+    similarity's rotation, about the same axis), and the px residual sits between the full
+    similarity's (≈ 0) and translation only's."""
+    from mitsuface.xview_bundle import _rot, regauge
+    X = _head(12, 16).vertices.astype(np.float64)
+    ref = {v: Camera.orbit(y, 0.0, 0.5, width=512, height=512) for v, y in YAWS.items()}
+    RS = _rot(np.radians(1.6) * np.array([0.0, 1.0, 0.0]))
+    turned = {v: Camera(c.K, c.width, c.height, c.R @ RS.T, c.t) for v, c in ref.items()}
+    px = {}
+    for a in (0.0, 0.5, 1.0):
+        out, info = regauge(turned, ref, X, rotation=a)
+        px[a] = info["px_to_ref_median"][1]
+        for v in YAWS:
+            assert abs(_rot_err(out[v], ref[v]) - 1.6 * (1 - a)) < 0.02
+        if a > 0:
+            assert abs(info["similarity_rotation_deg"] - 1.6) < 0.01
+    assert px[1.0] < 0.01 < px[0.5] < px[0.0]
+    with pytest.raises(ValueError, match="fraction"):
+        regauge(turned, ref, X, rotation=1.5)
