@@ -155,8 +155,10 @@ def cmd_evaluate(args) -> int:
 
 def cmd_align(args) -> int:
     from mitsuface.pipeline import align_capture
+    if args.max_size is not None and args.max_size < 0:
+        raise InputError(f"--max-size {args.max_size}: expected a size in px (0: no limit)")
     s = align_capture(args.capture, args.out, template=args.template, iters=args.iters,
-                      refine=args.refine, dense=not args.no_dense)
+                      refine=args.refine, dense=not args.no_dense, max_size=args.max_size)
     print(f"aligned {len(s['views'])} view(s) ({', '.join(s['views'])}) into {args.out}")
     return 0
 
@@ -335,6 +337,10 @@ def build_parser() -> argparse.ArgumentParser:
     al.add_argument("--no-dense", action="store_true",
                     help="skip the landmark-free region alignment after the joint landmark fit "
                          "(2-3x faster, less accurate at 45 deg; README: alignment)")
+    from mitsuface.pipeline import MAX_PHOTO_SIZE
+    al.add_argument("--max-size", type=int, default=MAX_PHOTO_SIZE,
+                    help=f"align photos larger than this (px, longer side; default {MAX_PHOTO_SIZE}, "
+                         "0: any size) from a downscaled copy in OUT/capture/ with scaled intrinsics")
     al.set_defaults(func=cmd_align)
 
     su = sub.add_parser("surrogate", help="warp each aligned photo and project it into a surrogate texture (§4.2)")

@@ -827,7 +827,9 @@ def evaluate_run(run_dir, truth_dir) -> dict:
     origin in the camera frame) of
     ``run_dir/poses/<view>.json`` against ``truth_dir/views.json``, and per-class segmentation
     IoU of ``run_dir/segmentation/<view>_photo.png`` against ``truth_to_seg(labels_<view>.png)``
-    when both and :mod:`mitsuface.segment_face` exist. Medians over views under ``"median"``.
+    when both and :mod:`mitsuface.segment_face` exist (the truth labels resized to the photo's
+    size, nearest neighbour, when the run aligned downscaled photos: ``align --max-size``).
+    Medians over views under ``"median"``.
 
     With the run's fitted head and a truth mesh of the same topology the same three errors are
     also given ``*_head_aligned``: the estimated camera moved into the truth head frame by
@@ -872,6 +874,10 @@ def evaluate_run(run_dir, truth_dir) -> dict:
             names = [regions[str(i)] for i in range(len(regions) - 1)]
             pred = cv2.imread(str(sp), cv2.IMREAD_UNCHANGED)
             ref = seg.truth_to_seg(cv2.imread(str(tl), cv2.IMREAD_UNCHANGED), names)
+            if pred is not None and pred.ndim == 2 and pred.shape != ref.shape and \
+                    abs(pred.shape[1] / pred.shape[0] - ref.shape[1] / ref.shape[0]) < 0.01:
+                # photos aligned downscaled (align --max-size): the truth labels at that size
+                ref = cv2.resize(ref, pred.shape[::-1], interpolation=cv2.INTER_NEAREST)
             if pred is None or pred.shape != ref.shape:
                 raise InputError(f"{sp}: segmentation {None if pred is None else pred.shape} does "
                                  f"not match the truth label map {tl} {ref.shape} (another capture?)")

@@ -210,6 +210,66 @@ def _capture_images(capture: Path):
     return imgs, intr
 
 
+#: ``mitsuface align --max-size``: the longest photo side (px) the alignment works at. Phone photos
+#: (4000 px and more) are aligned from a copy downscaled to it (:func:`downscale_capture`); the
+#: benchmarks align 1024-px photos (README: they gain over 512 px), so 2048 keeps what the
+#: alignment can use while a 12-MP photo costs a quarter of its pixels.
+MAX_PHOTO_SIZE = 2048
+
+
+def downscale_capture(capture: Path, dst: Path, max_size: int = MAX_PHOTO_SIZE) -> Path:
+    """The capture folder to align from: ``capture``'s own when no image (photos and
+    ``<view>_stereo`` second images) is larger than ``max_size`` px on its longer side, else
+    ``dst``, written once (atomically: ``dst.partial`` renamed) with every larger image resized by
+    s = max_size / longer side (``cv2.INTER_AREA``, EXIF orientation applied, JPEG quality 95 or
+    PNG as the source) and the others copied, and ``cameras.json`` with each resized view's
+    intrinsics scaled (OpenCV pixel centres: f' = s f, c' = (c + 0.5) s − 0.5; width, height),
+    plus ``"downscaled": {"from", "max_size", "factors": {name: s}}``. An existing ``dst`` (a
+    resumed run) is used as it is. Images OpenCV cannot read are copied unchanged, so the
+    alignment names them as usual."""
+    import shutil
+    import cv2
+    capture, dst = Path(capture), Path(dst)
+    if (dst / "cameras.json").is_file():
+        return dst
+    imgs, intr = _capture_images(capture)
+    folder = imgs[0].parent
+    every = sorted(p for p in folder.iterdir() if p.suffix.lower() in (".jpg", ".jpeg", ".png"))
+    big = {}  # path → (H, W, 3) uint8 BGR, EXIF orientation applied (as load_rgb8 reads it)
+    for p in every:
+        im = cv2.imread(str(p), cv2.IMREAD_COLOR) if p.stat().st_size else None
+        if im is not None and max(im.shape[:2]) > max_size:
+            big[p] = im
+    if not big:
+        return capture
+    part = dst.with_name(dst.name + ".partial")
+    shutil.rmtree(part, ignore_errors=True)
+    part.mkdir(parents=True)
+    cams = json.loads((folder / "cameras.json").read_text())
+    factors = {}
+    for p in every:
+        if p not in big:
+            shutil.copy2(p, part / p.name)
+            continue
+        h, w = big[p].shape[:2]
+        sc = max_size / max(h, w)
+        size = (max(1, round(w * sc)), max(1, round(h * sc)))
+        small = cv2.resize(big[p], size, interpolation=cv2.INTER_AREA)
+        params = [cv2.IMWRITE_JPEG_QUALITY, 95] if p.suffix.lower() in (".jpg", ".jpeg") else []
+        if not cv2.imwrite(str(part / p.name), np.ascontiguousarray(small), params):
+            raise InputError(f"'{part / p.name}': could not write the downscaled image")
+        sx, sy = size[0] / w, size[1] / h
+        factors[p.stem] = round(sx, 6)
+        c = cams.get("views", {}).get(p.stem)
+        if c is not None:
+            c.update(fx=c["fx"] * sx, fy=c["fy"] * sy, cx=(c["cx"] + 0.5) * sx - 0.5,
+                     cy=(c["cy"] + 0.5) * sy - 0.5, width=size[0], height=size[1])
+    cams["downscaled"] = {"from": str(folder), "max_size": int(max_size), "factors": factors}
+    (part / "cameras.json").write_text(json.dumps(cams, indent=1))
+    part.rename(dst)
+    return dst
+
+
 def stereo_baseline(capture: Path) -> float | None:
     """The dual camera's baseline (metres) from ``cameras.json`` ``"stereo": {"baseline_m": B}``
     of a capture, or None when it has none; a malformed entry is an :class:`InputError`."""
@@ -382,7 +442,7 @@ def _align_dense(seg, t, w, views, rounds):
 
 
 def align_capture(capture, out, template="makehuman", iters=0, refine="none", progress=True,
-                  dense=True) -> dict:
+                  dense=True, max_size: int | None = MAX_PHOTO_SIZE) -> dict:
     """§4.1 rigid alignment of every photo of a capture, then SH lighting over all views.
 
     Per view: MediaPipe landmarks and :func:`~mitsuface.align_rigid.initial_pose` (PnP on the
@@ -411,6 +471,9 @@ def align_capture(capture, out, template="makehuman", iters=0, refine="none", pr
     second images (``<view>_stereo.*`` and ``cameras.json`` ``"stereo": {"baseline_m": B}``),
     :func:`_metric_scale` gives the head and the cameras their metric scale
     (:mod:`mitsuface.metric_scale`; ``identity.json`` ``"scale"``, ``metric_scale.json``).
+    Photos larger than ``max_size`` px (longer side; None or 0: any size) are aligned from the
+    downscaled copy :func:`downscale_capture` writes to ``out/capture/``; every later stage
+    (``surrogate``, ``refine``) reads the photo named in ``poses/<view>.info.json``, that copy.
 
     Writes ``out/poses/<view>.json`` (Camera.to_json), ``identity.json``, ``landmarks/<view>.json``,
     ``segmentation/<view>_{photo,render}.png``, ``overlay/<view>.png``, ``lighting.json``,
@@ -438,6 +501,10 @@ def align_capture(capture, out, template="makehuman", iters=0, refine="none", pr
         raise InputError(f"--out '{out}': exists and is not an alignment run (never overwritten)")
     for sub in ("poses", "landmarks", "segmentation", "overlay"):
         (out / sub).mkdir(parents=True, exist_ok=True)
+    source = capture
+    if max_size:
+        capture = downscale_capture(capture, out / "capture", max_size)
+        imgs, intr = _capture_images(capture)
     t0 = time.time()
     t = load_template(template)
     seg = _segment_module()
@@ -583,7 +650,8 @@ def align_capture(capture, out, template="makehuman", iters=0, refine="none", pr
                      "sh_rotation(R_y(-head_yaw)) @ sh_world", "sh_world": light.coeffs.tolist(),
             "head_yaw_deg": {v: r["head_yaw_deg"] for v, r in views.items()},
             "method": f"estimate_sh linear, renders /{ALIGN_LIGHT_DOWNSAMPLE}, {ALIGN_LIGHT_SPP} spp"})
-    summary = {"capture": str(capture), "template": t.name, "views": sorted(views),
+    summary = {"capture": str(source), "template": t.name, "views": sorted(views),
+               "photos": str(capture), "max_size": max_size,
                "messages": messages, "segmentation": seg is not None,
                "metric_scale": ident.get("scale") if ident is not None else None,
                "stereo_depth_moved_mm": (json.loads((out / "metric_scale.json").read_text())

@@ -315,3 +315,72 @@ def test_label_edge_weight_discounts_a_wrong_scalp_line(template):
     assert err[1.0][0] > 0.3 and err[0.0][0] < 0.5 * err[1.0][0], err
     with pytest.raises(InputError):
         refine_poses_regions([(tg, cam)], template, w0, n_identity=0, label_edge_weight=-1.0)
+
+
+def test_downscale_capture_scales_images_and_intrinsics(capture, tmp_path):
+    """downscale_capture: photos larger than max_size are resized (longer side = max_size) with
+    intrinsics that project a point where the full-size camera does, scaled (pixel centres);
+    an image OpenCV cannot read is copied byte for byte; nothing is written when every image fits."""
+    import cv2
+    from mitsuface.pipeline import downscale_capture
+    subj, _, _ = capture
+    src = subj / "capture"
+    assert downscale_capture(subj, tmp_path / "none", 320) == subj and not (tmp_path / "none").exists()
+    dst = downscale_capture(subj, tmp_path / "small", 160)
+    assert dst == tmp_path / "small" and not (tmp_path / "small.partial").exists()
+    for name in ("front.jpg", "left45.jpg", "front_stereo.jpg", "blank.jpg"):
+        assert cv2.imread(str(dst / name)).shape == (160, 160, 3), name
+    assert (dst / "corrupt.jpg").read_bytes() == (src / "corrupt.jpg").read_bytes()
+    a = json.loads((src / "cameras.json").read_text())
+    b = json.loads((dst / "cameras.json").read_text())
+    assert b["stereo"] == a["stereo"] and b["downscaled"]["factors"]["front"] == 0.5
+    X = np.array([[0.01, 0.03, 0.08], [-0.04, -0.02, 0.05]])
+    R, t = np.eye(3), np.array([0.0, 0.0, 0.5])
+    for v in ("front", "front_stereo"):
+        full = Camera(np.array([[a["views"][v]["fx"], 0, a["views"][v]["cx"]],
+                                [0, a["views"][v]["fy"], a["views"][v]["cy"]], [0, 0, 1]]), 320, 320, R, t)
+        c = b["views"][v]
+        small = Camera(np.array([[c["fx"], 0, c["cx"]], [0, c["fy"], c["cy"]], [0, 0, 1]]),
+                       c["width"], c["height"], R, t)
+        assert (c["width"], c["height"]) == (160, 160)
+        assert np.allclose(small.project(X), (full.project(X) + 0.5) * 0.5 - 0.5, atol=1e-9)
+    # a second call (a resumed run) uses what is there
+    assert downscale_capture(subj, dst, 160) == dst
+
+
+def test_align_max_size_aligns_a_large_capture_like_the_small_one(capture, tmp_path):
+    """The fixture's photos upscaled ×2 (640 px, intrinsics scaled) and aligned with
+    ``--max-size 320``: the run works on its own 320-px copy (poses at 320 px, every later stage
+    pointed at OUT/capture/), and the cameras match the run on the original 320-px photos
+    (measured 0.13° and 0.8–1.1 mm apart: resampling and JPEG; bound 0.5°, 5 mm)."""
+    import cv2
+    from mitsuface.evaluate import evaluate_run
+    subj, run, _ = capture
+    src, big = subj / "capture", tmp_path / "big"
+    big.mkdir()
+    cams = json.loads((src / "cameras.json").read_text())
+    views = {}
+    for v in ("front", "left45", "front_stereo", "left45_stereo"):
+        im = cv2.imread(str(src / f"{v}.jpg"))
+        cv2.imwrite(str(big / f"{v}.jpg"), cv2.resize(im, (640, 640), interpolation=cv2.INTER_CUBIC),
+                    [cv2.IMWRITE_JPEG_QUALITY, 95])
+        c = dict(cams["views"][v])
+        c.update(fx=2 * c["fx"], fy=2 * c["fy"], cx=(c["cx"] + 0.5) * 2 - 0.5,
+                 cy=(c["cy"] + 0.5) * 2 - 0.5, width=640, height=640)
+        views[v] = c
+    (big / "cameras.json").write_text(json.dumps({**cams, "views": views}))
+    out = tmp_path / "run"
+    res = subprocess.run([sys.executable, "-m", "mitsuface", "align", str(big), "--out", str(out),
+                          "--max-size", "320"], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    assert json.loads((out / "summary.json").read_text())["photos"] == str(out / "capture")
+    for v in ("front", "left45"):
+        info = json.loads((out / "poses" / f"{v}.info.json").read_text())
+        assert info["image"] == str(out / "capture" / f"{v}.jpg")
+        a = Camera.from_json((run / "poses" / f"{v}.json").read_text())
+        b = Camera.from_json((out / "poses" / f"{v}.json").read_text())
+        assert (b.width, b.height) == (320, 320) and np.allclose(a.K, b.K)
+        deg, mm = pose_change(a, b)
+        assert deg < 0.5 and mm < 5.0, (v, deg, mm)
+    ev = evaluate_run(out, subj / "truth")["views"]
+    assert ev["front"]["segmentation_iou"]["skin"] > 0.8
