@@ -58,10 +58,15 @@ def main():
     ap.add_argument("--keep", default="runs/bench/regauge_keep")
     ap.add_argument("--capture", default="runs/bench/refine_captures/seed{seed:04d}_1024")
     ap.add_argument("--align", default="runs/bench/align1024/seed{seed:04d}")
+    ap.add_argument("--seeds", default=None, help="only these seeds (default: every stored one)")
     ap.add_argument("--out", required=True)
     a = ap.parse_args()
+    from mitsuface.cli import _parse_seeds
+    only = set(_parse_seeds(a.seeds)) if a.seeds else None
     recs = {}
     for d in sorted(Path(a.keep).glob("seed*")):
+        if only is not None and int(d.name[4:]) not in only:
+            continue
         if all((d / m / "poses" / "front.json").is_file() for m in ("similarity", "translation")):
             s = int(d.name[4:])
             recs[s] = _load(d, REPO / a.align.format(seed=s), REPO / a.capture.format(seed=s) / "truth")
