@@ -317,13 +317,15 @@ def save_surrogate(run_dir, view: str, tex: SurrogateTexture) -> dict:
 
 
 def _photo_path(capture: Path, run: Path, view: str) -> Path:
-    """The photo of ``view``: the image named in ``RUN/poses/<view>.info.json``, else searched."""
+    """The photo of ``view``: the image named in ``RUN/poses/<view>.info.json``, else searched in
+    ``RUN/capture/`` (the downscaled copy ``align --max-size`` aligned, when the run folder was
+    moved or renamed since), then in the capture."""
     info = run / "poses" / f"{view}.info.json"
     if info.is_file():
         img = Path(json.loads(info.read_text()).get("image", ""))
         if img.is_file():
             return img
-    for folder in (capture / "capture", capture):
+    for folder in (run / "capture", capture / "capture", capture):
         for ext in (".jpg", ".jpeg", ".png"):
             if (folder / f"{view}{ext}").is_file():
                 return folder / f"{view}{ext}"

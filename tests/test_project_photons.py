@@ -209,3 +209,23 @@ def test_merge_thin_mouth_scales_with_the_face():
     small[5:55, 5:55] = 1
     small[30:34, 10:40] = 5                                      # 4 px on a 50-px face
     assert (merge_thin_mouth(small) == 5).sum() == (small == 5).sum()
+
+
+def test_photo_path_finds_the_runs_downscaled_copy_after_the_run_moved(tmp_path):
+    """_photo_path: the image ``poses/<view>.info.json`` names when it exists; when it does not
+    (the run folder was renamed, e.g. refine's align.partial → align) the run's own downscaled
+    ``capture/`` copy (``align --max-size``) before the original, full-size capture."""
+    import json
+    from mitsuface.project_photons import _photo_path
+    cap, run = tmp_path / "cap", tmp_path / "run"
+    (cap).mkdir()
+    (run / "poses").mkdir(parents=True)
+    (run / "capture").mkdir()
+    for f in (cap / "front.jpg", run / "capture" / "front.jpg", cap / "left45.jpg"):
+        f.write_bytes(b"x")
+    info = run / "poses" / "front.info.json"
+    info.write_text(json.dumps({"image": str(cap / "front.jpg")}))
+    assert _photo_path(cap, run, "front") == cap / "front.jpg"
+    info.write_text(json.dumps({"image": str(tmp_path / "run.partial" / "capture" / "front.jpg")}))
+    assert _photo_path(cap, run, "front") == run / "capture" / "front.jpg"
+    assert _photo_path(cap, run, "left45") == cap / "left45.jpg"
