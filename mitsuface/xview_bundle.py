@@ -315,7 +315,9 @@ def regauge(cams: dict, ref: dict, points: np.ndarray, scale: bool = True,
 #: structure takes against the mesh. Picked on seeds 21–25, 42–51 (cameras only,
 #: ``benchmarks/xview_regauge_diag.py``), whose disagreements were 0.28–0.86° or 1.34–2.30°; on
 #: seeds 37–41 (0.66–1.85°) there is no such gap. Over all twenty: mean rotation error 0.96°
-#: (similarity 1.11°, translation 1.00°, "average" 0.96°); README "Which re-gauge, per capture".
+#: (similarity 1.11°, translation 1.00°, "average" 0.96°); on the fresh seeds 52–56 1.15° (1.21 /
+#: 1.00 / 1.03°). Refined meshes did not gain from it (one run each on seeds 46, 47: 0.392 →
+#: 0.396, 0.280 → 0.286 mm), so no shipped config uses it; README "Which re-gauge, per capture".
 AUTO_REGAUGE_DEG = 1.0
 #: The fraction of the similarity's rotation each fixed mode applies (:func:`regauge`).
 #: "average": half way between the aligned cameras' mean orientation and the bundle's own, two
@@ -332,8 +334,9 @@ def bundle_cameras(mesh, cams: dict, pairs, regauge_mode: str = "similarity") ->
     e.g. from :func:`mitsuface.refine_run._xview_pairs`) with tracks and the loose gauge, then
     :func:`regauge` onto the input cameras over the pairs' start-surface points x⁰ (every fourth).
     regauge_mode: "similarity" (rotation, translation, scale), "translation" (translation and scale
-    only), "average" (half the similarity's rotation, translation and scale), "auto" (the similarity unless its rotation exceeds :data:`AUTO_REGAUGE_DEG`, then
-    translation and scale only). Returns ``({view: Camera}, info)``; ``info["regauge"]`` carries
+    only), "average" (half the similarity's rotation, translation and scale), "auto" (the
+    similarity unless its rotation exceeds :data:`AUTO_REGAUGE_DEG`, then translation and scale
+    only). Returns ``({view: Camera}, info)``; ``info["regauge"]`` carries
     the re-gauge used (``mode``; with "auto" also the full similarity's rotation,
     ``similarity_rotation_deg``: :func:`regauge_auto`)."""
     from mitsuface.project_photons import _interp
