@@ -828,7 +828,9 @@ def evaluate_run(run_dir, truth_dir) -> dict:
     ``run_dir/poses/<view>.json`` against ``truth_dir/views.json``, and per-class segmentation
     IoU of ``run_dir/segmentation/<view>_photo.png`` against ``truth_to_seg(labels_<view>.png)``
     when both and :mod:`mitsuface.segment_face` exist (the truth labels resized to the photo's
-    size, nearest neighbour, when the run aligned downscaled photos: ``align --max-size``).
+    size, nearest neighbour, for the views the run aligned from a downscaled copy, ``align
+    --max-size``: ``RUN/capture/cameras.json`` ``"downscaled"``; any other size mismatch is an
+    InputError).
     Medians over views under ``"median"``.
 
     With the run's fitted head and a truth mesh of the same topology the same three errors are
@@ -851,6 +853,13 @@ def evaluate_run(run_dir, truth_dir) -> dict:
         seg = None
     regions = json.loads((truth_dir / "labels.json").read_text()) if (truth_dir / "labels.json").is_file() else None
     gauge = head_gauge(run_dir, truth_dir)
+    shrunk = {}  # views the run aligned from a downscaled copy (align --max-size): name → factor
+    if (run_dir / "capture" / "cameras.json").is_file():
+        try:
+            shrunk = json.loads((run_dir / "capture" / "cameras.json").read_text()).get(
+                "downscaled", {}).get("factors", {})
+        except ValueError:
+            shrunk = {}
     out = {}
     for pf in sorted((run_dir / "poses").glob("*.json")):
         view = pf.stem
@@ -874,9 +883,8 @@ def evaluate_run(run_dir, truth_dir) -> dict:
             names = [regions[str(i)] for i in range(len(regions) - 1)]
             pred = cv2.imread(str(sp), cv2.IMREAD_UNCHANGED)
             ref = seg.truth_to_seg(cv2.imread(str(tl), cv2.IMREAD_UNCHANGED), names)
-            if pred is not None and pred.ndim == 2 and pred.shape != ref.shape and \
-                    abs(pred.shape[1] / pred.shape[0] - ref.shape[1] / ref.shape[0]) < 0.01:
-                # photos aligned downscaled (align --max-size): the truth labels at that size
+            if pred is not None and pred.ndim == 2 and pred.shape != ref.shape and view in shrunk:
+                # this view's photo was aligned downscaled (align --max-size): the truth labels at that size
                 ref = cv2.resize(ref, pred.shape[::-1], interpolation=cv2.INTER_NEAREST)
             if pred is None or pred.shape != ref.shape:
                 raise InputError(f"{sp}: segmentation {None if pred is None else pred.shape} does "
