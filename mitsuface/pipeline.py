@@ -235,26 +235,20 @@ def downscale_capture(capture: Path, dst: Path, max_size: int = MAX_PHOTO_SIZE) 
     imgs, intr = _capture_images(capture)
     folder = imgs[0].parent
     every = sorted(p for p in folder.iterdir() if p.suffix.lower() in (".jpg", ".jpeg", ".png"))
-    big = {}  # path → (H, W, 3) uint8 BGR, EXIF orientation applied (as load_rgb8 reads it)
-    for p in every:
-        im = cv2.imread(str(p), cv2.IMREAD_COLOR) if p.stat().st_size else None
-        if im is not None and max(im.shape[:2]) > max_size:
-            big[p] = im
-    if not big:
-        return capture
     part = dst.with_name(dst.name + ".partial")
     shutil.rmtree(part, ignore_errors=True)
     part.mkdir(parents=True)
     cams = json.loads((folder / "cameras.json").read_text())
     factors = {}
-    for p in every:
-        if p not in big:
+    for p in every:  # one image in memory at a time
+        im = cv2.imread(str(p), cv2.IMREAD_COLOR) if p.stat().st_size else None  # EXIF applied
+        if im is None or max(im.shape[:2]) <= max_size:
             shutil.copy2(p, part / p.name)
             continue
-        h, w = big[p].shape[:2]
+        h, w = im.shape[:2]
         sc = max_size / max(h, w)
         size = (max(1, round(w * sc)), max(1, round(h * sc)))
-        small = cv2.resize(big[p], size, interpolation=cv2.INTER_AREA)
+        small = cv2.resize(im, size, interpolation=cv2.INTER_AREA)
         params = [cv2.IMWRITE_JPEG_QUALITY, 95] if p.suffix.lower() in (".jpg", ".jpeg") else []
         if not cv2.imwrite(str(part / p.name), np.ascontiguousarray(small), params):
             raise InputError(f"'{part / p.name}': could not write the downscaled image")
@@ -264,6 +258,9 @@ def downscale_capture(capture: Path, dst: Path, max_size: int = MAX_PHOTO_SIZE) 
         if c is not None:
             c.update(fx=c["fx"] * sx, fy=c["fy"] * sy, cx=(c["cx"] + 0.5) * sx - 0.5,
                      cy=(c["cy"] + 0.5) * sy - 0.5, width=size[0], height=size[1])
+    if not factors:
+        shutil.rmtree(part)
+        return capture
     cams["downscaled"] = {"from": str(folder), "max_size": int(max_size), "factors": factors}
     (part / "cameras.json").write_text(json.dumps(cams, indent=1))
     part.rename(dst)

@@ -97,10 +97,11 @@ class RefineConfig:
     the cameras against the mesh is kept; :func:`mitsuface.xview_bundle.regauge`; measured,
     README: better cameras and meshes where the alignment is bad, worse where it is good, no
     better over twenty subjects), "average" (half the similarity's rotation: half way between the
-    aligned cameras' mean orientation and the bundle's own) or "auto" (per bundle: the similarity unless its rotation, the
-    disagreement between the aligned cameras and the bundle's orientation, exceeds
-    :data:`mitsuface.xview_bundle.AUTO_REGAUGE_DEG`, then translation and scale; the mode used goes
-    to ``bundle.json`` / ``prepare.json``); xview_relight: re-light each projected photo
+    aligned cameras' mean orientation and the bundle's own) or "auto" (per bundle: the similarity
+    unless its rotation, the disagreement between the aligned cameras and the bundle's
+    orientation, exceeds :data:`mitsuface.xview_bundle.AUTO_REGAUGE_DEG`, then translation and
+    scale; the mode used goes to ``bundle.json`` / ``prepare.json``; neither measured better on
+    the mesh, README "Which re-gauge, per capture"); xview_relight: re-light each projected photo
     from its view's SH lighting (``align/lighting.json``) to the destination view's before the
     L_xview flow (:func:`mitsuface.cross_view.relight_ratio`); xview_flow: the DIS settings of
     that flow (:data:`mitsuface.cross_view.FLOW_SETTINGS`); regularize_to: the mesh L_edge and L_laplace
