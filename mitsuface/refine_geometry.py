@@ -98,6 +98,9 @@ class Weights:
     of w_sem = 1e-3: it only settles directions the losses leave free); camera_warmup: the first
     camera_warmup iterations of every :func:`refine_views` call move only the cameras (v held at
     v^k), so a camera that is many px off is corrected before the geometry bends to it.
+    lr_final, lr_decay_from: the step sizes (lr, camera_lr, head_lr) stay constant for the first
+    lr_decay_from of the steps of every :func:`refine_views` call, then fall by a half cosine to
+    lr_final × their value at the last step (:func:`lr_multiplier`; lr_final = 1: constant).
     xview: weight of L_xview, the cross-view texture parallax terms (px², like L_sem;
     :mod:`mitsuface.cross_view`, :attr:`RefineView.xview`); 0 = off.
     head_lr: Adam step (px per iteration, roughly) of one rigid motion of the whole head g
@@ -128,6 +131,24 @@ class Weights:
     xview: float = 0.0
     head_lr: float = 0.0
     head_warmup: int = 0
+    lr_final: float = 1.0
+    lr_decay_from: float = 0.5
+
+
+def lr_multiplier(it: int, iters: int, final: float = 1.0, start: float = 0.5) -> float:
+    """The step-size factor of Adam step ``it`` (0-based) of ``iters`` (:attr:`Weights.lr_final`).
+
+    1 for the first ``start`` fraction of the steps, then a half cosine down to ``final`` at the
+    last step (``final = 1``: constant, the default). A constant step leaves Adam's last iterate
+    wandering around the optimum by about one step; the decay lets it settle.
+    """
+    if not (0.0 < final <= 1.0) or not (0.0 <= start < 1.0):
+        raise ValueError(f"lr_multiplier(): need 0 < final <= 1 and 0 <= start < 1, got {final}, {start}")
+    if final == 1.0 or iters <= 1:
+        return 1.0
+    t = it / (iters - 1)
+    p = min(max((t - start) / (1.0 - start), 0.0), 1.0)
+    return final + (1.0 - final) * 0.5 * (1.0 + np.cos(np.pi * p))
 
 
 #: The best configuration measured by benchmarks/refine_multiview.py (truth cameras, template
@@ -759,8 +780,14 @@ def refine_views(mesh: Mesh, views, iters: int, weights: Weights = Weights(), sp
         hist["L_xview"] = []
     if moving:
         hist["L_camera"] = []
+    lr_multiplier(0, iters, weights.lr_final, weights.lr_decay_from)  # validates the two
     for it in range(iters):
         t0 = time.perf_counter()
+        if weights.lr_final != 1.0:
+            m = lr_multiplier(it, iters, weights.lr_final, weights.lr_decay_from)
+            for o, lr0 in ((opt, weights.lr), (opt_cam, weights.camera_lr), (opt_head, weights.head_lr)):
+                if o is not None:
+                    o.set_learning_rate(dr.opaque(mi.Float, lr0 * m))
         hold = ((moving and it < weights.camera_warmup)
                 or (opt_head is not None and it < weights.head_warmup))
         x = dr.detach(positions()) if hold else positions()

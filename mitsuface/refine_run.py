@@ -200,6 +200,9 @@ def load_config(path=None, **overrides) -> RefineConfig:
                     raise InputError(f"--config '{path}': 'weights.{k}' has the wrong type ({v!r})")
                 if not isinstance(v, bool) and not (np.isfinite(v) and v >= 0):
                     raise InputError(f"--config '{path}': 'weights.{k}' must be finite and >= 0, got {v}")
+                if name == "lr_final" and not 0 < v <= 1 or name == "lr_decay_from" and not v < 1:
+                    raise InputError(f"--config '{path}': 'weights.{k}' must be in "
+                                     f"{'(0, 1]' if name == 'lr_final' else '[0, 1)'}, got {v}")
                 w[name] = v
             kw["weights"] = w
             continue

@@ -638,3 +638,31 @@ def test_L_xview_gradient_matches_finite_differences():
     Pv = np.einsum("jc,jcd->jd", smp.bary.astype(np.float64), v[mesh.faces[smp.face]])
     ref = np.mean((s * ((Pv - X) * n).sum(1)) ** 2)
     assert abs(float(fn(_f(v))[0]) - ref) < 1e-3 * ref
+
+
+def test_lr_multiplier_schedule_and_checks():
+    from mitsuface.refine_geometry import lr_multiplier
+    m = [lr_multiplier(i, 101, 0.1, 0.5) for i in range(101)]
+    assert m[:51] == [1.0] * 51 and abs(m[-1] - 0.1) < 1e-12 and abs(m[75] - 0.55) < 1e-12
+    assert all(a >= b for a, b in zip(m, m[1:]))
+    assert [lr_multiplier(i, 10) for i in range(10)] == [1.0] * 10
+    for bad in ((0.0, 0.5), (1.5, 0.5), (0.1, 1.0), (0.1, -0.1)):
+        with pytest.raises(ValueError, match="lr_multiplier"):
+            lr_multiplier(0, 10, *bad)
+
+
+def test_lr_decay_lets_adam_settle_where_a_constant_step_wanders():
+    """Regularizers only, pulled back towards the rest shape (deterministic, no render): with a
+    step too large for a constant-lr Adam to settle, a cosine decay to 0.1× over the second half
+    ends at less than half the constant run's final energy and below its best iterate."""
+    from mitsuface.refine_geometry import Weights, refine_views
+    mesh, views, _ = _two_view_toy()
+    V = mesh.vertices.astype(np.float64)
+    bumped = mesh.with_vertices((V * (1.0 + 0.15 * np.clip(V[:, 2:3], 0, None) / 0.1)).astype(np.float32))
+    E = {}
+    for final in (1.0, 0.1):
+        w = Weights(photo=0.0, sem=0.0, edge=1.0, laplace=10.0, lr=5e-3, lr_final=final)
+        h = refine_views(bumped, views, 60, w, rest=mesh).history
+        E[final] = [a + 10 * b for a, b in zip(h["L_edge"], h["L_laplace"])]
+    assert E[1.0][0] == E[0.1][0]
+    assert E[0.1][-1] < 0.5 * E[1.0][-1] and E[0.1][-1] < min(E[1.0]), (E[0.1][-1], E[1.0][-1], min(E[1.0]))
