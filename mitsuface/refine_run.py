@@ -101,7 +101,10 @@ class RefineConfig:
     unless its rotation, the disagreement between the aligned cameras and the bundle's
     orientation, exceeds :data:`mitsuface.xview_bundle.AUTO_REGAUGE_DEG`, then translation and
     scale; the mode used goes to ``bundle.json`` / ``prepare.json``; neither measured better on
-    the mesh, README "Which re-gauge, per capture"); xview_relight: re-light each projected photo
+    the mesh, README "Which re-gauge, per capture"); xview_bundle_size: the long side (px) of the
+    photos whose cross-view flow the bundle adjustments use (0 = ``size``, the refinement's;
+    the projected texture scales with it, the reprojection σ too, so only the flow's resolution
+    changes; :func:`rebundle_cameras`); xview_relight: re-light each projected photo
     from its view's SH lighting (``align/lighting.json``) to the destination view's before the
     L_xview flow (:func:`mitsuface.cross_view.relight_ratio`); xview_flow: the DIS settings of
     that flow (:data:`mitsuface.cross_view.FLOW_SETTINGS`); regularize_to: the mesh L_edge and L_laplace
@@ -134,6 +137,7 @@ class RefineConfig:
     xview_bundle: bool = False
     xview_rebundle: bool = True
     xview_regauge: str = "similarity"
+    xview_bundle_size: int = 0
     xview_relight: bool = False
     xview_flow: str = "medium"
     front_first: bool = True
@@ -158,7 +162,7 @@ _TABLES = {
             "views": list, "front": str, "seed": int, "template": str, "render_spp": int,
             "sem_band_px": float, "sem_exclude": list, "xview_exclude": list, "sem_edges": str,
             "xview_pairs": list, "xview_pnp": bool, "xview_bundle": bool, "xview_rebundle": bool,
-            "xview_regauge": str,
+            "xview_regauge": str, "xview_bundle_size": int,
             "xview_relight": bool,
             "xview_flow": str, "front_first": bool,
             "resolve_intersections": bool, "regularize_to": str},
@@ -228,11 +232,15 @@ def load_config(path=None, **overrides) -> RefineConfig:
 def _check_config(c: RefineConfig, path) -> None:
     where = f"--config '{path}'"
     for name, lo in (("outer", 1), ("iters", 0), ("size", 32), ("spp", 1), ("texture_size", 16),
-                     ("render_spp", 1), ("realign_iters", 0), ("sem_band_px", 0)):
+                     ("render_spp", 1), ("realign_iters", 0), ("sem_band_px", 0),
+                     ("xview_bundle_size", 0)):
         if getattr(c, name) < lo:
             raise InputError(f"{where}: {name} must be >= {lo}, got {getattr(c, name)}")
-    if c.size > 8192 or c.texture_size > 8192:
-        raise InputError(f"{where}: size and texture_size must be <= 8192")
+    if c.size > 8192 or c.texture_size > 8192 or c.xview_bundle_size > 8192:
+        raise InputError(f"{where}: size, texture_size and xview_bundle_size must be <= 8192")
+    if 0 < c.xview_bundle_size < 32:
+        raise InputError(f"{where}: xview_bundle_size must be 0 (the refinement size) or >= 32, "
+                         f"got {c.xview_bundle_size}")
     if not c.views or not all(isinstance(v, str) and v for v in c.views):
         raise InputError(f"{where}: views must be a non-empty list of view names")
     for name in ("sem_exclude", "xview_exclude"):
@@ -557,18 +565,24 @@ def _with_xview(mesh: Mesh, used, rviews, small, cfg, progress: bool, k: int, li
 
 def rebundle_cameras(mesh: Mesh, views, cams: dict, photos: dict, cfg, progress: bool, k: int):
     """The cameras of ``views`` re-solved by bundle adjustment on ``mesh``'s L_xview
-    correspondences at ``cfg.size`` (:func:`_xview_pairs`,
-    :func:`mitsuface.xview_bundle.bundle_cameras`), returned at full size with the input
-    intrinsics: ``({view: Camera}, info)``."""
-    from mitsuface.xview_bundle import bundle_cameras
+    correspondences at ``cfg.xview_bundle_size`` (0: ``cfg.size``; the texture T'_j at
+    ``texture_size`` × that / ``size``, the reprojection σ :data:`~mitsuface.xview_bundle.SIGMA_PX`
+    × that / ``size``: the same weights in the refinement's px; :func:`_xview_pairs`, :func:`mitsuface.xview_bundle.bundle_cameras`), returned
+    at full size with the input intrinsics: ``({view: Camera}, info)``."""
+    from mitsuface.xview_bundle import SIGMA_PX, bundle_cameras
+    size = cfg.xview_bundle_size or cfg.size
+    bcfg = cfg if size == cfg.size else replace(
+        cfg, size=size, texture_size=max(16, round(cfg.texture_size * size / cfg.size)))
     small = {}
     for v in views:
-        cam = scale_camera(cams[v], cfg.size)
+        cam = scale_camera(cams[v], size)
         img, seg = _small(photos[v], cam)
         small[v] = (img, cam, seg > 0)
-    prs, _ = _xview_pairs(mesh, views, small, cfg, progress, k)
+    prs, _ = _xview_pairs(mesh, views, small, bcfg, progress, k)
     new, info = bundle_cameras(mesh, {v: c for v, (_, c, _) in small.items()}, prs,
-                               regauge_mode=cfg.xview_regauge)
+                               regauge_mode=cfg.xview_regauge,
+                               sigma_px=SIGMA_PX * size / cfg.size)
+    info["size"] = size
     return {v: Camera(cams[v].K, cams[v].width, cams[v].height, new[v].R, new[v].t)
             for v in views}, info
 

@@ -328,7 +328,8 @@ REGAUGE_ROTATION = {"similarity": 1.0, "average": 0.5, "translation": 0.0}
 REGAUGE_MODES = ("similarity", "translation", "average", "auto")
 
 
-def bundle_cameras(mesh, cams: dict, pairs, regauge_mode: str = "similarity") -> tuple:
+def bundle_cameras(mesh, cams: dict, pairs, regauge_mode: str = "similarity",
+                   sigma_px: float = SIGMA_PX) -> tuple:
     """The refinement's entry: :func:`bundle_adjust` of ``cams`` ({view: Camera} at the size the
     ``pairs`` were computed at; ``pairs`` the :class:`~mitsuface.cross_view.XViewPair` among them,
     e.g. from :func:`mitsuface.refine_run._xview_pairs`) with tracks and the loose gauge, then
@@ -336,14 +337,15 @@ def bundle_cameras(mesh, cams: dict, pairs, regauge_mode: str = "similarity") ->
     regauge_mode: "similarity" (rotation, translation, scale), "translation" (translation and scale
     only), "average" (half the similarity's rotation, translation and scale), "auto" (the
     similarity unless its rotation exceeds :data:`AUTO_REGAUGE_DEG`, then translation and scale
-    only). Returns ``({view: Camera}, info)``; ``info["regauge"]`` carries
+    only). sigma_px: :func:`bundle_adjust`'s reprojection σ (px at the cameras' size).
+    Returns ``({view: Camera}, info)``; ``info["regauge"]`` carries
     the re-gauge used (``mode``; with "auto" also the full similarity's rotation,
     ``similarity_rotation_deg``: :func:`regauge_auto`)."""
     from mitsuface.project_photons import _interp
     if regauge_mode not in REGAUGE_MODES:
         raise ValueError(f"bundle_cameras(): regauge_mode must be one of {', '.join(REGAUGE_MODES)}, "
                          f"got {regauge_mode!r}")
-    adjusted, info = bundle_adjust(cams, pairs, mesh)
+    adjusted, info = bundle_adjust(cams, pairs, mesh, sigma_px=sigma_px)
     pts = [_interp(mesh.vertices.astype(np.float64), mesh, p.samples.face, p.samples.bary)
            for p in pairs if len(p.samples.face)]
     if not pts or not info.get("views"):

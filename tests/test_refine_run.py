@@ -158,6 +158,7 @@ def test_stopped_run_resumes_from_the_last_finished_stage(run, tmp_path):
     ("[run]\nxview_flow = \"coarse\"\n", ["bad.toml", "xview_flow", "fine"]),
     ("[run]\nxview_regauge = \"rotation\"\n", ["bad.toml", "xview_regauge", "auto"]),
     ("[weights]\nlr_final = 0.0\n", ["bad.toml", "lr_final", "(0, 1]"]),
+    ("[run]\nxview_bundle_size = 8\n", ["bad.toml", "xview_bundle_size", ">= 32"]),
 ])
 def test_bad_config_is_one_line_exit_2(tmp_path, text, words):
     cfg = tmp_path / "bad.toml"
@@ -301,6 +302,29 @@ def test_xview_bundle_stage_replaces_the_cameras_and_resumes(run, tmp_path):
     before = _mtimes(r)
     refine_capture(subj, r, cfg, progress=False, align_run=out / "align", resume=True)
     assert _mtimes(r) == before
+
+
+def test_xview_bundle_size_solves_the_cameras_on_the_larger_photos(run, tmp_path):
+    """[run] xview_bundle_size: the bundle stage computes its cross-view flow on the photos at
+    that size (here the capture's 192 px, the refinement's 96) and still writes full-size poses
+    with the alignment's intrinsics; the cameras differ from those of the 96-px bundle."""
+    from mitsuface.camera import Camera
+    subj, out, _ = run
+    poses = {}
+    for bsize in (0, 192):
+        cfg = RefineConfig(**{**TINY, "outer": 1, "front_first": False, "xview_bundle": True,
+                              "xview_bundle_size": bsize}, weights={"xview": 0.01})
+        r = tmp_path / f"bundle{bsize}"
+        refine_capture(subj, r, cfg, progress=False, align_run=out / "align", stop_after="bundle")
+        info = json.loads((r / "bundle" / "bundle.json").read_text())
+        assert info["size"] == (bsize or TINY["size"]) and info["points"] > 50
+        poses[bsize] = {v: Camera.from_json((r / "bundle" / "poses" / f"{v}.json").read_text())
+                        for v in ("front", "left45")}
+    for v in ("front", "left45"):
+        a = Camera.from_json((out / "align" / "poses" / f"{v}.json").read_text())
+        b = poses[192][v]
+        assert (a.width, a.height) == (b.width, b.height) and np.array_equal(a.K, b.K)
+    assert max(float(np.abs(poses[0][v].t - poses[192][v].t).max()) for v in poses[0]) > 0
 
 
 def test_xview_bundle_resolves_the_cameras_again_in_later_outer_iterations(run, tmp_path):
