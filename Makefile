@@ -38,7 +38,7 @@ demo: setup
 	$(VENV)/bin/mitsuface demo --out runs/demo
 
 test: setup
-	$(VPY) -m pytest -q
+	$(VPY) -m pytest -q --durations=15
 
 test-all: setup
 	$(VPY) -m pytest -q -m ''

@@ -104,7 +104,10 @@ class RefineConfig:
     the mesh, README "Which re-gauge, per capture"); xview_bundle_size: the long side (px) of the
     photos whose cross-view flow the bundle adjustments use (0 = ``size``, the refinement's;
     the projected texture scales with it, the reprojection σ too, so only the flow's resolution
-    changes; :func:`rebundle_cameras`); xview_relight: re-light each projected photo
+    changes; :func:`rebundle_cameras`); xview_size: the same for the L_xview terms of every
+    refine_k (0 = ``size``): their flow and triangulation run on the photos at this size, every
+    (xview_size / size × 2)-th row and column a sample, the px weights converted to the
+    refinement's px (:func:`_with_xview`); xview_relight: re-light each projected photo
     from its view's SH lighting (``align/lighting.json``) to the destination view's before the
     L_xview flow (:func:`mitsuface.cross_view.relight_ratio`); xview_flow: the DIS settings of
     that flow (:data:`mitsuface.cross_view.FLOW_SETTINGS`); regularize_to: the mesh L_edge and L_laplace
@@ -138,6 +141,7 @@ class RefineConfig:
     xview_rebundle: bool = True
     xview_regauge: str = "similarity"
     xview_bundle_size: int = 0
+    xview_size: int = 0
     xview_relight: bool = False
     xview_flow: str = "medium"
     front_first: bool = True
@@ -162,7 +166,7 @@ _TABLES = {
             "views": list, "front": str, "seed": int, "template": str, "render_spp": int,
             "sem_band_px": float, "sem_exclude": list, "xview_exclude": list, "sem_edges": str,
             "xview_pairs": list, "xview_pnp": bool, "xview_bundle": bool, "xview_rebundle": bool,
-            "xview_regauge": str, "xview_bundle_size": int,
+            "xview_regauge": str, "xview_bundle_size": int, "xview_size": int,
             "xview_relight": bool,
             "xview_flow": str, "front_first": bool,
             "resolve_intersections": bool, "regularize_to": str},
@@ -233,14 +237,17 @@ def _check_config(c: RefineConfig, path) -> None:
     where = f"--config '{path}'"
     for name, lo in (("outer", 1), ("iters", 0), ("size", 32), ("spp", 1), ("texture_size", 16),
                      ("render_spp", 1), ("realign_iters", 0), ("sem_band_px", 0),
-                     ("xview_bundle_size", 0)):
+                     ("xview_bundle_size", 0), ("xview_size", 0)):
         if getattr(c, name) < lo:
             raise InputError(f"{where}: {name} must be >= {lo}, got {getattr(c, name)}")
-    if c.size > 8192 or c.texture_size > 8192 or c.xview_bundle_size > 8192:
-        raise InputError(f"{where}: size, texture_size and xview_bundle_size must be <= 8192")
-    if 0 < c.xview_bundle_size < 32:
-        raise InputError(f"{where}: xview_bundle_size must be 0 (the refinement size) or >= 32, "
-                         f"got {c.xview_bundle_size}")
+    if max(c.size, c.texture_size, c.xview_bundle_size, c.xview_size) > 8192:
+        raise InputError(f"{where}: size, texture_size, xview_bundle_size and xview_size must be <= 8192")
+    for name in ("xview_bundle_size", "xview_size"):
+        if 0 < getattr(c, name) < 32:
+            raise InputError(f"{where}: {name} must be 0 (the refinement size) or >= 32, "
+                             f"got {getattr(c, name)}")
+    if c.xview_size and c.xview_pnp:
+        raise InputError(f"{where}: xview_size and xview_pnp cannot be combined")
     if not c.views or not all(isinstance(v, str) and v for v in c.views):
         raise InputError(f"{where}: views must be a non-empty list of view names")
     for name in ("sem_exclude", "xview_exclude"):
@@ -514,12 +521,14 @@ def view_lighting(align_dir: Path, cams: dict) -> dict | None:
     return {v: head_rotation(head_yaw_from_camera(c)) @ world for v, c in cams.items()}
 
 
-def _xview_pairs(mesh: Mesh, used, small, cfg, progress: bool, k: int, light=None) -> tuple:
+def _xview_pairs(mesh: Mesh, used, small, cfg, progress: bool, k: int, light=None,
+                 stride: int = 2) -> tuple:
     """The L_xview pairs (:mod:`mitsuface.cross_view`): for every pair (j → d) of
     ``cfg.xview_pairs`` (empty: each used view j and its used neighbours d of
     :data:`~mitsuface.cross_view.PAIRS`) photo j projected onto ``mesh`` and seen from camera d.
-    small: {view: (photo, camera, face mask)}. Returns ``([XViewPair], info)`` (info per pair:
-    samples, parallax, seconds)."""
+    small: {view: (photo, camera, face mask)}; stride: every stride-th pixel row and column of
+    view d is a sample. Returns ``([XViewPair], info)`` (info per pair: samples, parallax,
+    seconds)."""
     from tqdm import tqdm
     from mitsuface.cross_view import PAIRS, pair_terms
     from mitsuface.project_photons import project_photons
@@ -536,7 +545,7 @@ def _xview_pairs(mesh: Mesh, used, small, cfg, progress: bool, k: int, light=Non
         if j not in tex:
             tex[j] = project_photons(img_j, mesh, cam_j, cfg.texture_size)[0]
         pr = pair_terms(mesh, img_j, cam_j, img_d, cam_d, face_d, cfg.texture_size,
-                        texture_j=tex[j], src=j, dst=d,
+                        stride=stride, texture_j=tex[j], src=j, dst=d,
                         relight=None if light is None else (light[j], light[d]),
                         flow=cfg.xview_flow)
         out.append(pr)
@@ -544,13 +553,32 @@ def _xview_pairs(mesh: Mesh, used, small, cfg, progress: bool, k: int, light=Non
     return out, info
 
 
+def rescale_pairs(prs, scale: float) -> list:
+    """:class:`~mitsuface.cross_view.XViewPair` s computed at one image size expressed at another
+    (``scale`` = new px per old px, the :func:`scale_camera` convention): pixel positions
+    p → (p + ½)·scale − ½, px_per_m × scale; surface samples (face, barycentrics), X* and the
+    normals are size-free and kept."""
+    from mitsuface.cross_view import XViewPair
+    from mitsuface.refine_geometry import SemSamples
+    px = lambda a: (np.asarray(a, np.float64) + 0.5) * scale - 0.5  # noqa: E731
+    return [XViewPair(p.src, p.dst, SemSamples(p.samples.face, p.samples.bary, px(p.samples.pixel)),
+                      px(p.target_k), px(p.target_j), p.points, p.normals, p.px_per_m * scale,
+                      p.info) for p in prs]
+
+
 def _with_xview(mesh: Mesh, used, rviews, small, cfg, progress: bool, k: int, light=None,
-                drop_faces=None):
+                drop_faces=None, scale: float = 1.0, stride: int = 2):
     """The views of refine_k with their L_xview terms (:func:`_xview_pairs`; each pair's term goes
     to its destination view d). drop_faces: None or (F,) bool, faces whose samples are dropped
-    (``[run] xview_exclude``; the count per pair goes to info as ``samples_excluded``). Returns
+    (``[run] xview_exclude``; the count per pair goes to info as ``samples_excluded``); scale:
+    the refinement's px per px of ``small`` (``[run] xview_size``: pixel positions
+    p → (p + ½)·scale − ½, px_per_m × scale); stride: :func:`_xview_pairs`'s. Returns
     ``(views, info)``."""
-    prs, info = _xview_pairs(mesh, used, small, cfg, progress, k, light)
+    prs, info = _xview_pairs(mesh, used, small, cfg, progress, k, light, stride)
+    if scale != 1.0:
+        prs = rescale_pairs(prs, scale)
+        for key in info:
+            info[key]["flow_size_px"] = max(small[used[0]][1].width, small[used[0]][1].height)
     if drop_faces is not None:
         from mitsuface.cross_view import subset_pair
         kept = []
@@ -791,10 +819,21 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
             if weights_of(cfg).xview > 0 and len(used) > 1:
                 xsmall, pnp_info = (xview_pnp(mesh, cfg.front, small, cfg.texture_size)
                                     if cfg.xview_pnp else (small, None))
+                xcfg, xscale, xstride = cfg, 1.0, 2
+                if cfg.xview_size and cfg.xview_size != cfg.size:  # [run] xview_size
+                    xcfg = replace(cfg, size=cfg.xview_size, texture_size=max(
+                        16, round(cfg.texture_size * cfg.xview_size / cfg.size)))
+                    xsmall = {}
+                    for v in used:
+                        xcam = scale_camera(cams[v], cfg.xview_size)
+                        ximg, xseg = _small(photos[v], xcam)
+                        xsmall[v] = (ximg, xcam, xseg > 0)
+                    xscale = small[used[0]][1].width / xsmall[used[0]][1].width
+                    xstride = max(1, round(2 / xscale))
                 light = (view_lighting(align_dir, {v: xsmall[v][1] for v in used})
                          if cfg.xview_relight else None)
-                rviews, xview_info = _with_xview(mesh, used, rviews, xsmall, cfg, progress, k,
-                                                 light, xview_drop)
+                rviews, xview_info = _with_xview(mesh, used, rviews, xsmall, xcfg, progress, k,
+                                                 light, xview_drop, xscale, xstride)
                 if pnp_info is not None:
                     xview_info = {**xview_info, "pnp": pnp_info}
             t1 = time.perf_counter()

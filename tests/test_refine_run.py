@@ -159,6 +159,7 @@ def test_stopped_run_resumes_from_the_last_finished_stage(run, tmp_path):
     ("[run]\nxview_regauge = \"rotation\"\n", ["bad.toml", "xview_regauge", "auto"]),
     ("[weights]\nlr_final = 0.0\n", ["bad.toml", "lr_final", "(0, 1]"]),
     ("[run]\nxview_bundle_size = 8\n", ["bad.toml", "xview_bundle_size", ">= 32"]),
+    ("[run]\nxview_size = 2048\nxview_pnp = true\n", ["bad.toml", "xview_size", "xview_pnp"]),
 ])
 def test_bad_config_is_one_line_exit_2(tmp_path, text, words):
     cfg = tmp_path / "bad.toml"
@@ -325,6 +326,39 @@ def test_xview_bundle_size_solves_the_cameras_on_the_larger_photos(run, tmp_path
         b = poses[192][v]
         assert (a.width, a.height) == (b.width, b.height) and np.array_equal(a.K, b.K)
     assert max(float(np.abs(poses[0][v].t - poses[192][v].t).max()) for v in poses[0]) > 0
+
+
+def test_xview_size_pairs_rescaled_to_the_refinement_size(run, tmp_path):
+    """[run] xview_size: L_xview pairs computed on the 192-px photos and rescaled to the 96-px
+    refinement (:func:`rescale_pairs`) put every sample where the 96-px camera projects its surface
+    point (< 0.01 px) with s_i = f_96 / z_i; and refine_0 runs with them, recording the flow size."""
+    from mitsuface.camera import Camera
+    from mitsuface.cross_view import pair_terms
+    from mitsuface.imageio import load_image
+    from mitsuface.project_photons import _interp
+    from mitsuface.refine_run import rescale_pairs, scale_camera
+    from mitsuface.template import load_template
+    subj, out, _ = run
+    mesh = load_template("makehuman").mesh.with_vertices(np.load(out / "start" / "vertices.npy"))
+    cams = {v: Camera.from_json((out / "align" / "poses" / f"{v}.json").read_text())
+            for v in ("front", "left45")}
+    img = {v: load_image(subj / "capture" / f"{v}.jpg") for v in cams}
+    c192 = {v: scale_camera(c, 192) for v, c in cams.items()}
+    face = np.ones(img["left45"].shape[:2], bool)
+    pr = pair_terms(mesh, img["front"], c192["front"], img["left45"], c192["left45"], face, 256,
+                    stride=4, src="front", dst="left45")
+    assert len(pr.samples.face) > 50
+    (small,) = rescale_pairs([pr], 0.5)
+    c96 = scale_camera(cams["left45"], 96)
+    X = _interp(mesh.vertices.astype(np.float64), mesh, small.samples.face, small.samples.bary)
+    assert np.abs(c96.project(X) - small.samples.pixel).max() < 1e-2
+    assert np.allclose(small.px_per_m, c96.fx / c96.to_camera(X)[:, 2], rtol=1e-3)
+    assert np.array_equal(small.points, pr.points) and np.array_equal(small.normals, pr.normals)
+    cfg = RefineConfig(**{**TINY, "outer": 1, "iters": 1, "front_first": False,
+                          "xview_size": 192}, weights={"xview": 0.01})
+    refine_capture(subj, tmp_path / "xs", cfg, progress=False, align_run=out / "align")
+    info = json.loads((tmp_path / "xs" / "refine_0" / "history.json").read_text())["xview"]
+    assert {p["flow_size_px"] for p in info.values()} == {192}
 
 
 def test_xview_bundle_resolves_the_cameras_again_in_later_outer_iterations(run, tmp_path):
