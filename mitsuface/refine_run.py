@@ -104,8 +104,8 @@ class RefineConfig:
     the mesh, README "Which re-gauge, per capture"); xview_bundle_size: the long side (px) of the
     photos whose cross-view flow the bundle adjustments use (0 = ``size``, the refinement's;
     the projected texture scales with it, the reprojection σ too, so only the flow's resolution
-    changes; :func:`rebundle_cameras`); xview_size: the same for the L_xview terms of every
-    refine_k (0 = ``size``): their flow and triangulation run on the photos at this size, every
+    changes; at most the photos' own size; :func:`rebundle_cameras`); xview_size: the same for the L_xview terms of every
+    refine_k (0 = ``size``; at most the photos' own size): their flow and triangulation run on the photos at this size, every
     (xview_size / size × 2)-th row and column a sample, the px weights converted to the
     refinement's px (:func:`_with_xview`); xview_relight: re-light each projected photo
     from its view's SH lighting (``align/lighting.json``) to the destination view's before the
@@ -598,7 +598,8 @@ def rebundle_cameras(mesh: Mesh, views, cams: dict, photos: dict, cfg, progress:
     × that / ``size``: the same weights in the refinement's px; :func:`_xview_pairs`, :func:`mitsuface.xview_bundle.bundle_cameras`), returned
     at full size with the input intrinsics: ``({view: Camera}, info)``."""
     from mitsuface.xview_bundle import SIGMA_PX, bundle_cameras
-    size = cfg.xview_bundle_size or cfg.size
+    size = min(cfg.xview_bundle_size, *(max(cams[v].width, cams[v].height) for v in views)) \
+        if cfg.xview_bundle_size else cfg.size
     bcfg = cfg if size == cfg.size else replace(
         cfg, size=size, texture_size=max(16, round(cfg.texture_size * size / cfg.size)))
     small = {}
@@ -820,12 +821,14 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
                 xsmall, pnp_info = (xview_pnp(mesh, cfg.front, small, cfg.texture_size)
                                     if cfg.xview_pnp else (small, None))
                 xcfg, xscale, xstride = cfg, 1.0, 2
-                if cfg.xview_size and cfg.xview_size != cfg.size:  # [run] xview_size
-                    xcfg = replace(cfg, size=cfg.xview_size, texture_size=max(
-                        16, round(cfg.texture_size * cfg.xview_size / cfg.size)))
+                xsize = min(cfg.xview_size, *(max(cams[v].width, cams[v].height) for v in used)) \
+                    if cfg.xview_size else cfg.size  # never above the photos' own size
+                if xsize != cfg.size and not cfg.xview_pnp:  # [run] xview_size
+                    xcfg = replace(cfg, size=xsize, texture_size=max(
+                        16, round(cfg.texture_size * xsize / cfg.size)))
                     xsmall = {}
                     for v in used:
-                        xcam = scale_camera(cams[v], cfg.xview_size)
+                        xcam = scale_camera(cams[v], xsize)
                         ximg, xseg = _small(photos[v], xcam)
                         xsmall[v] = (ximg, xcam, xseg > 0)
                     xscale = small[used[0]][1].width / xsmall[used[0]][1].width

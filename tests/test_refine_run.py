@@ -307,25 +307,26 @@ def test_xview_bundle_stage_replaces_the_cameras_and_resumes(run, tmp_path):
 
 def test_xview_bundle_size_solves_the_cameras_on_the_larger_photos(run, tmp_path):
     """[run] xview_bundle_size: the bundle stage computes its cross-view flow on the photos at
-    that size (here the capture's 192 px, the refinement's 96) and still writes full-size poses
-    with the alignment's intrinsics; the cameras differ from those of the 96-px bundle."""
+    that size — at most the photos' own: 4096 asks for more than the capture's 192 px and gets 192
+    (the refinement's is 96) — and still writes full-size poses with the alignment's intrinsics;
+    the cameras differ from those of the 96-px bundle."""
     from mitsuface.camera import Camera
     subj, out, _ = run
     poses = {}
-    for bsize in (0, 192):
+    for bsize in (0, 4096):
         cfg = RefineConfig(**{**TINY, "outer": 1, "front_first": False, "xview_bundle": True,
                               "xview_bundle_size": bsize}, weights={"xview": 0.01})
         r = tmp_path / f"bundle{bsize}"
         refine_capture(subj, r, cfg, progress=False, align_run=out / "align", stop_after="bundle")
         info = json.loads((r / "bundle" / "bundle.json").read_text())
-        assert info["size"] == (bsize or TINY["size"]) and info["points"] > 50
+        assert info["size"] == (192 if bsize else TINY["size"]) and info["points"] > 50
         poses[bsize] = {v: Camera.from_json((r / "bundle" / "poses" / f"{v}.json").read_text())
                         for v in ("front", "left45")}
     for v in ("front", "left45"):
         a = Camera.from_json((out / "align" / "poses" / f"{v}.json").read_text())
-        b = poses[192][v]
+        b = poses[4096][v]
         assert (a.width, a.height) == (b.width, b.height) and np.array_equal(a.K, b.K)
-    assert max(float(np.abs(poses[0][v].t - poses[192][v].t).max()) for v in poses[0]) > 0
+    assert max(float(np.abs(poses[0][v].t - poses[4096][v].t).max()) for v in poses[0]) > 0
 
 
 def test_xview_size_pairs_rescaled_to_the_refinement_size(run, tmp_path):
