@@ -33,7 +33,8 @@ median of 2.3–4.2 px per pair and the flow g recovers it to a median end-point
 (benchmarks/cross_view_figure.py), but only 0.22 after one refinement (the flow's floor, ≈ 0.2–0.3
 mm). That floor is the 512-px flow's: with the terms' flow on the 1024-px photos
 (``[run] xview_size``, :func:`mitsuface.refine_run.rescale_pairs`; the bundle's too,
-``xview_bundle_size``) development seeds 22 / 23 went 0.326 / 0.228 → 0.187 / 0.190 mm (README). In the SEM_LARGESTEPS preset at 512 px (README, refine.json / refine_xview5.json): with truth
+``xview_bundle_size``) development seeds 22 / 23 went 0.326 / 0.228 → 0.187 / 0.190 mm (README).
+In the SEM_LARGESTEPS preset at 512 px (README, refine.json / refine_xview5.json): with truth
 cameras and segmentations 0.329 → 0.2175 mm after one outer iteration (−34 %; −16 % without it),
 later outer iterations worse again; in the pipeline, one outer iteration, seeds 21–25: median
 change +2.5 % (+25 % without it). Not in the paper (which keeps the views apart through their

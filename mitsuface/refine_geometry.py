@@ -140,7 +140,9 @@ def lr_multiplier(it: int, iters: int, final: float = 1.0, start: float = 0.5) -
 
     1 for the first ``start`` fraction of the steps, then a half cosine down to ``final`` at the
     last step (``final = 1``: constant, the default). A constant step leaves Adam's last iterate
-    wandering around the optimum by about one step; the decay lets it settle.
+    wandering around the optimum by about one step; the decay lets it settle (tested). Measured in
+    ``scenes/refine_xview.toml`` with lr_final 0.1 (development seeds 21–23, README): 2 of 3 a
+    little lower, 1 higher — that objective is still falling at step 300 — so it is off.
     """
     if not (0.0 < final <= 1.0) or not (0.0 <= start < 1.0):
         raise ValueError(f"lr_multiplier(): need 0 < final <= 1 and 0 <= start < 1, got {final}, {start}")

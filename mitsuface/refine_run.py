@@ -104,10 +104,12 @@ class RefineConfig:
     the mesh, README "Which re-gauge, per capture"); xview_bundle_size: the long side (px) of the
     photos whose cross-view flow the bundle adjustments use (0 = ``size``, the refinement's;
     the projected texture scales with it, the reprojection σ too, so only the flow's resolution
-    changes; at most the photos' own size; :func:`rebundle_cameras`); xview_size: the same for the L_xview terms of every
-    refine_k (0 = ``size``; at most the photos' own size): their flow and triangulation run on the photos at this size, every
-    (xview_size / size × 2)-th row and column a sample, the px weights converted to the
-    refinement's px (:func:`_with_xview`); xview_relight: re-light each projected photo
+    changes; at most the photos' own size; :func:`rebundle_cameras`); xview_size: the same for
+    the L_xview terms of every refine_k (0 = ``size``; at most the photos' own size): their flow
+    and triangulation run on the photos at this size, every (xview_size / size × 2)-th row and
+    column a sample, the px weights converted to the refinement's px (:func:`_with_xview`,
+    :func:`rescale_pairs`; both 1024 in ``scenes/refine_xview.toml``: fresh seeds 57–61 −42.9 %
+    against −24.8 % at 512, README); xview_relight: re-light each projected photo
     from its view's SH lighting (``align/lighting.json``) to the destination view's before the
     L_xview flow (:func:`mitsuface.cross_view.relight_ratio`); xview_flow: the DIS settings of
     that flow (:data:`mitsuface.cross_view.FLOW_SETTINGS`); regularize_to: the mesh L_edge and L_laplace
@@ -595,8 +597,9 @@ def rebundle_cameras(mesh: Mesh, views, cams: dict, photos: dict, cfg, progress:
     """The cameras of ``views`` re-solved by bundle adjustment on ``mesh``'s L_xview
     correspondences at ``cfg.xview_bundle_size`` (0: ``cfg.size``; the texture T'_j at
     ``texture_size`` × that / ``size``, the reprojection σ :data:`~mitsuface.xview_bundle.SIGMA_PX`
-    × that / ``size``: the same weights in the refinement's px; :func:`_xview_pairs`, :func:`mitsuface.xview_bundle.bundle_cameras`), returned
-    at full size with the input intrinsics: ``({view: Camera}, info)``."""
+    × that / ``size``: the same weights in the refinement's px; :func:`_xview_pairs`,
+    :func:`mitsuface.xview_bundle.bundle_cameras`), returned at full size with the input
+    intrinsics: ``({view: Camera}, info)``."""
     from mitsuface.xview_bundle import SIGMA_PX, bundle_cameras
     size = min(cfg.xview_bundle_size, *(max(cams[v].width, cams[v].height) for v in views)) \
         if cfg.xview_bundle_size else cfg.size
