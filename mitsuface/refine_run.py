@@ -593,6 +593,21 @@ def _with_xview(mesh: Mesh, used, rviews, small, cfg, progress: bool, k: int, li
     return [replace(rv, xview=tuple(terms[v])) for v, rv in zip(used, rviews)], info
 
 
+def _flow_views(views, cams: dict, photos: dict, cfg, size: int) -> tuple:
+    """The photos of ``views`` for a cross-view flow at long side ``size`` (0: ``cfg.size``; at
+    most the photos' own size): ``({view: (photo, camera, face mask)}, cfg)``, the config with
+    that size and the texture size scaled by it (``cfg`` itself at the refinement size)."""
+    size = min(size, *(max(cams[v].width, cams[v].height) for v in views)) if size else cfg.size
+    fcfg = cfg if size == cfg.size else replace(
+        cfg, size=size, texture_size=max(16, round(cfg.texture_size * size / cfg.size)))
+    small = {}
+    for v in views:
+        cam = scale_camera(cams[v], size)
+        img, seg = _small(photos[v], cam)
+        small[v] = (img, cam, seg > 0)
+    return small, fcfg
+
+
 def rebundle_cameras(mesh: Mesh, views, cams: dict, photos: dict, cfg, progress: bool, k: int):
     """The cameras of ``views`` re-solved by bundle adjustment on ``mesh``'s L_xview
     correspondences at ``cfg.xview_bundle_size`` (0: ``cfg.size``; the texture T'_j at
@@ -601,15 +616,8 @@ def rebundle_cameras(mesh: Mesh, views, cams: dict, photos: dict, cfg, progress:
     :func:`mitsuface.xview_bundle.bundle_cameras`), returned at full size with the input
     intrinsics: ``({view: Camera}, info)``."""
     from mitsuface.xview_bundle import SIGMA_PX, bundle_cameras
-    size = min(cfg.xview_bundle_size, *(max(cams[v].width, cams[v].height) for v in views)) \
-        if cfg.xview_bundle_size else cfg.size
-    bcfg = cfg if size == cfg.size else replace(
-        cfg, size=size, texture_size=max(16, round(cfg.texture_size * size / cfg.size)))
-    small = {}
-    for v in views:
-        cam = scale_camera(cams[v], size)
-        img, seg = _small(photos[v], cam)
-        small[v] = (img, cam, seg > 0)
+    small, bcfg = _flow_views(views, cams, photos, cfg, cfg.xview_bundle_size)
+    size = bcfg.size
     prs, _ = _xview_pairs(mesh, views, small, bcfg, progress, k)
     new, info = bundle_cameras(mesh, {v: c for v, (_, c, _) in small.items()}, prs,
                                regauge_mode=cfg.xview_regauge,
@@ -824,16 +832,8 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
                 xsmall, pnp_info = (xview_pnp(mesh, cfg.front, small, cfg.texture_size)
                                     if cfg.xview_pnp else (small, None))
                 xcfg, xscale, xstride = cfg, 1.0, 2
-                xsize = min(cfg.xview_size, *(max(cams[v].width, cams[v].height) for v in used)) \
-                    if cfg.xview_size else cfg.size  # never above the photos' own size
-                if xsize != cfg.size and not cfg.xview_pnp:  # [run] xview_size
-                    xcfg = replace(cfg, size=xsize, texture_size=max(
-                        16, round(cfg.texture_size * xsize / cfg.size)))
-                    xsmall = {}
-                    for v in used:
-                        xcam = scale_camera(cams[v], xsize)
-                        ximg, xseg = _small(photos[v], xcam)
-                        xsmall[v] = (ximg, xcam, xseg > 0)
+                if cfg.xview_size and not cfg.xview_pnp:  # [run] xview_size
+                    xsmall, xcfg = _flow_views(used, cams, photos, cfg, cfg.xview_size)
                     xscale = small[used[0]][1].width / xsmall[used[0]][1].width
                     xstride = max(1, round(2 / xscale))
                 light = (view_lighting(align_dir, {v: xsmall[v][1] for v in used})
