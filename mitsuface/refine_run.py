@@ -101,7 +101,10 @@ class RefineConfig:
     unless its rotation, the disagreement between the aligned cameras and the bundle's
     orientation, exceeds :data:`mitsuface.xview_bundle.AUTO_REGAUGE_DEG`, then translation and
     scale; the mode used goes to ``bundle.json`` / ``prepare.json``; neither measured better on
-    the mesh, README "Which re-gauge, per capture"); xview_bundle_size: the long side (px) of the
+    the mesh, README "Which re-gauge, per capture") or "robust" (the similarity, fitted without
+    an aligned camera that alone turns it by more than
+    :data:`mitsuface.xview_bundle.ROBUST_DROP_DEG`: one badly aligned view no longer turns every
+    camera; ``robust_dropped`` in ``bundle.json``); xview_bundle_size: the long side (px) of the
     photos whose cross-view flow the bundle adjustments use (0 = ``size``, the refinement's;
     the projected texture scales with it, the reprojection σ too, so only the flow's resolution
     changes; at most the photos' own size; :func:`rebundle_cameras`); xview_size: the same for

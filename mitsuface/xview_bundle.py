@@ -249,14 +249,20 @@ def bundle_adjust(cams: dict, pairs, mesh, fixed=(), sigma_px: float = SIGMA_PX,
 
 
 def regauge(cams: dict, ref: dict, points: np.ndarray, scale: bool = True,
-            rotation: float = 1.0) -> tuple:
+            rotation: float = 1.0, robust: bool = False) -> tuple:
     """``cams`` moved by the one similarity (rotation, translation, and with ``scale`` a scale
     about the origin) that makes ``points`` (N, 3) m project, over all views, where the ``ref``
     cameras project them (least squares in px). rotation: the fraction α ∈ [0, 1] of the fitted
     rotation ω applied — 1 (True): the full similarity; 0 (False): translation and scale only (the
     bundle's own orientation of the cameras against the mesh is kept); in between: the rotation
     α ω (the orientation that far from the bundle's towards the aligned cameras' mean), with
-    translation and scale fitted again under it.
+    translation and scale fitted again under it. robust (with a rotation, ≥ 3 views): the fit is
+    repeated without each view in turn; if leaving one out turns the fitted rotation by more than
+    :data:`ROBUST_DROP_DEG`, that view's aligned camera is an outlier against the others and the
+    bundle, and the similarity is fitted on the other views only (every camera, that one too, is
+    still moved by it). A camera the alignment put far off then no longer turns every camera part
+    of the way to it; otherwise the result is the plain fit's. info: ``robust_shift_deg`` (per
+    view left out) and ``robust_dropped`` (the view, or None).
 
     The bundle's gauge is the structure's best fit to the start mesh; the refinement, though,
     starts from that mesh as the alignment placed it in each photo (landmarks, silhouettes).
@@ -277,32 +283,45 @@ def regauge(cams: dict, ref: dict, points: np.ndarray, scale: bool = True,
         return {v: Camera(cams[v].K, cams[v].width, cams[v].height, cams[v].R @ RS,
                           (cams[v].R @ p[3:6] + cams[v].t) / s) for v in views}
 
-    def res(p):
+    def res(p, keep=None):
         m = moved(p)
-        return np.concatenate([(m[v].project(X) - target[v]).ravel() for v in views])
+        return np.concatenate([(m[v].project(X) - target[v]).ravel() for v in (keep or views)])
 
     alpha = float(rotation)
     if not 0.0 <= alpha <= 1.0:
         raise ValueError(f"regauge(): rotation must be a fraction in [0, 1], got {rotation!r}")
     e0 = np.median(np.linalg.norm(res(np.zeros(7)).reshape(-1, 2), axis=1))
 
-    def fit(free, x0):
+    def fit(free, x0, keep=None):
         def res_free(q):
             p = x0.copy()
             p[free] = q
-            return res(p)
+            return res(p, keep)
         x = x0.copy()
         x[free] = least_squares(res_free, x0[free], x_scale=np.full(len(free), 1e-2), method="lm").x
         return x
 
-    x = fit(np.arange(7) if alpha > 0 else np.arange(3, 7), np.zeros(7))
+    free0 = np.arange(7) if alpha > 0 else np.arange(3, 7)
+    x = fit(free0, np.zeros(7))
+    extra, keep = {}, None
+    if robust and alpha > 0 and len(views) >= 3:
+        # leave each view out once: how far does the gauge's rotation move without it?
+        shift = {v: float(np.degrees(np.linalg.norm(
+            fit(free0, x, [u for u in views if u != v])[:3] - x[:3]))) for v in views}
+        worst = max(shift, key=shift.get)
+        extra["robust_shift_deg"] = {v: round(d, 3) for v, d in shift.items()}
+        extra["robust_dropped"] = worst if shift[worst] > ROBUST_DROP_DEG else None
+        if extra["robust_dropped"]:
+            keep = [u for u in views if u != worst]
+            x = fit(free0, x, keep)
     full = float(np.degrees(np.linalg.norm(x[:3])))
     if 0.0 < alpha < 1.0:
-        x = fit(np.arange(3, 7), np.concatenate([alpha * x[:3], x[3:]]))
+        x = fit(np.arange(3, 7), np.concatenate([alpha * x[:3], x[3:]]), keep)
     out = dict(cams)
     out.update(moved(x))
     e1 = np.median(np.linalg.norm(res(x).reshape(-1, 2), axis=1))
-    extra = {"similarity_rotation_deg": round(full, 4)} if alpha > 0 else {}
+    if alpha > 0:
+        extra["similarity_rotation_deg"] = round(full, 4)
     return out, {"rotation_deg": round(float(np.degrees(np.linalg.norm(x[:3]))), 4), **extra,
                  "translation_mm": round(float(1e3 * np.linalg.norm(x[3:6])), 3),
                  "scale": round(float(np.exp(x[6])) if scale else 1.0, 5),
@@ -324,8 +343,13 @@ AUTO_REGAUGE_DEG = 1.0
 #: estimates of the head's orientation with errors of the same size (seeds 21–25, 37–51:
 #: median 0.80 / 0.98 / 1.16° front / left 45° / right 45° with the similarity, 0.88 / 0.93 /
 #: 1.10° with translation only; README "Which re-gauge, per capture").
-REGAUGE_ROTATION = {"similarity": 1.0, "average": 0.5, "translation": 0.0}
-REGAUGE_MODES = ("similarity", "translation", "average", "auto")
+REGAUGE_ROTATION = {"similarity": 1.0, "average": 0.5, "translation": 0.0, "robust": 1.0}
+REGAUGE_MODES = ("similarity", "translation", "average", "auto", "robust")
+#: ``regauge="robust"``: a view whose leaving out turns the similarity's rotation by more than
+#: this (deg) is left out of it. On seeds 21–23, 52–54, 57–61 (cameras only,
+#: ``benchmarks/xview_regauge_robust_diag.py``) leaving one view out turned it 0.12–2.20°, except
+#: seed 54's right45 (aligned 9.2° off): 4.54°.
+ROBUST_DROP_DEG = 3.0
 
 
 def bundle_cameras(mesh, cams: dict, pairs, regauge_mode: str = "similarity",
@@ -337,7 +361,8 @@ def bundle_cameras(mesh, cams: dict, pairs, regauge_mode: str = "similarity",
     regauge_mode: "similarity" (rotation, translation, scale), "translation" (translation and scale
     only), "average" (half the similarity's rotation, translation and scale), "auto" (the
     similarity unless its rotation exceeds :data:`AUTO_REGAUGE_DEG`, then translation and scale
-    only). sigma_px: :func:`bundle_adjust`'s reprojection σ (px at the cameras' size).
+    only), "robust" (the similarity, fitted without the one view whose aligned camera alone turns
+    it by more than :data:`ROBUST_DROP_DEG`, if there is one: :func:`regauge` ``robust``). sigma_px: :func:`bundle_adjust`'s reprojection σ (px at the cameras' size).
     Returns ``({view: Camera}, info)``; ``info["regauge"]`` carries
     the re-gauge used (``mode``; with "auto" also the full similarity's rotation,
     ``similarity_rotation_deg``: :func:`regauge_auto`)."""
@@ -354,7 +379,8 @@ def bundle_cameras(mesh, cams: dict, pairs, regauge_mode: str = "similarity",
     if regauge_mode == "auto":
         out, rg = regauge_auto(adjusted, cams, X)
     else:
-        out, rg = regauge(adjusted, cams, X, rotation=REGAUGE_ROTATION[regauge_mode])
+        out, rg = regauge(adjusted, cams, X, rotation=REGAUGE_ROTATION[regauge_mode],
+                          robust=regauge_mode == "robust")
         rg["mode"] = regauge_mode
     return out, {**info, "regauge": rg}
 

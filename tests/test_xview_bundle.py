@@ -208,3 +208,35 @@ def test_regauge_average_turns_half_way():
     assert px[1.0] < 0.01 < px[0.5] < px[0.0]
     with pytest.raises(ValueError, match="fraction"):
         regauge(turned, ref, X, rotation=1.5)
+
+
+def test_regauge_robust_is_not_dragged_by_one_misaligned_camera():
+    """The bundle's cameras are the truth turned together by 1.2°; the aligned (reference)
+    cameras are the truth, except right45, which the alignment turned 12° (seed 54's right45 was
+    9.2° off). The plain similarity turns every camera part of the way to that one (> 3° off the
+    truth); robust finds that leaving right45 out turns the fit by more than ROBUST_DROP_DEG, fits
+    on the other two and puts all three, right45 too, within 0.05° of the truth. With every
+    reference camera off by its own ≤ 1° instead, nothing is dropped and robust is the plain fit."""
+    from mitsuface.xview_bundle import ROBUST_DROP_DEG, _rot, regauge
+    X = _head(12, 16).vertices.astype(np.float64)
+    truth = {v: Camera.orbit(y, 0.0, 0.5, width=512, height=512) for v, y in YAWS.items()}
+    RS = _rot(np.radians(1.2) * np.array([0.2, 1.0, -0.1]) / np.linalg.norm([0.2, 1.0, -0.1]))
+    bundle = {v: Camera(c.K, c.width, c.height, c.R @ RS.T, c.t) for v, c in truth.items()}
+
+    def turned(c, deg):
+        return Camera(c.K, c.width, c.height, _rot(np.radians(deg)) @ c.R, c.t)
+    ref = dict(truth, right45=turned(truth["right45"], [0.0, 12.0, 0.0]))
+    plain, _ = regauge(bundle, ref, X)
+    robust, info = regauge(bundle, ref, X, robust=True)
+    assert info["robust_dropped"] == "right45"
+    assert info["robust_shift_deg"]["right45"] > ROBUST_DROP_DEG
+    assert min(_rot_err(plain[v], truth[v]) for v in YAWS) > 3.0
+    for v in YAWS:
+        assert _rot_err(robust[v], truth[v]) < 0.05, v
+    jitter = {"front": [0.5, -0.6, 0.2], "left45": [-0.4, 0.7, 0.3], "right45": [0.3, 0.4, -0.8]}
+    ref = {v: turned(c, jitter[v]) for v, c in truth.items()}
+    plain, p_info = regauge(bundle, ref, X)
+    robust, info = regauge(bundle, ref, X, robust=True)
+    assert info["robust_dropped"] is None and max(info["robust_shift_deg"].values()) < ROBUST_DROP_DEG
+    for v in YAWS:
+        assert np.array_equal(robust[v].R, plain[v].R) and np.array_equal(robust[v].t, plain[v].t)
