@@ -626,6 +626,12 @@ def rebundle_cameras(mesh: Mesh, views, cams: dict, photos: dict, cfg, progress:
                                regauge_mode=cfg.xview_regauge,
                                sigma_px=SIGMA_PX * size / cfg.size)
     info["size"] = size
+    dropped = (info.get("regauge") or {}).get("robust_dropped")
+    if dropped:
+        shift = info["regauge"]["robust_shift_deg"][dropped]
+        print(f"mitsuface: refine: bundle {k}: the camera of {dropped} disagrees with the other views "
+              f"(alone it turns the re-gauge by {shift:.1f}°); left out of the re-gauge",
+              file=sys.stderr)
     return {v: Camera(cams[v].K, cams[v].width, cams[v].height, new[v].R, new[v].t)
             for v in views}, info
 
