@@ -9,7 +9,8 @@ runs once per subject (1024-px capture ``runs/bench/refine_captures/seed{S}_1024
 and the start-surface points it re-gauges over are caught (:func:`mitsuface.xview_bundle.regauge`
 is wrapped) and every rule of :data:`mitsuface.xview_bundle.REGAUGE_MODES` is applied to the same
 bundle ("robust": :func:`mitsuface.xview_bundle.regauge` with ``robust=True``, the
-leave-one-view-out test). Rotation error (deg, geodesic) and camera-centre error (mm) per view
+leave-one-view-out test; "worst_left_out": the view that turns it most always left out, the
+counterfactual of a zero threshold). Rotation error (deg, geodesic) and camera-centre error (mm) per view
 against the truth cameras in the truth head frame (``evaluate.head_gauge``), front / left45 /
 right45. The caught inputs are kept (``--keep``), so a rule can be re-scored without the bundle.
 Reads truth for the comparison only; no refinement runs.
@@ -102,6 +103,14 @@ def main():
                                         robust=mode == "robust")
             row[mode] = _errors(cams, g, tv)
             row[mode + "_info"] = info
+        # the counterfactual: the worst view always left out (ROBUST_DROP_DEG = 0)
+        keep_deg, xb.ROBUST_DROP_DEG = xb.ROBUST_DROP_DEG, 0.0
+        try:
+            cams, info = xb.regauge(adjusted, ref, X, robust=True)
+        finally:
+            xb.ROBUST_DROP_DEG = keep_deg
+        row["worst_left_out"] = _errors(cams, g, tv)
+        row["worst_left_out_info"] = info
         per[str(seed)] = row
         print(seed, {k: [e[0] for e in v.values()] for k, v in row.items() if not k.endswith("_info")},
               flush=True)
