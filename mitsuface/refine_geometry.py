@@ -287,10 +287,11 @@ def L_edge(v, v0, edges: np.ndarray, scale: float):
     return dr.mean(dr.square((l - l0) / scale))
 
 
-def L_laplace(v, v0, ring: OneRing, scale: float):
-    """§4.4 L_laplace = 1/V Σ_i ‖(Δd)_i‖² / ℓ̄⁰², d = v − v⁰, uniform one-ring Δ (:class:`OneRing`).
+def L_laplace(v, v0, ring: OneRing, scale: float, omega=None):
+    """§4.4 L_laplace = 1/V Σ_i ω_i ‖(Δd)_i‖² / ℓ̄⁰², d = v − v⁰, uniform one-ring Δ (:class:`OneRing`).
 
-    v, v0: flat ``mi.Float`` (3V,) welded positions, metres; scale: ℓ̄⁰ metres.
+    v, v0: flat ``mi.Float`` (3V,) welded positions, metres; scale: ℓ̄⁰ metres; omega: optional
+    ``mi.Float`` (V,) per-vertex weights ω_i (None: 1 everywhere, the paper's term).
     """
     import drjit as dr
     mi = mitsuba()
@@ -298,7 +299,8 @@ def L_laplace(v, v0, ring: OneRing, scale: float):
     nb = dr.zeros(mi.Point3f, ring.n_vertices)
     dr.scatter_add(nb, _points(v - v0, ring.cols) * mi.Float(ring.weight),
                    mi.UInt32(ring.rows.astype(np.uint32)))
-    return dr.mean(dr.squared_norm(d - nb)) / (scale * scale)
+    sq = dr.squared_norm(d - nb)
+    return dr.mean(sq if omega is None else omega * sq) / (scale * scale)
 
 
 # ------------------------------------------------------------------------------ L_sem (§4.3)
@@ -678,7 +680,8 @@ def _check_view(view: RefineView, k: int) -> None:
 
 
 def refine_views(mesh: Mesh, views, iters: int, weights: Weights = Weights(), spp: int = 8,
-                 seed: int = 0, camera_fixed: int | None = 0, rest: Mesh | None = None) -> RefineResult:
+                 seed: int = 0, camera_fixed: int | None = 0, rest: Mesh | None = None,
+                 laplace_weight: np.ndarray | None = None) -> RefineResult:
     """§4.4 multi-view optimization of one welded geometry v with Adam:
 
         E(v) = Σ_views [w_photo L_photo + w_sem L_sem^k + w_xview L_xview^k]
@@ -710,6 +713,8 @@ def refine_views(mesh: Mesh, views, iters: int, weights: Weights = Weights(), sp
     itself, the pre-optimization mesh v^k of this call). The outer schedule may pass the start
     mesh v⁰ instead, so the regularizers hold the accumulated deformation of all outer
     iterations rather than only this one's (:attr:`mitsuface.refine_run.RefineConfig.regularize_to`).
+    laplace_weight: optional (V,) per-vertex ω_i ≥ 0 of L_laplace (e.g. stiffer ears:
+    :attr:`mitsuface.refine_run.RefineConfig.stiff_regions`); None = 1 everywhere.
     """
     import drjit as dr
     from mitsuface.scene import build_refine_scene
@@ -744,6 +749,13 @@ def refine_views(mesh: Mesh, views, iters: int, weights: Weights = Weights(), sp
     idx = mi.UInt32(render_index(mesh))
     edges = mesh_edges(mesh.faces)
     ring = one_ring(mesh.faces, mesh.n_vertices)
+    omega = None
+    if laplace_weight is not None:
+        lw = np.asarray(laplace_weight, np.float64)
+        if lw.shape != (mesh.n_vertices,) or not (np.all(np.isfinite(lw)) and np.all(lw >= 0)):
+            raise ValueError(f"refine_views(): laplace_weight must be ({mesh.n_vertices},) finite "
+                             f"and >= 0, got shape {lw.shape}")
+        omega = mi.Float(lw.astype(np.float32))
     if rest is not None and np.asarray(rest.vertices).shape != np.asarray(mesh.vertices).shape:
         raise ValueError(f"refine_views(): rest mesh has {np.asarray(rest.vertices).shape} "
                          f"vertices, expected {np.asarray(mesh.vertices).shape}")
@@ -811,7 +823,7 @@ def refine_views(mesh: Mesh, views, iters: int, weights: Weights = Weights(), sp
             for prep in xprep[k]:
                 xv_sum += _L_xview_prepared(v, prep)
         terms = {"L_photo": photo_sum, "L_sem": sem_sum, "L_edge": L_edge(x, vr, edges, scale),
-                 "L_laplace": L_laplace(x, vr, ring, scale)}
+                 "L_laplace": L_laplace(x, vr, ring, scale, omega)}
         E = (weights.photo * photo_sum + weights.sem * sem_sum
              + s_reg * (weights.edge * terms["L_edge"] + weights.laplace * terms["L_laplace"]))
         if moving:

@@ -75,6 +75,9 @@ class RefineConfig:
     adjustment still uses them; ``["ears"]`` measured on seeds 37, 43, 44: the ears of seed 43
     1.53 → 1.23 mm, still not below the landmark-fitted start, seed 37's ears and seed 44's
     cheeks higher, ``benchmarks/results/refine_dev_ears_head.json``; off in every shipped config);
+    stiff_regions / stiff_factor: template regions whose vertices weigh ``stiff_factor`` in
+    L_laplace (a stiffer displacement there: it may still move and turn, not bend;
+    :func:`stiff_weight`);
     front_first: outer iteration 0 with the front view only (§4.4; False = all views from the
     start); resolve_intersections: after every refine_k, move the internal parts (eyeballs,
     teeth, tongue, mouth bag) rigidly with the skin around them until v^{k+1} has no
@@ -140,6 +143,8 @@ class RefineConfig:
     sem_exclude: tuple = ()
     sem_edges: str = "all"
     xview_exclude: tuple = ()
+    stiff_regions: tuple = ()
+    stiff_factor: float = 10.0
     xview_pairs: tuple = ()
     xview_pnp: bool = False
     xview_bundle: bool = False
@@ -162,6 +167,7 @@ class RefineConfig:
         d["views"] = list(self.views)
         d["sem_exclude"] = list(self.sem_exclude)
         d["xview_exclude"] = list(self.xview_exclude)
+        d["stiff_regions"] = list(self.stiff_regions)
         d["xview_pairs"] = list(self.xview_pairs)
         return d
 
@@ -170,6 +176,7 @@ _TABLES = {
     "run": {"outer": int, "iters": int, "size": int, "spp": int, "texture_size": int,
             "views": list, "front": str, "seed": int, "template": str, "render_spp": int,
             "sem_band_px": float, "sem_exclude": list, "xview_exclude": list, "sem_edges": str,
+            "stiff_regions": list, "stiff_factor": float,
             "xview_pairs": list, "xview_pnp": bool, "xview_bundle": bool, "xview_rebundle": bool,
             "xview_regauge": str, "xview_bundle_size": int, "xview_size": int,
             "xview_relight": bool,
@@ -255,9 +262,11 @@ def _check_config(c: RefineConfig, path) -> None:
         raise InputError(f"{where}: xview_size and xview_pnp cannot be combined")
     if not c.views or not all(isinstance(v, str) and v for v in c.views):
         raise InputError(f"{where}: views must be a non-empty list of view names")
-    for name in ("sem_exclude", "xview_exclude"):
+    for name in ("sem_exclude", "xview_exclude", "stiff_regions"):
         if not all(isinstance(v, str) and v for v in getattr(c, name)):
             raise InputError(f"{where}: {name} must be a list of template region names")
+    if not (np.isfinite(c.stiff_factor) and c.stiff_factor > 0):
+        raise InputError(f"{where}: stiff_factor must be a finite number > 0, got {c.stiff_factor}")
     bad = [x for x in c.xview_pairs if not isinstance(x, str) or len(x.split("->")) != 2
            or not all(v in c.views for v in x.split("->"))]
     if bad:
@@ -611,6 +620,17 @@ def _flow_views(views, cams: dict, photos: dict, cfg, size: int) -> tuple:
     return small, fcfg
 
 
+def stiff_weight(template, cfg) -> np.ndarray | None:
+    """(V,) float32 per-vertex L_laplace weights ω: ``cfg.stiff_factor`` on every vertex of a face
+    of the ``cfg.stiff_regions`` template regions, 1 elsewhere; None without stiff regions."""
+    if not cfg.stiff_regions:
+        return None
+    ids = [template.region_id(n) for n in cfg.stiff_regions]
+    w = np.ones(template.mesh.n_vertices, np.float32)
+    w[np.unique(template.mesh.faces[np.isin(template.region, ids)])] = cfg.stiff_factor
+    return w
+
+
 def rebundle_cameras(mesh: Mesh, views, cams: dict, photos: dict, cfg, progress: bool, k: int):
     """The cameras of ``views`` re-solved by bundle adjustment on ``mesh``'s L_xview
     correspondences at ``cfg.xview_bundle_size`` (0: ``cfg.size``; the texture T'_j at
@@ -694,7 +714,7 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
     if not capture.exists():
         raise InputError(f"'{capture}': capture folder not found")
     t = load_template(cfg.template)
-    for name in ("sem_exclude", "xview_exclude"):
+    for name in ("sem_exclude", "xview_exclude", "stiff_regions"):
         bad = [n for n in getattr(cfg, name) if n not in t.region_names]
         if bad:
             raise InputError(f"{name}: unknown template region(s) {', '.join(bad)} (known: "
@@ -855,7 +875,8 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
             res = refine_views(mesh, rviews, cfg.iters, weights_of(cfg), spp=cfg.spp,
                                seed=cfg.seed + 100000 * k, camera_fixed=used.index(cfg.front)
                                if cfg.front in used else 0,
-                               rest=mesh0 if cfg.regularize_to == "start" else None)
+                               rest=mesh0 if cfg.regularize_to == "start" else None,
+                               laplace_weight=stiff_weight(t, cfg))
             refine_s = time.perf_counter() - t1
             repair = None
             if cfg.resolve_intersections:

@@ -60,6 +60,27 @@ def test_regularizers_zero_for_rest_and_rigid_positive_for_bump():
     assert float(L_laplace(_f(bump), _f(bump), ring, s)[0]) == 0
 
 
+def test_laplace_vertex_weights_scale_each_vertex_term():
+    """L_laplace(ω) = 1/V Σ ω_i ‖Δd_i‖²: ω = 1 is the plain term; ω = 3 on the bumped vertex and
+    its one-ring (the only nonzero terms) triples it; ω = 3 elsewhere changes nothing; a rigid
+    shift still costs nothing."""
+    mi = mitsuba()
+    mesh, V, e, ring, s = _setup()
+    v0 = _f(V)
+    bump = V.copy()
+    bump[5] *= 1.1
+    plain = float(L_laplace(_f(bump), v0, ring, s)[0])
+    near = np.zeros(len(V), bool)
+    near[5] = True
+    near[ring.rows[ring.cols == 5]] = True
+    w_near, w_far = np.where(near, 3.0, 1.0), np.where(near, 1.0, 3.0)
+    assert float(L_laplace(_f(bump), v0, ring, s, mi.Float(np.ones(len(V), np.float32)))[0]) == pytest.approx(plain, rel=1e-6)
+    assert float(L_laplace(_f(bump), v0, ring, s, mi.Float(w_near.astype(np.float32)))[0]) == pytest.approx(3 * plain, rel=1e-5)
+    assert float(L_laplace(_f(bump), v0, ring, s, mi.Float(w_far.astype(np.float32)))[0]) == pytest.approx(plain, rel=1e-5)
+    moved = V + np.array([0.03, -0.02, 0.01])
+    assert float(L_laplace(_f(moved), v0, ring, s, mi.Float(w_near.astype(np.float32)))[0]) < 1e-10
+
+
 @pytest.mark.parametrize("which", ["edge", "laplace"])
 def test_regularizer_gradients_match_finite_differences(which):
     mesh, V, e, ring, s = _setup()
@@ -295,6 +316,16 @@ def test_refine_views_rest_mesh_anchors_the_regularizers():
     assert h["L_edge"][-1] + 10 * h["L_laplace"][-1] < 0.5 * (h["L_edge"][0] + 10 * h["L_laplace"][0])
     with pytest.raises(ValueError, match="rest mesh"):
         refine_views(bumped, views, 1, w, rest=uv_sphere(6, 8, 0.1))
+    # per-vertex L_laplace weights: 0 on the vertices that moved frees them (no pull back), and
+    # a wrong shape or a negative weight is refused
+    lw = np.where(np.abs(V - bumped.vertices).max(1) > 0, 0.0, 1.0)
+    free = refine_views(bumped, views, 30, Weights(photo=0.0, sem=0.0, edge=0.0, laplace=10.0,
+                                                    lr=2e-4), rest=mesh, laplace_weight=lw)
+    assert free.history["L_laplace"][0] < h["L_laplace"][0]
+    with pytest.raises(ValueError, match="laplace_weight"):
+        refine_views(bumped, views, 1, w, laplace_weight=np.ones(3))
+    with pytest.raises(ValueError, match="laplace_weight"):
+        refine_views(bumped, views, 1, w, laplace_weight=-np.ones(len(V)))
 
 
 def test_refine_schedule_front_first_then_all_views_with_updates():

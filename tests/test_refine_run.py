@@ -160,6 +160,8 @@ def test_stopped_run_resumes_from_the_last_finished_stage(run, tmp_path):
     ("[weights]\nlr_final = 0.0\n", ["bad.toml", "lr_final", "(0, 1]"]),
     ("[run]\nxview_bundle_size = 8\n", ["bad.toml", "xview_bundle_size", ">= 32"]),
     ("[run]\nxview_size = 2048\nxview_pnp = true\n", ["bad.toml", "xview_size", "xview_pnp"]),
+    ("[run]\nstiff_regions = [\"antlers\"]\n", ["stiff_regions", "antlers"]),
+    ("[run]\nstiff_factor = 0.0\n", ["bad.toml", "stiff_factor", "> 0"]),
 ])
 def test_bad_config_is_one_line_exit_2(tmp_path, text, words):
     cfg = tmp_path / "bad.toml"
@@ -167,6 +169,20 @@ def test_bad_config_is_one_line_exit_2(tmp_path, text, words):
     p = _cli("refine", tmp_path, "--out", tmp_path / "out", "--config", cfg)
     _one_line_error(p, *words)
     assert not (tmp_path / "out").exists()
+
+
+def test_stiff_weight_marks_the_region_vertices():
+    """[run] stiff_regions: ω = stiff_factor on every vertex of an ear face, 1 on the vertices of
+    no ear face; None without stiff regions."""
+    from mitsuface.refine_run import stiff_weight
+    from mitsuface.template import load_template
+    t = load_template("makehuman")
+    assert stiff_weight(t, RefineConfig()) is None
+    w = stiff_weight(t, RefineConfig(stiff_regions=("ears",), stiff_factor=7.0))
+    ear = np.zeros(t.mesh.n_vertices, bool)
+    ear[t.mesh.faces[t.region == t.region_id("ears")].ravel()] = True
+    assert w.shape == (t.mesh.n_vertices,) and ear.sum() > 100
+    assert np.all(w[ear] == 7.0) and np.all(w[~ear] == 1.0)
 
 
 def test_non_empty_out_and_missing_capture_are_refused(tmp_path):
