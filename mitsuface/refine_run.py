@@ -77,7 +77,8 @@ class RefineConfig:
     cheeks higher, ``benchmarks/results/refine_dev_ears_head.json``; off in every shipped config);
     stiff_regions / stiff_factor: template regions whose vertices weigh ``stiff_factor`` in
     L_laplace (a stiffer displacement there: it may still move and turn, not bend;
-    :func:`stiff_weight`);
+    :func:`stiff_weight`; ``["ears"]`` × 10 measured on seeds 62 / 65: ears 1.01 → 1.06, 0.81 →
+    0.88 mm, ``benchmarks/results/refine_stiff_ears.json``; off in every shipped config);
     front_first: outer iteration 0 with the front view only (§4.4; False = all views from the
     start); resolve_intersections: after every refine_k, move the internal parts (eyeballs,
     teeth, tongue, mouth bag) rigidly with the skin around them until v^{k+1} has no
