@@ -348,7 +348,9 @@ REGAUGE_MODES = ("similarity", "translation", "average", "auto", "robust")
 #: ``regauge="robust"``: a view whose leaving out turns the similarity's rotation by more than
 #: this (deg) is left out of it. On seeds 21–23, 52–54, 57–61 (cameras only,
 #: ``benchmarks/xview_regauge_robust_diag.py``) leaving one view out turned it 0.12–2.20°, except
-#: seed 54's right45 (aligned 9.2° off): 4.54°.
+#: seed 54's right45 (aligned 9.2° off): 4.54°. On fresh seeds 62–66 0.15–2.88°: the margin is
+#: thin — 2.88° was seed 64's right45, a good view (its left45 was 4.2° off), and leaving it out
+#: would have turned the three cameras 3.3 / 2.9 / 3.4° off instead of 0.93 / 1.09 / 0.95°.
 ROBUST_DROP_DEG = 3.0
 
 
@@ -362,7 +364,8 @@ def bundle_cameras(mesh, cams: dict, pairs, regauge_mode: str = "similarity",
     only), "average" (half the similarity's rotation, translation and scale), "auto" (the
     similarity unless its rotation exceeds :data:`AUTO_REGAUGE_DEG`, then translation and scale
     only), "robust" (the similarity, fitted without the one view whose aligned camera alone turns
-    it by more than :data:`ROBUST_DROP_DEG`, if there is one: :func:`regauge` ``robust``). sigma_px: :func:`bundle_adjust`'s reprojection σ (px at the cameras' size).
+    it by more than :data:`ROBUST_DROP_DEG`, if there is one: :func:`regauge` ``robust``).
+    sigma_px: :func:`bundle_adjust`'s reprojection σ (px at the cameras' size).
     Returns ``({view: Camera}, info)``; ``info["regauge"]`` carries
     the re-gauge used (``mode``; with "auto" also the full similarity's rotation,
     ``similarity_rotation_deg``: :func:`regauge_auto`)."""
