@@ -36,9 +36,7 @@ def _errors(cams: dict, g: dict, truth_views: dict) -> dict:
     out = {}
     for v in VIEWS:
         c = gauge_camera(cams[v], g["R"], g["t"])
-        deg, mm, _ = pose_errors(c, Camera.from_json(json.dumps(truth_views[v]["camera"])
-                                                     if not isinstance(truth_views[v]["camera"], str)
-                                                     else truth_views[v]["camera"]))
+        deg, mm, _ = pose_errors(c, Camera.from_json(truth_views[v]["camera"]))
         out[v] = [round(float(deg), 3), round(float(mm), 2)]
     return out
 

@@ -794,6 +794,7 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
         if stopped("bundle"):
             return {"stopped_after": "bundle"}
 
+    lap_w = stiff_weight(t, cfg)
     for k in range(cfg.outer):
         used = [cfg.front] if ((k == 0 and cfg.front_first) or cfg.front_only) else views_all
         # ---- prepare_k: cameras, flows, surrogate textures on v^k
@@ -877,7 +878,7 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
                                seed=cfg.seed + 100000 * k, camera_fixed=used.index(cfg.front)
                                if cfg.front in used else 0,
                                rest=mesh0 if cfg.regularize_to == "start" else None,
-                               laplace_weight=stiff_weight(t, cfg))
+                               laplace_weight=lap_w)
             refine_s = time.perf_counter() - t1
             repair = None
             if cfg.resolve_intersections:
