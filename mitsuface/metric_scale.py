@@ -64,12 +64,22 @@ class StereoView:
     centroid_m: np.ndarray | None = None
 
 
+#: Fewest compared pixels (mask ∩ finite positive depth) a view needs for a cost curve.
+MIN_PIXELS = 50
+
+
+def usable_mask(view: StereoView) -> np.ndarray:
+    """(H, W) bool: the pixels :func:`stereo_cost` compares (mask and a finite depth > 0)."""
+    return np.asarray(view.mask, bool) & np.isfinite(view.depth) & (np.nan_to_num(view.depth) > 0)
+
+
 def stereo_cost(view: StereoView, scales) -> np.ndarray:
-    """C(s) of the module docstring for each ``scales`` (S,) → (S,) float64 (mean |ΔL|)."""
+    """C(s) of the module docstring for each ``scales`` (S,) → (S,) float64 (mean |ΔL|).
+    ValueError when fewer than :data:`MIN_PIXELS` pixels are usable (:func:`usable_mask`)."""
     import cv2
     from mitsuface.cross_view import local_contrast
-    m = np.asarray(view.mask, bool) & np.isfinite(view.depth) & (np.nan_to_num(view.depth) > 0)
-    if m.sum() < 50:
+    m = usable_mask(view)
+    if m.sum() < MIN_PIXELS:
         raise ValueError(f"stereo_cost(): only {int(m.sum())} usable pixels")
     h, w = m.shape
     sigma = CONTRAST_SIGMA_PX * w / 512.0
@@ -107,6 +117,8 @@ def estimate_stereo_scale(views, scale_range=SCALE_RANGE, scale_from=None) -> tu
     too far, the 45° ones 0.5 % too near, and s_k follows), which the median of the views
     averages out as far as it can. ``scale_from`` (indices, default all) limits which counted
     views enter that median (the others still get their s_k, for :func:`view_cameras`).
+    A view with fewer than :data:`MIN_PIXELS` usable pixels (its aligned head misses the
+    photo's face: a failed pose) gets only ``skipped`` (the reason) and does not count.
     Returns ``(s, info)``; s is None when no view of ``scale_from`` counts (info["reason"]).
     info: per view (in order) ``s_view`` and ``contrast``, the views counted (``used``), those
     in the median (``scale_used``) and ``spread`` (max − min of their s_k).
@@ -116,6 +128,11 @@ def estimate_stereo_scale(views, scale_range=SCALE_RANGE, scale_from=None) -> tu
     coarse = np.arange(lo, hi + 1e-9, COARSE_STEP)
     per, used = [], []
     for k, v in enumerate(views):
+        n_px = int(usable_mask(v).sum())
+        if n_px < MIN_PIXELS:       # the aligned head misses the photo's face (a failed pose)
+            per.append({"skipped": f"only {n_px} usable pixels (the aligned head does not "
+                                   f"cover the photo's face)"})
+            continue
         c = stereo_cost(v, coarse)
         contrast = float((c.max() - c.min()) / max(c.min(), 1e-3))   # ~0 costs: no texture
         i = int(np.argmin(c))

@@ -349,6 +349,10 @@ def _metric_scale(out: Path, capture: Path, t, ident: dict, views, progress: boo
         scale_from = [i for i, v in enumerate(built) if v in lm_views] if lm_views else None
         s, sinfo = (estimate_stereo_scale(sv, scale_from=scale_from) if sv
                     else (None, {"reason": "no usable stereo pair"}))
+        for v, per in zip(built, sinfo.get("views", [])):
+            if "skipped" in per:
+                print(f"mitsuface: align: '{pairs[v]}': {per['skipped']}; not used for the scale",
+                      file=sys.stderr)
         rec = {"scale": s, "baseline_m": baseline, "stereo_views": built,
                "unreadable": [v for v in pairs if v not in built], **sinfo,
                "unscaled_poses": {v: json.loads(c) for v, c in poses.items()}}

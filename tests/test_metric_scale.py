@@ -98,6 +98,21 @@ def test_one_camera_placed_too_far_is_put_back(stereo_subject):
     assert 1e3 * np.linalg.norm(est["front"].t - cams["front"].t) > 15.0
 
 
+def test_a_view_whose_head_misses_the_face_is_skipped(stereo_subject):
+    """A failed pose (its head render does not overlap the photo's face: seed 70's right 90°)
+    must not stop the capture's scale: that view is skipped with its reason, the others count."""
+    from dataclasses import replace
+    from mitsuface.metric_scale import estimate_stereo_scale
+    from mitsuface.synth import STEREO_BASELINE_M
+    views = _views(stereo_subject, 1.04, STEREO_BASELINE_M)
+    missed = replace(views[1], mask=np.zeros_like(views[1].mask))
+    s, info = estimate_stereo_scale([views[0], missed])
+    assert "usable pixels" in info["views"][1]["skipped"] and info["used"] == [0]
+    assert s == info["views"][0]["s_view"] and abs(s - 1.04) < 0.01, (s, info)
+    none, info = estimate_stereo_scale([missed])
+    assert none is None and info["used"] == [] and "reason" in info
+
+
 def test_no_texture_gives_no_scale():
     from mitsuface.metric_scale import StereoView, estimate_stereo_scale
     flat = np.full((64, 64, 3), 0.5, np.float32)
