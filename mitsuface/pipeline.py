@@ -189,6 +189,26 @@ def _write_json_atomic(path: Path, obj) -> None:
 ALIGN_LIGHT_DOWNSAMPLE = 4
 ALIGN_LIGHT_SPP = 16
 _PROFILE_YAW = {"left90": 90.0, "right90": -90.0}
+#: A profile view's landmark pose (PnP) more than this far (degrees) from the front view's pose
+#: turned by the nominal ±90° is a wrong detection and gets the prior instead. Measured on seeds
+#: 63, 65, 67–70 (1024 px): the two profiles the landmarker found (right 90° of 68 and 70) were
+#: 49.6° and 42.2° from that turned front PnP pose and ended 44.5° and 58.1° off the truth; the
+#: truth views themselves are 3.8–7.6° from the truth front turned by ±90°, and every ±45° PnP
+#: pose was within 10.4° of the front PnP pose turned by ±45°.
+PROFILE_PLAUSIBLE_DEG = 20.0
+
+
+def implausible_profile(view: str, camera, front_camera, max_deg: float = PROFILE_PLAUSIBLE_DEG):
+    """The angle (degrees) between a profile view's ``camera`` and ``front_camera`` turned by the
+    view's nominal yaw (:data:`_PROFILE_YAW`) when it exceeds ``max_deg``, else None (also for
+    views that are not profiles or without a front camera)."""
+    from mitsuface.align_rigid import yawed_camera
+    if view not in _PROFILE_YAW or camera is None or front_camera is None:
+        return None
+    prior = yawed_camera(front_camera, _PROFILE_YAW[view])
+    c = (np.trace(np.asarray(camera.R) @ np.asarray(prior.R).T) - 1.0) / 2.0
+    deg = float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+    return deg if deg > max_deg else None
 
 
 def _capture_images(capture: Path):
@@ -535,6 +555,15 @@ def align_capture(capture, out, template="makehuman", iters=0, refine="none", pr
             R, tv = initial_pose(lm, t, K)
             cam0 = Camera(K, w, h, R, tv)
         todo.append((path, photo, K, lm, cam0))
+    # 1b. A profile whose landmarks put it far from the front pose turned by ±90° is a wrong
+    # detection: it would enter the joint fit below; it gets the prior instead.
+    front0 = next((c for p, _, _, _, c in todo if p.stem == "front"), None)
+    implausible = {}
+    for i, (path, photo, K, lm, cam0) in enumerate(todo):
+        deg = implausible_profile(path.stem, cam0, front0)
+        if deg is not None:
+            implausible[path.stem] = deg
+            todo[i] = (path, photo, K, None, None)
     # 2. One head for all views: identity weights + every pose from all landmarks (L_BA).
     ident = json.loads((out / "identity.json").read_text()) if (out / "identity.json").is_file() else None
     fitted = {}
@@ -579,7 +608,10 @@ def align_capture(capture, out, template="makehuman", iters=0, refine="none", pr
         if lm is None:
             if view in _PROFILE_YAW and front_cam is not None:
                 prior = yawed_camera(front_cam, _PROFILE_YAW[view])
-                msg = f"'{path}': no face found; using the front pose turned by {_PROFILE_YAW[view]:+.0f}° as a prior"
+                why = (f"its landmarks put the camera {implausible[view]:.0f}° from the front pose "
+                       f"turned by {_PROFILE_YAW[view]:+.0f}° (a wrong detection)"
+                       if view in implausible else "no face found")
+                msg = f"'{path}': {why}; using the front pose turned by {_PROFILE_YAW[view]:+.0f}° as a prior"
             else:
                 msg = f"'{path}': no face found; view skipped"
             messages.append(msg)
@@ -616,6 +648,8 @@ def align_capture(capture, out, template="makehuman", iters=0, refine="none", pr
                "initial": json.loads((cam0 or start_cam).to_json()),
                "joint_fit": json.loads(fitted[view].to_json()) if view in fitted else None,
                "sliding": sliding}
+        if view in implausible:
+            rec["rejected_landmarks_deg"] = round(implausible[view], 2)
         _write_json_atomic(out / "poses" / f"{view}.info.json", rec)
         _write_json_atomic(out / "poses" / f"{view}.json", json.loads(cam.to_json()))
         views[view] = rec

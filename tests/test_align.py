@@ -384,3 +384,25 @@ def test_align_max_size_aligns_a_large_capture_like_the_small_one(capture, tmp_p
         assert deg < 0.5 and mm < 5.0, (v, deg, mm)
     ev = evaluate_run(out, subj / "truth")["views"]
     assert ev["front"]["segmentation_iou"]["skin"] > 0.8
+
+
+def test_a_profile_far_from_the_turned_front_pose_is_rejected():
+    """implausible_profile: a right 90° landmark pose 8° from the front pose turned by −90°
+    (the truth views of seeds 63–70 are up to 7.6° from it) is kept; one 45° from it (the wrong
+    detections of seeds 68 and 70) is rejected with its angle; ±45° views are never judged."""
+    from mitsuface.align_rigid import yawed_camera
+    from mitsuface.pipeline import PROFILE_PLAUSIBLE_DEG, implausible_profile
+    front = Camera.orbit(2, 3, 0.55, fov_deg=30, width=256, height=256)
+
+    def turned(yaw, pitch):
+        c = yawed_camera(front, yaw)
+        a = np.radians(pitch)
+        Rx = np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+        return Camera(c.K, c.width, c.height, c.R @ Rx, c.t)
+
+    assert implausible_profile("right90", turned(-90, 8), front) is None
+    deg = implausible_profile("right90", turned(-90, 45), front)
+    assert deg is not None and abs(deg - 45) < 1e-6
+    assert implausible_profile("right90", turned(-90 + PROFILE_PLAUSIBLE_DEG + 5, 0), front) is not None
+    assert implausible_profile("right45", turned(-45, 45), front) is None
+    assert implausible_profile("left90", turned(90, 45), None) is None
