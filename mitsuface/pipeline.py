@@ -484,7 +484,9 @@ def align_capture(capture, out, template="makehuman", iters=0, refine="none", pr
     ``truth_to_seg``) when :mod:`mitsuface.segment_face` exists. A view without a detectable
     face gets a pose prior when its name is ``left90``/``right90`` (the front view's pose with
     the head turned by the nominal ±90°, :func:`~mitsuface.align_rigid.yawed_camera`), and is
-    skipped with a message otherwise. Lighting: world-frame SH (:func:`estimate_sh`, linear
+    skipped with a message otherwise; so does a profile whose landmark pose is implausible
+    (:func:`implausible_profile`: more than :data:`PROFILE_PLAUSIBLE_DEG` from that prior; its
+    landmarks stay out of the joint fit). Lighting: world-frame SH (:func:`estimate_sh`, linear
     least squares) over the aligned views, each view's head yaw derived from its estimated camera
     (:func:`~mitsuface.align_rigid.head_yaw_from_camera`: the phone stays in front while the head
     turns), on renders downsampled ×4, over the render's silhouette (eroded 2 px; and the photo's
