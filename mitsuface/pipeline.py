@@ -202,12 +202,10 @@ def implausible_profile(view: str, camera, front_camera, max_deg: float = PROFIL
     """The angle (degrees) between a profile view's ``camera`` and ``front_camera`` turned by the
     view's nominal yaw (:data:`_PROFILE_YAW`) when it exceeds ``max_deg``, else None (also for
     views that are not profiles or without a front camera)."""
-    from mitsuface.align_rigid import yawed_camera
+    from mitsuface.align_rigid import rotation_angle_deg, yawed_camera
     if view not in _PROFILE_YAW or camera is None or front_camera is None:
         return None
-    prior = yawed_camera(front_camera, _PROFILE_YAW[view])
-    c = (np.trace(np.asarray(camera.R) @ np.asarray(prior.R).T) - 1.0) / 2.0
-    deg = float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+    deg = rotation_angle_deg(camera.R, yawed_camera(front_camera, _PROFILE_YAW[view]).R)
     return deg if deg > max_deg else None
 
 
