@@ -111,7 +111,10 @@ class RefineConfig:
     camera; ``robust_dropped`` in ``bundle.json``); xview_bundle_size: the long side (px) of the
     photos whose cross-view flow the bundle adjustments use (0 = ``size``, the refinement's;
     the projected texture scales with it, the reprojection σ too, so only the flow's resolution
-    changes; at most the photos' own size; :func:`rebundle_cameras`); xview_size: the same for
+    changes; at most the photos' own size; :func:`rebundle_cameras`); xview_bundle_rounds: how
+    many times each of those bundle adjustments is repeated, the cross-view flow recomputed with
+    the previous round's cameras (:func:`settle_cameras`; stops early once the cameras settle;
+    1 = once); xview_size: the same for
     the L_xview terms of every refine_k (0 = ``size``; at most the photos' own size): their flow
     and triangulation run on the photos at this size, every (xview_size / size × 2)-th row and
     column a sample, the px weights converted to the refinement's px (:func:`_with_xview`,
@@ -152,6 +155,7 @@ class RefineConfig:
     xview_rebundle: bool = True
     xview_regauge: str = "similarity"
     xview_bundle_size: int = 0
+    xview_bundle_rounds: int = 1
     xview_size: int = 0
     xview_relight: bool = False
     xview_flow: str = "medium"
@@ -179,7 +183,8 @@ _TABLES = {
             "sem_band_px": float, "sem_exclude": list, "xview_exclude": list, "sem_edges": str,
             "stiff_regions": list, "stiff_factor": float,
             "xview_pairs": list, "xview_pnp": bool, "xview_bundle": bool, "xview_rebundle": bool,
-            "xview_regauge": str, "xview_bundle_size": int, "xview_size": int,
+            "xview_regauge": str, "xview_bundle_size": int, "xview_bundle_rounds": int,
+            "xview_size": int,
             "xview_relight": bool,
             "xview_flow": str, "front_first": bool,
             "resolve_intersections": bool, "regularize_to": str},
@@ -250,7 +255,7 @@ def _check_config(c: RefineConfig, path) -> None:
     where = f"--config '{path}'"
     for name, lo in (("outer", 1), ("iters", 0), ("size", 32), ("spp", 1), ("texture_size", 16),
                      ("render_spp", 1), ("realign_iters", 0), ("sem_band_px", 0),
-                     ("xview_bundle_size", 0), ("xview_size", 0)):
+                     ("xview_bundle_size", 0), ("xview_size", 0), ("xview_bundle_rounds", 1)):
         if getattr(c, name) < lo:
             raise InputError(f"{where}: {name} must be >= {lo}, got {getattr(c, name)}")
     if max(c.size, c.texture_size, c.xview_bundle_size, c.xview_size) > 8192:
@@ -657,6 +662,31 @@ def rebundle_cameras(mesh: Mesh, views, cams: dict, photos: dict, cfg, progress:
             for v in views}, info
 
 
+#: Rounds of :func:`settle_cameras` stop early once no camera turns by more than this (deg)
+#: from one round to the next.
+BUNDLE_SETTLE_DEG = 0.05
+
+
+def settle_cameras(mesh: Mesh, views, cams: dict, photos: dict, cfg, progress: bool, k: int):
+    """:func:`rebundle_cameras` repeated ``cfg.xview_bundle_rounds`` times, each round's
+    cross-view flow and texture projections made with the previous round's cameras (the flow of
+    badly aligned cameras is itself biased towards them, so one bundle corrects a bad start only
+    part of the way); stops early when no camera turns by more than :data:`BUNDLE_SETTLE_DEG`.
+    Returns ``({view: Camera}, info)``: the last round's info plus ``"rounds"``, per round the
+    largest rotation (deg) and camera-centre move (mm) against the round's input cameras."""
+    from mitsuface.align_rigid import pose_change
+    rounds, info = [], {}
+    for r in range(max(1, cfg.xview_bundle_rounds)):
+        new, info = rebundle_cameras(mesh, views, cams, photos, cfg, progress, k)
+        moves = [pose_change(new[v], cams[v]) for v in views]
+        rounds.append({"max_rotation_deg": round(max(m[0] for m in moves), 4),
+                       "max_centre_mm": round(max(m[1] for m in moves), 3)})
+        cams = {**cams, **new}
+        if r > 0 and rounds[-1]["max_rotation_deg"] < BUNDLE_SETTLE_DEG:
+            break
+    return {v: cams[v] for v in views}, {**info, "rounds": rounds}
+
+
 def realign_view(mesh: Mesh, photo: _Photo, cam: Camera, texture: np.ndarray, iters: int):
     """§4.4 re-alignment of one view on the current geometry with a texture of the previous
     iteration (:func:`~mitsuface.align_rigid.refine_pose_sliding`, full-size photo). Views
@@ -782,7 +812,7 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
         if not run.done("bundle"):
             t0 = time.perf_counter()
             part = run.partial("bundle")
-            new, info = rebundle_cameras(mesh0, views_all, cams, photos, cfg, progress, 0)
+            new, info = settle_cameras(mesh0, views_all, cams, photos, cfg, progress, 0)
             (part / "poses").mkdir()
             for v in views_all:
                 _json_atomic(part / "poses" / f"{v}.json", json.loads(new[v].to_json()))
@@ -805,7 +835,7 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
             meta = {"views": used, "outer": k, "info": {}, "realign": {}}
             rebundle = k > 0 and cfg.xview_bundle and cfg.xview_rebundle and len(used) > 1
             if rebundle:  # the cameras re-solved on v^k's L_xview correspondences
-                new, meta["bundle"] = rebundle_cameras(mesh, used, cams, photos, cfg, progress, k)
+                new, meta["bundle"] = settle_cameras(mesh, used, cams, photos, cfg, progress, k)
                 cams.update(new)
             for v in tqdm(used, desc=f"outer {k}: flow + texture", unit="view", leave=False,
                           disable=not progress):

@@ -159,6 +159,7 @@ def test_stopped_run_resumes_from_the_last_finished_stage(run, tmp_path):
     ("[run]\nxview_regauge = \"rotation\"\n", ["bad.toml", "xview_regauge", "auto"]),
     ("[weights]\nlr_final = 0.0\n", ["bad.toml", "lr_final", "(0, 1]"]),
     ("[run]\nxview_bundle_size = 8\n", ["bad.toml", "xview_bundle_size", ">= 32"]),
+    ("[run]\nxview_bundle_rounds = 0\n", ["bad.toml", "xview_bundle_rounds", ">= 1"]),
     ("[run]\nxview_size = 2048\nxview_pnp = true\n", ["bad.toml", "xview_size", "xview_pnp"]),
     ("[run]\nstiff_regions = [\"antlers\"]\n", ["stiff_regions", "antlers"]),
     ("[run]\nstiff_factor = 0.0\n", ["bad.toml", "stiff_factor", "> 0"]),
@@ -319,6 +320,66 @@ def test_xview_bundle_stage_replaces_the_cameras_and_resumes(run, tmp_path):
     before = _mtimes(r)
     refine_capture(subj, r, cfg, progress=False, align_run=out / "align", resume=True)
     assert _mtimes(r) == before
+
+
+def test_settle_cameras_repeats_the_bundle_from_its_own_cameras(monkeypatch):
+    """settle_cameras: each round's bundle starts from the previous round's cameras; it stops
+    once no camera turns by more than BUNDLE_SETTLE_DEG, records every round's largest move,
+    and runs exactly once with xview_bundle_rounds = 1. (The bundle is replaced by a map that
+    halves each camera's yaw error to a target: a contraction, like a bundle whose biased flow
+    corrects a bad start part of the way.)"""
+    import mitsuface.refine_run as rr
+    from mitsuface.align_rigid import pose_change
+    from mitsuface.camera import Camera
+    from scipy.spatial.transform import Rotation
+
+    def cam(yaw_deg):
+        R = Rotation.from_euler("y", yaw_deg, degrees=True).as_matrix()
+        return Camera(np.array([[500.0, 0, 256], [0, 500, 256], [0, 0, 1]]), 512, 512, R,
+                      np.array([0.0, 0.0, 0.5]))
+    target = {"front": 0.0, "left45": 45.0}
+    calls = []
+
+    def fake(mesh, views, cams, photos, cfg, progress, k):
+        calls.append({v: cams[v] for v in views})
+        out = {}
+        for v in views:
+            yaw = np.degrees(Rotation.from_matrix(cams[v].R).as_euler("yxz")[0])
+            out[v] = cam(yaw + 0.5 * (target[v] - yaw))
+        return out, {"points": 1}
+    monkeypatch.setattr(rr, "rebundle_cameras", fake)
+    start = {"front": cam(4.0), "left45": cam(41.0)}
+    new, info = rr.settle_cameras(None, ["front", "left45"], start, {},
+                                  RefineConfig(xview_bundle_rounds=20), False, 0)
+    moves = [r["max_rotation_deg"] for r in info["rounds"]]
+    # 4° halved per round: moves 2, 1, 0.5, … until one is below the settle threshold
+    assert len(calls) == len(moves) < 20 and moves[-1] < rr.BUNDLE_SETTLE_DEG <= moves[-2]
+    assert np.allclose(moves[:3], [2.0, 1.0, 0.5], atol=1e-3)
+    for prev, nxt in zip(calls[1:], calls[2:]):        # round r + 1 starts where round r ended
+        assert all(pose_change(prev[v], nxt[v])[0] > 0 for v in target)
+    assert pose_change(new["front"], cam(0.0))[0] < 2 * rr.BUNDLE_SETTLE_DEG
+    assert info["points"] == 1
+    calls.clear()
+    _, info1 = rr.settle_cameras(None, ["front", "left45"], start, {},
+                                 RefineConfig(xview_bundle_rounds=1), False, 0)
+    assert len(calls) == 1 and len(info1["rounds"]) == 1
+
+
+def test_xview_bundle_rounds_reach_the_bundle_stage(run, tmp_path):
+    """[run] xview_bundle_rounds = 2: the bundle stage runs a second bundle from the first
+    one's cameras (two entries in bundle.json "rounds"), so its poses differ from one round's."""
+    from mitsuface.camera import Camera
+    subj, out, _ = run
+    poses = {}
+    for n in (1, 2):
+        cfg = RefineConfig(**{**TINY, "outer": 1, "front_first": False, "xview_bundle": True,
+                              "xview_bundle_rounds": n}, weights={"xview": 0.01})
+        r = tmp_path / f"rounds{n}"
+        refine_capture(subj, r, cfg, progress=False, align_run=out / "align", stop_after="bundle")
+        info = json.loads((r / "bundle" / "bundle.json").read_text())
+        assert len(info["rounds"]) == n and info["rounds"][0]["max_rotation_deg"] >= 0
+        poses[n] = Camera.from_json((r / "bundle" / "poses" / "left45.json").read_text())
+    assert float(np.abs(poses[1].t - poses[2].t).max()) > 0
 
 
 def test_xview_bundle_size_solves_the_cameras_on_the_larger_photos(run, tmp_path):
