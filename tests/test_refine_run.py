@@ -368,18 +368,25 @@ def test_settle_cameras_repeats_the_bundle_from_its_own_cameras(monkeypatch):
 def test_xview_bundle_rounds_reach_the_bundle_stage(run, tmp_path):
     """[run] xview_bundle_rounds = 2: the bundle stage runs a second bundle from the first
     one's cameras (two entries in bundle.json "rounds"), so its poses differ from one round's."""
-    from mitsuface.camera import Camera
-    subj, out, _ = run
     poses = {}
     for n in (1, 2):
-        cfg = RefineConfig(**{**TINY, "outer": 1, "front_first": False, "xview_bundle": True,
-                              "xview_bundle_rounds": n}, weights={"xview": 0.01})
-        r = tmp_path / f"rounds{n}"
-        refine_capture(subj, r, cfg, progress=False, align_run=out / "align", stop_after="bundle")
-        info = json.loads((r / "bundle" / "bundle.json").read_text())
+        info, cams = _bundle_stage(run, tmp_path / f"rounds{n}", xview_bundle_rounds=n)
         assert len(info["rounds"]) == n and info["rounds"][0]["max_rotation_deg"] >= 0
-        poses[n] = Camera.from_json((r / "bundle" / "poses" / "left45.json").read_text())
+        poses[n] = cams["left45"]
     assert float(np.abs(poses[1].t - poses[2].t).max()) > 0
+
+
+def _bundle_stage(run, r, **overrides):
+    """The tiny run's bundle stage alone into ``r`` with these [run] overrides → (bundle.json,
+    {view: Camera})."""
+    from mitsuface.camera import Camera
+    subj, out, _ = run
+    cfg = RefineConfig(**{**TINY, "outer": 1, "front_first": False, "xview_bundle": True,
+                          **overrides}, weights={"xview": 0.01})
+    refine_capture(subj, r, cfg, progress=False, align_run=out / "align", stop_after="bundle")
+    info = json.loads((r / "bundle" / "bundle.json").read_text())
+    return info, {v: Camera.from_json((r / "bundle" / "poses" / f"{v}.json").read_text())
+                  for v in ("front", "left45")}
 
 
 def test_xview_bundle_size_solves_the_cameras_on_the_larger_photos(run, tmp_path):
@@ -391,14 +398,8 @@ def test_xview_bundle_size_solves_the_cameras_on_the_larger_photos(run, tmp_path
     subj, out, _ = run
     poses = {}
     for bsize in (0, 4096):
-        cfg = RefineConfig(**{**TINY, "outer": 1, "front_first": False, "xview_bundle": True,
-                              "xview_bundle_size": bsize}, weights={"xview": 0.01})
-        r = tmp_path / f"bundle{bsize}"
-        refine_capture(subj, r, cfg, progress=False, align_run=out / "align", stop_after="bundle")
-        info = json.loads((r / "bundle" / "bundle.json").read_text())
+        info, poses[bsize] = _bundle_stage(run, tmp_path / f"bundle{bsize}", xview_bundle_size=bsize)
         assert info["size"] == (192 if bsize else TINY["size"]) and info["points"] > 50
-        poses[bsize] = {v: Camera.from_json((r / "bundle" / "poses" / f"{v}.json").read_text())
-                        for v in ("front", "left45")}
     for v in ("front", "left45"):
         a = Camera.from_json((out / "align" / "poses" / f"{v}.json").read_text())
         b = poses[4096][v]
