@@ -631,9 +631,9 @@ def test_camera_warmup_moves_only_the_cameras():
     w = Weights(photo=0.0, sem=1.0, lr=1e-3, largesteps=10.0, camera_lr=0.05, camera_warmup=40)
     warm = refine_views(mesh, views, 40, w)
     start = refine_views(mesh, views, 0, w).mesh.vertices  # v⁰ through the Large Steps round trip
-    # not bit-equal: under load the two round trips differed by ~1e-9 m (float32 sums in
-    # another order, fresh-clone run of 2026-12-22); 1e-7 m is still 100× below the > 1e-5 m the
-    # vertices move by right after the warm-up (below)
+    # not bit-equal: in the fresh-clone suite of 2026-12-22, with benchmarks on the same cores,
+    # the two round trips differed by ~1e-9 m (alone they match; cause not established);
+    # 1e-7 m is still 100× below the > 1e-5 m the vertices move by after the warm-up (below)
     assert np.abs(warm.mesh.vertices - start).max() < 1e-7
     assert (camera_error(warm.cameras[2], truth_cams[2], P)["median_px"]
             < 0.5 * camera_error(views[2].camera, truth_cams[2], P)["median_px"])

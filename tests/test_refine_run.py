@@ -338,7 +338,7 @@ def test_settle_cameras_repeats_the_bundle_from_its_own_cameras(monkeypatch):
         return Camera(np.array([[500.0, 0, 256], [0, 500, 256], [0, 0, 1]]), 512, 512, R,
                       np.array([0.0, 0.0, 0.5]))
     target = {"front": 0.0, "left45": 45.0}
-    calls = []
+    calls, outs = [], []
 
     def fake(mesh, views, cams, photos, cfg, progress, k):
         calls.append({v: cams[v] for v in views})
@@ -346,6 +346,7 @@ def test_settle_cameras_repeats_the_bundle_from_its_own_cameras(monkeypatch):
         for v in views:
             yaw = np.degrees(Rotation.from_matrix(cams[v].R).as_euler("yxz")[0])
             out[v] = cam(yaw + 0.5 * (target[v] - yaw))
+        outs.append(out)
         return out, {"points": 1}
     monkeypatch.setattr(rr, "rebundle_cameras", fake)
     start = {"front": cam(4.0), "left45": cam(41.0)}
@@ -355,8 +356,9 @@ def test_settle_cameras_repeats_the_bundle_from_its_own_cameras(monkeypatch):
     # 4° halved per round: moves 2, 1, 0.5, … until one is below the settle threshold
     assert len(calls) == len(moves) < 20 and moves[-1] < rr.BUNDLE_SETTLE_DEG <= moves[-2]
     assert np.allclose(moves[:3], [2.0, 1.0, 0.5], atol=1e-3)
-    for prev, nxt in zip(calls[1:], calls[2:]):        # round r + 1 starts where round r ended
-        assert all(pose_change(prev[v], nxt[v])[0] > 0 for v in target)
+    for ended, nxt in zip(outs, calls[1:]):            # round r + 1 starts where round r ended
+        assert all(np.array_equal(ended[v].R, nxt[v].R) and np.array_equal(ended[v].t, nxt[v].t)
+                   for v in target)
     assert pose_change(new["front"], cam(0.0))[0] < 2 * rr.BUNDLE_SETTLE_DEG
     assert info["points"] == 1
     calls.clear()
