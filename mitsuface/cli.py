@@ -133,6 +133,15 @@ def cmd_evaluate(args) -> int:
                              f"{r['translation_error_mm_head_aligned']:.1f} mm, "
                              f"{r['position_error_mm_head_aligned']:.1f} mm")
                 print(line)
+            ref = run.get("refined")
+            if ref is not None:
+                for v, r in ref["views"].items():
+                    line = f"refined {v} (refine_{ref['outer']}): rotation {r['rotation_error_deg']:.2f} deg, camera centre {r['position_error_mm']:.1f} mm"
+                    if "rotation_error_deg_head_aligned" in r:
+                        line += (f"; relative to the refined head {r['rotation_error_deg_head_aligned']:.2f} deg, "
+                                 f"{r['translation_error_mm_head_aligned']:.1f} mm, "
+                                 f"{r['position_error_mm_head_aligned']:.1f} mm")
+                    print(line)
             return 0
     res = evaluate_cli(args.pred, truth, pred_albedo=args.pred_albedo,
                        pred_landmarks=args.pred_landmarks, heatmap_png=args.heatmap)
@@ -294,7 +303,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev = sub.add_parser("evaluate", help="scan-to-mesh error (NoW-style) and albedo error")
     ev.add_argument("--pred", default=None, help="predicted mesh (PLY/OBJ, metres)")
     ev.add_argument("--run", default=None, help="an 'align' run folder: per-view pose and "
-                    "segmentation errors")
+                    "segmentation errors; a 'refine' run folder: those of its alignment and "
+                    "the errors of its final (refined) cameras")
     ev.add_argument("--truth", required=True, help="synthetic subject folder (or its truth/)")
     ev.add_argument("--pred-albedo", default=None, help="predicted albedo (EXR/PNG, same UVs)")
     ev.add_argument("--pred-landmarks", default=None,

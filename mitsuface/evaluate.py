@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -837,6 +838,10 @@ def evaluate_run(run_dir, truth_dir) -> dict:
     also given ``*_head_aligned``: the estimated camera moved into the truth head frame by
     :func:`head_gauge` (the rigid map of fitted onto truth face, from geometry alone), i.e. the
     camera relative to the head it was fitted with; ``head_gauge`` reports that map.
+
+    A ``mitsuface refine`` run (``RUN/align/poses`` and a finished ``refine_k`` in
+    ``RUN/stages.json``) is evaluated through its ``align`` folder, and its final cameras are added
+    under ``"refined"`` (:func:`evaluate_refined_cameras`).
     """
     import cv2
     from mitsuface.camera import Camera
@@ -844,6 +849,11 @@ def evaluate_run(run_dir, truth_dir) -> dict:
     vj = truth_dir / "views.json"
     if not vj.is_file():
         raise InputError(f"{vj}: required truth file is missing")
+    if not (run_dir / "poses").is_dir() and (run_dir / "align" / "poses").is_dir() \
+            and last_refined(run_dir) is not None:
+        res = evaluate_run(run_dir / "align", truth_dir)
+        res["refined"] = evaluate_refined_cameras(run_dir, truth_dir)
+        return res
     if not (run_dir / "poses").is_dir():
         raise InputError(f"{run_dir}: not an alignment run (no poses/)")
     truth = json.loads(vj.read_text())
@@ -952,7 +962,16 @@ def head_gauge(run_dir, truth_dir, radius: float = CROP_RADIUS) -> dict | None:
         fit = np.asarray(fitted_head(run_dir, load_template(name)).vertices, np.float64)
     except (OSError, ValueError, KeyError):
         return None
-    vt = np.asarray(load_mesh_file(mesh_file).vertices, np.float64)
+    return mesh_gauge(fit, load_mesh_file(mesh_file).vertices, radius)
+
+
+def mesh_gauge(vertices, truth_vertices, radius: float = CROP_RADIUS) -> dict | None:
+    """Rigid map X_truth ≈ R X + t (Umeyama, no scale) of a head ``vertices`` (V, 3) m onto the
+    truth head ``truth_vertices`` (V, 3) m of the same topology, over the truth face crop
+    (vertices within ``radius`` m of the most +z truth vertex). Returns ``{"R", "t" (m),
+    "rotation_deg", "translation_mm", "n_vertices"}``, or None for another topology."""
+    fit = np.asarray(vertices, np.float64)
+    vt = np.asarray(truth_vertices, np.float64)
     if vt.shape != fit.shape:
         return None
     crop = face_crop(vt, vt[np.argmax(vt[:, 2])], radius)
@@ -960,3 +979,56 @@ def head_gauge(run_dir, truth_dir, radius: float = CROP_RADIUS) -> dict | None:
     ang = float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))))
     return {"R": R, "t": t, "rotation_deg": round(ang, 4),
             "translation_mm": round(float(np.linalg.norm(t) * 1e3), 3), "n_vertices": int(crop.sum())}
+
+
+def last_refined(run_dir) -> tuple | None:
+    """``(k, RUN/refine_k)`` of a ``mitsuface refine`` run's last finished refinement stage (from
+    ``stages.json``), or None (not a refine run, or no refinement finished yet)."""
+    run_dir = Path(run_dir)
+    try:
+        finished = json.loads((run_dir / "stages.json").read_text())["finished"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    ks = [int(s.split("_")[1]) for s in finished if re.fullmatch(r"refine_\d+", s)]
+    return (max(ks), run_dir / f"refine_{max(ks)}") if ks else None
+
+
+def evaluate_refined_cameras(run_dir, truth_dir) -> dict:
+    """Pose errors of a refine run's final cameras ``RUN/refine_k/cameras/<view>.json`` (k the
+    last finished refinement, §4.4: re-aligned and refined jointly with the geometry) against
+    ``truth_dir/views.json``, raw and relative to the head they were refined with
+    (``*_head_aligned``: moved into the truth frame by :func:`mesh_gauge` of ``refine_k/mesh.ply``
+    onto the truth mesh; same topology only). Same keys as :func:`evaluate_run`'s views, plus
+    ``"outer": k`` and ``"head_gauge"``. InputError when the run has no finished refinement."""
+    from mitsuface.camera import Camera
+    run_dir, truth_dir = Path(run_dir), Path(truth_dir)
+    last = last_refined(run_dir)
+    if last is None:
+        raise InputError(f"{run_dir}: no finished refine_k stage in stages.json")
+    k, folder = last
+    truth = json.loads((truth_dir / "views.json").read_text())
+    gauge = None
+    if (folder / "mesh.ply").is_file() and (truth_dir / "mesh.ply").is_file():
+        gauge = mesh_gauge(load_mesh_file(folder / "mesh.ply").vertices,
+                           load_mesh_file(truth_dir / "mesh.ply").vertices)
+    out = {}
+    for pf in sorted((folder / "cameras").glob("*.json")):
+        if pf.stem not in truth:
+            continue
+        est, tc = Camera.from_json(pf.read_text()), Camera.from_json(truth[pf.stem]["camera"])
+        d_deg, d_mm, t_mm = pose_errors(est, tc)
+        rec = {"rotation_error_deg": round(d_deg, 4), "position_error_mm": round(d_mm, 3),
+               "translation_error_mm": round(t_mm, 3)}
+        if gauge is not None:
+            ga_deg, ga_mm, ga_t_mm = pose_errors(gauge_camera(est, gauge["R"], gauge["t"]), tc)
+            rec.update({"rotation_error_deg_head_aligned": round(ga_deg, 4),
+                        "position_error_mm_head_aligned": round(ga_mm, 3),
+                        "translation_error_mm_head_aligned": round(ga_t_mm, 3)})
+        out[pf.stem] = rec
+    if not out:
+        raise InputError(f"{folder / 'cameras'}: no camera of a truth view")
+    med = {key: float(np.median([r[key] for r in out.values()])) for key in next(iter(out.values()))}
+    res = {"outer": k, "views": out, "median": med}
+    if gauge is not None:
+        res["head_gauge"] = {key: gauge[key] for key in ("rotation_deg", "translation_mm", "n_vertices")}
+    return res

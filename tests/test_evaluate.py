@@ -1,5 +1,7 @@
 """Evaluation harness: synthetic ground truth with known answers (mitsuface.evaluate)."""
 import json
+import subprocess
+import sys
 
 import cv2
 import numpy as np
@@ -363,3 +365,56 @@ def test_run_segmentation_of_another_size_is_a_clear_input_error(tmp_path):
     with pytest.raises(InputError, match=r"front_photo.png: segmentation \(32, 32\) does not "
                                          r"match the truth label map .*labels_front.png \(64, 64\)"):
         ev.evaluate_run(run, truth)
+
+
+def test_refine_run_cameras_are_measured_relative_to_the_refined_head(tmp_path):
+    """A refine run whose refined head (refine_1/mesh.ply) sits in another frame than the truth
+    head (rigid offset G) and whose final camera is exact relative to that head: evaluate_run
+    reports the alignment from RUN/align and, under "refined", raw errors that see G and
+    head-aligned ones (evaluate.mesh_gauge of the refined mesh) that are ~0; refine_0 is not
+    taken once refine_1 has finished, and a run with no finished refinement is an InputError."""
+    from mitsuface.camera import Camera
+    from mitsuface.synth import write_mesh_files
+    from mitsuface.template import load_template
+    t = load_template("makehuman")
+    rv = np.radians([-1.0, 2.5, 0.4])
+    R0, t0 = ev._rodrigues(rv), np.array([-0.003, 0.005, 0.002])
+    v = t.mesh.vertices.astype(np.float64)
+    truth, run = tmp_path / "truth", tmp_path / "run"
+    truth.mkdir()
+    write_mesh_files(t.mesh.with_vertices((v @ R0.T + t0).astype(np.float32)), truth)
+    tc = Camera.orbit(-45.0, 3.0, 0.45, target=(0.0, 0.0, 0.03))
+    (truth / "views.json").write_text(json.dumps({"left45": {"camera": json.loads(tc.to_json()),
+                                                             "head_yaw_deg": 45.0}}))
+    (run / "align" / "poses").mkdir(parents=True)
+    (run / "align" / "poses" / "left45.json").write_text(tc.to_json())
+    exact = Camera(tc.K, tc.width, tc.height, tc.R @ R0, tc.t + tc.R @ t0)
+    for k, cam in ((0, tc), (1, exact)):
+        (run / f"refine_{k}" / "cameras").mkdir(parents=True)
+        write_mesh_files(t.mesh, run / f"refine_{k}")
+        (run / f"refine_{k}" / "cameras" / "left45.json").write_text(cam.to_json())
+    (run / "stages.json").write_text(json.dumps({"finished": ["align", "refine_0"]}))
+    r0 = ev.evaluate_run(run, truth)["refined"]
+    assert r0["outer"] == 0
+    (run / "stages.json").write_text(json.dumps({"finished": ["align", "refine_0", "refine_1"]}))
+    r = ev.evaluate_run(run, truth)
+    assert r["views"]["left45"]["rotation_error_deg"] < 1e-6          # the alignment: tc itself
+    ref = r["refined"]
+    assert ref["outer"] == 1
+    assert abs(ref["head_gauge"]["rotation_deg"] - np.degrees(np.linalg.norm(rv))) < 0.01
+    rec = ref["views"]["left45"]
+    assert rec["rotation_error_deg"] > 2.0 and rec["position_error_mm"] > 10.0
+    assert rec["rotation_error_deg_head_aligned"] < 0.01
+    assert rec["position_error_mm_head_aligned"] < 0.05
+    assert ref["median"]["translation_error_mm_head_aligned"] < 0.05
+    res = subprocess.run([sys.executable, "-m", "mitsuface", "evaluate", "--run", str(run),
+                          "--truth", str(truth)], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    assert (f"refined left45 (refine_1): rotation {rec['rotation_error_deg']:.2f} deg, camera centre "
+            f"{rec['position_error_mm']:.1f} mm; relative to the refined head 0.00 deg") in res.stdout
+    (run / "stages.json").write_text(json.dumps({"finished": ["align"]}))
+    assert "refined" not in ev.evaluate_run(run / "align", truth)
+    with pytest.raises(InputError, match="not an alignment run"):
+        ev.evaluate_run(run, truth)
+    with pytest.raises(InputError, match="no finished refine_k stage"):
+        ev.evaluate_refined_cameras(run, truth)
