@@ -1009,6 +1009,41 @@ def _log(out: Path, cfg: RefineConfig, state: dict) -> dict:
 
 
 # ------------------------------------------------------------------------------ report (synthetic)
+def _report_cameras(run: Path, truth: Path) -> list:
+    """Rows {"view", "cameras", "rotation_deg", "centre_mm", "rotation_deg_head", "centre_mm_head"}
+    of the aligned and the final cameras against the truth (``evaluate_run`` of the refine run;
+    ``_head``: relative to the fitted / refined head, None without a same-topology truth); [] when
+    the truth has no cameras."""
+    from mitsuface.evaluate import evaluate_run
+    if not (truth / "views.json").is_file():
+        return []
+    ev = evaluate_run(run, truth)
+    rows = []
+    for name, views in (("aligned", ev["views"]), ("final", ev["refined"]["views"])):
+        for v, r in views.items():
+            rows.append({"view": v, "cameras": name, "rotation_deg": round(r["rotation_error_deg"], 3),
+                         "centre_mm": round(r["position_error_mm"], 2),
+                         "rotation_deg_head": r.get("rotation_error_deg_head_aligned"),
+                         "centre_mm_head": r.get("position_error_mm_head_aligned")})
+    return rows
+
+
+def _cameras_html(rows: list) -> str:
+    """The camera table of :func:`refine_report` (empty without truth cameras)."""
+    import html
+    if not rows:
+        return ""
+    cells = "".join("<tr>" + "".join(f"<td>{html.escape('' if x is None else str(x))}</td>" for x in
+                                     (r["cameras"], r["view"], r["rotation_deg"], r["centre_mm"],
+                                      r["rotation_deg_head"], r["centre_mm_head"])) + "</tr>" for r in rows)
+    return ("<h2>Cameras against the truth</h2><p>Aligned (<code>mitsuface align</code>) and final "
+            "(the last outer iteration's) cameras: rotation error (deg) and camera-centre error (mm), "
+            "raw and relative to the head they belong to (aligned: the fitted head; final: the "
+            "refined mesh; <code>mitsuface evaluate --run</code>).</p><table><tr><th>cameras</th>"
+            "<th>view</th><th>rotation</th><th>centre</th><th>rotation rel. head</th>"
+            f"<th>centre rel. head</th></tr>{cells}</table>")
+
+
 def refine_report(run, truth, out_html, title: str = "mitsuface refine", per_outer: bool = False) -> dict:
     """HTML report of a finished refine run on a synthetic subject with truth.
 
@@ -1016,7 +1051,8 @@ def refine_report(run, truth, out_html, title: str = "mitsuface refine", per_out
     out_html: the report path. Scan-to-mesh errors (``evaluate_cli``, face crop, per region) of
     the start mesh and the final mesh (``per_outer``: of every outer iteration's mesh);
     per-vertex error maps of the start and the final mesh (front and side, on the truth mesh:
-    :func:`~mitsuface.evaluate.error_heatmap`) as PNGs beside the HTML, with the side-by-side renders of the last outer iteration. Returns the
+    :func:`~mitsuface.evaluate.error_heatmap`) as PNGs beside the HTML, with the side-by-side renders of the last outer iteration; the aligned
+    and final cameras' errors when the truth has cameras (:func:`_report_cameras`). Returns the
     numbers written (also ``<out_html stem>.json``).
     """
     import html
@@ -1051,9 +1087,10 @@ def refine_report(run, truth, out_html, title: str = "mitsuface refine", per_out
         dst = folder / f"{stem}_render_{Path(rel).name}"
         shutil.copyfile(run / rel, dst)
         renders.append(dst.name)
+    cameras = _report_cameras(run, truth)
     numbers = {"errors": rows, "validity": log["validity"], "seconds_total": log["seconds_total"],
                "s_per_iter_median": log["s_per_iter_median"], "peak_rss_mib": log["peak_rss_mib"],
-               "config": log["config"], "error_maps": maps, "renders": renders}
+               "config": log["config"], "error_maps": maps, "renders": renders, "cameras": cameras}
     _json_atomic(folder / f"{stem}.json", numbers)
     regions = sorted({k for r in rows for k in r["regions_median_mm"]})
     head = "".join(f"<th>{html.escape(x)}</th>" for x in ["mesh", "median", "mean", "p95"] + regions)
@@ -1075,6 +1112,7 @@ Scan-to-mesh error (mm, face crop, truth points to the mesh; <code>mitsuface eva
 {log['peak_rss_mib']} MiB. Final mesh: {v['flipped_triangles']} flipped triangles (vs the start),
 {v['new_self_intersecting_pairs']} new self-intersecting triangle pairs
 ({v['self_intersecting_pairs']} in all, {v['self_intersecting_pairs_start']} already in the start mesh).</p>
+{_cameras_html(cameras)}
 <h2>Error maps (per truth vertex, 0–3 mm)</h2>
 <p>Before (start: template fitted to the landmarks)</p><img src="{maps.get('before', '')}">
 <p>After (final mesh)</p><img src="{maps.get('after', '')}">

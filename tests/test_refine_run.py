@@ -246,6 +246,15 @@ def test_report_has_error_maps_and_numbers(run, tmp_path):
         img = cv2.imread(str(tmp_path / name))
         assert img is not None and img.std() > 5 and name in html
     assert json.loads((tmp_path / "report.json").read_text())["validity"] == n["validity"]
+    # camera table: aligned and final cameras of both views, the numbers of evaluate --run
+    from mitsuface.evaluate import evaluate_run
+    ev = evaluate_run(out, subj / "truth")
+    cams = {(r["cameras"], r["view"]): r for r in n["cameras"]}
+    assert set(cams) == {(c, v) for c in ("aligned", "final") for v in ("front", "left45")}
+    for v in ("front", "left45"):
+        assert cams["final", v]["rotation_deg"] == round(ev["refined"]["views"][v]["rotation_error_deg"], 3)
+        assert cams["aligned", v]["centre_mm"] == round(ev["views"][v]["position_error_mm"], 2)
+        assert f"<td>{cams['final', v]['centre_mm_head']}</td>" in html
 
 
 def test_camera_refinement_saves_the_cameras_and_the_next_outer_starts_from_them(run, tmp_path):
