@@ -449,6 +449,46 @@ def label_edge_band(seg: np.ndarray, covered: np.ndarray, radius_px: float) -> n
     return ndimage.distance_transform_edt(~on_head_bg) <= radius_px
 
 
+#: :func:`contour_normal_flow`: Gaussian σ (px) of the signed distance whose gradient gives the
+#: contour normal (smooths the pixel staircase of the rasterized silhouette).
+CONTOUR_NORMAL_SIGMA_PX = 1.5
+#: [run] sem_flow: the flow L_sem pulls its samples by — "full" f, or "normal" (its component
+#: along the occluding contour's normal, :func:`contour_normal_flow`).
+SEM_FLOWS = ("full", "normal")
+
+
+def contour_normal_flow(flow: np.ndarray, seg_render: np.ndarray,
+                        sigma_px: float = CONTOUR_NORMAL_SIGMA_PX) -> np.ndarray:
+    """f projected on the image normal n of the render's occluding contour: (f·n) n, (H, W, 2)
+    float32 px.
+
+    flow: (H, W, 2) px, ``compute_flow(seg_photo, seg_render)``; seg_render: (H, W) int
+    Seg(I^{S,k}) (0 = background). n is the normalised gradient of the silhouette's signed
+    distance (outside positive), blurred by ``sigma_px``; it is meaningful within a few px of
+    the face/background boundary, where L_sem's "contour" samples lie (:func:`sem_mask`).
+    Why: a silhouette only fixes where its boundary lies across it; along the boundary the
+    label flow is whatever its smoothness carries in from elsewhere (the chin and hairline label
+    edges), and pulling contour samples along it slides the surface for nothing. Measured on
+    the preset's runs of seeds 73–75 (outer iteration 1, front / ±45°, contour samples): median
+    |normal| 0.28–0.83 px against |tangential| 0.45–3.39 px.
+    """
+    import cv2
+    f = np.asarray(flow, np.float32)
+    seg = np.asarray(seg_render)
+    if f.ndim != 3 or f.shape[2] != 2 or f.shape[:2] != seg.shape:
+        raise ValueError(f"contour_normal_flow(): flow {f.shape} and seg_render {seg.shape} "
+                         f"must be (H, W, 2) and (H, W)")
+    fg = (seg > 0).astype(np.uint8)
+    sd = (cv2.distanceTransform(1 - fg, cv2.DIST_L2, 5)
+          - cv2.distanceTransform(fg, cv2.DIST_L2, 5)).astype(np.float32)
+    if sigma_px > 0:
+        sd = cv2.GaussianBlur(sd, (0, 0), sigma_px)
+    n = np.dstack([cv2.Sobel(sd, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(sd, cv2.CV_32F, 0, 1, ksize=3)])
+    norm = np.linalg.norm(n, axis=2, keepdims=True)
+    n = np.where(norm > 1e-6, n / np.maximum(norm, 1e-6), 0.0)
+    return (np.sum(f * n, axis=2, keepdims=True) * n).astype(np.float32)
+
+
 def sem_targets(samples: SemSamples, flow: np.ndarray) -> np.ndarray:
     """Target pixels x_j + f(x_j) (J, 2) float64 of L_sem, f from ``compute_flow(seg_photo,
     seg_render_k)`` (H, W, 2) px on the render grid (sign: module docstring)."""

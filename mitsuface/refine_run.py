@@ -70,7 +70,9 @@ class RefineConfig:
     does not sample (:func:`~mitsuface.refine_geometry.sem_mask`; the band and the exclusion are
     recomputed on v^k in every outer iteration); sem_edges: the Seg(I^{S,k}) boundaries L_sem
     samples near — "all", "no_label" (not the chin/neck and hairline label edges) or "contour"
-    (only the occluding contour; :func:`~mitsuface.refine_geometry.sem_mask`); xview_exclude:
+    (only the occluding contour; :func:`~mitsuface.refine_geometry.sem_mask`); sem_flow: the flow
+    L_sem pulls its samples by, "full" or "normal" (only its component across the occluding
+    contour, :func:`~mitsuface.refine_geometry.contour_normal_flow`); xview_exclude:
     template region names whose faces L_xview does not sample in the refinement (the bundle
     adjustment still uses them; ``["ears"]`` measured on seeds 37, 43, 44: the ears of seed 43
     1.53 → 1.23 mm, still not below the landmark-fitted start, seed 37's ears and seed 44's
@@ -146,6 +148,7 @@ class RefineConfig:
     sem_band_px: float = 0.0
     sem_exclude: tuple = ()
     sem_edges: str = "all"
+    sem_flow: str = "full"
     xview_exclude: tuple = ()
     stiff_regions: tuple = ()
     stiff_factor: float = 10.0
@@ -181,6 +184,7 @@ _TABLES = {
     "run": {"outer": int, "iters": int, "size": int, "spp": int, "texture_size": int,
             "views": list, "front": str, "seed": int, "template": str, "render_spp": int,
             "sem_band_px": float, "sem_exclude": list, "xview_exclude": list, "sem_edges": str,
+            "sem_flow": str,
             "stiff_regions": list, "stiff_factor": float,
             "xview_pairs": list, "xview_pnp": bool, "xview_bundle": bool, "xview_rebundle": bool,
             "xview_regauge": str, "xview_bundle_size": int, "xview_bundle_rounds": int,
@@ -282,6 +286,12 @@ def _check_config(c: RefineConfig, path) -> None:
     from mitsuface.refine_geometry import SEM_EDGES
     if c.sem_edges not in SEM_EDGES:
         raise InputError(f"{where}: sem_edges must be one of {', '.join(SEM_EDGES)}, got {c.sem_edges!r}")
+    from mitsuface.refine_geometry import SEM_FLOWS
+    if c.sem_flow not in SEM_FLOWS:
+        raise InputError(f"{where}: sem_flow must be one of {', '.join(SEM_FLOWS)}, got {c.sem_flow!r}")
+    if c.sem_flow == "normal" and c.sem_edges != "contour":
+        raise InputError(f"{where}: sem_flow = \"normal\" needs sem_edges = \"contour\" (the normal "
+                         f"is the occluding contour's), got sem_edges = {c.sem_edges!r}")
     from mitsuface.cross_view import FLOW_SETTINGS
     from mitsuface.xview_bundle import REGAUGE_MODES
     if c.xview_regauge not in REGAUGE_MODES:
@@ -737,7 +747,7 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
     from tqdm import tqdm
     from mitsuface.mesh_validity import self_intersecting_pairs, validity_report
     from mitsuface.pipeline import align_capture
-    from mitsuface.refine_geometry import RefineView, refine_views, sem_mask
+    from mitsuface.refine_geometry import RefineView, contour_normal_flow, refine_views, sem_mask
     from mitsuface.template import load_template
     from mitsuface.imageio import load_image, save_exr
     cfg = config if isinstance(config, RefineConfig) else load_config(config)
@@ -886,6 +896,8 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
                     seg_k = cv2.imread(str(prep / f"{v}_seg_render.png"), cv2.IMREAD_UNCHANGED)
                     seg_r = sem_mask(t, mesh, cam, seg_k, cfg.sem_band_px, cfg.sem_exclude,
                                      cfg.sem_edges)
+                    if cfg.sem_flow == "normal":  # [run] sem_flow
+                        flow = contour_normal_flow(flow, seg_k)
                 rviews.append(RefineView(textures[v], cam, img, seg > 0, flow=flow, sem_mask=seg_r))
                 small[v] = (img, cam, seg > 0)
             xview_info = None

@@ -512,6 +512,36 @@ def test_inner_edge_band():
     assert not inner_edge_band(np.ones((5, 5), np.int32), 2.0).any()
 
 
+def test_contour_normal_flow_keeps_only_the_motion_across_the_silhouette():
+    """A disc silhouette (radius 30 px) and three flows at its boundary band: a radial one (an
+    expansion: across the contour) is kept, a tangential one (a rotation: along it) is removed,
+    and a translation (a, b) becomes ((a, b)·n) n with n the outward normal (cos θ, sin θ);
+    errors, 95th percentile over the band, within 10 % of the flow's size."""
+    from mitsuface.refine_geometry import contour_normal_flow
+    H = W = 96
+    yy, xx = np.mgrid[0:H, 0:W].astype(np.float64)
+    dx, dy = xx - 47.5, yy - 47.5
+    r = np.hypot(dx, dy)
+    seg = (r < 30).astype(np.int32) * 3
+    band = (r > 27.5) & (r < 30)                      # inside, within ~2 px of the contour
+    n = np.dstack([dx / r, dy / r])
+    radial = (1.5 * n).astype(np.float32)
+    tangential = (1.5 * np.dstack([-n[..., 1], n[..., 0]])).astype(np.float32)
+    shift = np.zeros((H, W, 2), np.float32)
+    shift[..., 0], shift[..., 1] = 2.0, -1.0
+    out = contour_normal_flow(radial, seg)
+    assert np.median(np.linalg.norm(out[band] - radial[band], axis=1)) < 0.05
+    assert np.percentile(np.linalg.norm(out[band] - radial[band], axis=1), 95) < 0.15
+    out = contour_normal_flow(tangential, seg)
+    assert np.percentile(np.linalg.norm(out[band], axis=1), 95) < 0.15   # of 1.5 px
+    out = contour_normal_flow(shift, seg)
+    want = np.sum(shift * n, axis=2, keepdims=True) * n
+    # 95 % within 10 % of |(a, b)| (the normal of a rasterized disc is a few degrees off)
+    assert np.percentile(np.linalg.norm(out[band] - want[band], axis=1), 95) < 0.1 * np.hypot(2.0, 1.0)
+    with pytest.raises(ValueError, match="contour_normal_flow"):
+        contour_normal_flow(shift[:10], seg)
+
+
 
 # ------------------------------------------------------------------------------ joint camera refinement
 def _rigid_offset_q(cam, deg=(0.6, -0.9, 0.4), mm=(3.0, -2.0, 6.0)):
