@@ -995,7 +995,8 @@ def last_refined(run_dir) -> tuple | None:
 
 def evaluate_refined_cameras(run_dir, truth_dir) -> dict:
     """Pose errors of a refine run's final cameras ``RUN/refine_k/cameras/<view>.json`` (k the
-    last finished refinement, §4.4: re-aligned and refined jointly with the geometry) against
+    last finished refinement; §4.4: the cameras that outer iteration refined the geometry with —
+    re-solved by the bundle adjustment, and moved jointly when ``camera_lr`` > 0) against
     ``truth_dir/views.json``, raw and relative to the head they were refined with
     (``*_head_aligned``: moved into the truth frame by :func:`mesh_gauge` of ``refine_k/mesh.ply``
     onto the truth mesh; same topology only). Same keys as :func:`evaluate_run`'s views, plus
@@ -1006,6 +1007,8 @@ def evaluate_refined_cameras(run_dir, truth_dir) -> dict:
     if last is None:
         raise InputError(f"{run_dir}: no finished refine_k stage in stages.json")
     k, folder = last
+    if not (truth_dir / "views.json").is_file():
+        raise InputError(f"{truth_dir / 'views.json'}: required truth file is missing")
     truth = json.loads((truth_dir / "views.json").read_text())
     gauge = None
     if (folder / "mesh.ply").is_file() and (truth_dir / "mesh.ply").is_file():
