@@ -876,18 +876,11 @@ def evaluate_run(run_dir, truth_dir) -> dict:
         if view.endswith(".info") or view not in truth:
             continue
         est, tc = Camera.from_json(pf.read_text()), Camera.from_json(truth[view]["camera"])
-        d_deg, d_mm, t_mm = pose_errors(est, tc)
-        rec = {"rotation_error_deg": round(d_deg, 4), "position_error_mm": round(d_mm, 3),
-               "translation_error_mm": round(t_mm, 3),
-               "head_yaw_truth_deg": round(float(truth[view]["head_yaw_deg"]), 3)}
+        rec = pose_record(est, tc, gauge)
+        rec["head_yaw_truth_deg"] = round(float(truth[view]["head_yaw_deg"]), 3)
         if gauge is not None:
             g = gauge_camera(est, gauge["R"], gauge["t"])
-            ga_deg, ga_mm, ga_t_mm = pose_errors(g, tc)
-            rec.update({"rotation_error_deg_head_aligned": round(ga_deg, 4),
-                        "position_error_mm_head_aligned": round(ga_mm, 3),
-                        "translation_error_mm_head_aligned": round(ga_t_mm, 3),
-                        "translation_error_xyz_mm_head_aligned":
-                            [round(float(x), 3) for x in (g.t - tc.t) * 1e3]})
+            rec["translation_error_xyz_mm_head_aligned"] = [round(float(x), 3) for x in (g.t - tc.t) * 1e3]
         sp, tl = run_dir / "segmentation" / f"{view}_photo.png", truth_dir / f"labels_{view}.png"
         if seg is not None and regions is not None and sp.is_file() and tl.is_file():
             names = [regions[str(i)] for i in range(len(regions) - 1)]
@@ -927,6 +920,22 @@ def pose_errors(est, truth) -> tuple:
     from mitsuface.align_rigid import pose_change
     deg, mm = pose_change(est, truth)
     return deg, mm, float(np.linalg.norm(est.t - truth.t) * 1e3)
+
+
+def pose_record(est, truth, gauge=None) -> dict:
+    """{rotation_error_deg, position_error_mm, translation_error_mm} of camera ``est`` against
+    ``truth`` (:func:`pose_errors`, rounded) and, with a ``gauge`` ({"R", "t"}: :func:`head_gauge`
+    or :func:`mesh_gauge`), the same three ``*_head_aligned`` of ``est`` moved by it
+    (:func:`gauge_camera`)."""
+    d_deg, d_mm, t_mm = pose_errors(est, truth)
+    rec = {"rotation_error_deg": round(d_deg, 4), "position_error_mm": round(d_mm, 3),
+           "translation_error_mm": round(t_mm, 3)}
+    if gauge is not None:
+        ga_deg, ga_mm, ga_t_mm = pose_errors(gauge_camera(est, gauge["R"], gauge["t"]), truth)
+        rec.update({"rotation_error_deg_head_aligned": round(ga_deg, 4),
+                    "position_error_mm_head_aligned": round(ga_mm, 3),
+                    "translation_error_mm_head_aligned": round(ga_t_mm, 3)})
+    return rec
 
 
 def gauge_camera(camera, R, t):
@@ -1019,15 +1028,7 @@ def evaluate_refined_cameras(run_dir, truth_dir) -> dict:
         if pf.stem not in truth:
             continue
         est, tc = Camera.from_json(pf.read_text()), Camera.from_json(truth[pf.stem]["camera"])
-        d_deg, d_mm, t_mm = pose_errors(est, tc)
-        rec = {"rotation_error_deg": round(d_deg, 4), "position_error_mm": round(d_mm, 3),
-               "translation_error_mm": round(t_mm, 3)}
-        if gauge is not None:
-            ga_deg, ga_mm, ga_t_mm = pose_errors(gauge_camera(est, gauge["R"], gauge["t"]), tc)
-            rec.update({"rotation_error_deg_head_aligned": round(ga_deg, 4),
-                        "position_error_mm_head_aligned": round(ga_mm, 3),
-                        "translation_error_mm_head_aligned": round(ga_t_mm, 3)})
-        out[pf.stem] = rec
+        out[pf.stem] = pose_record(est, tc, gauge)
     if not out:
         raise InputError(f"{folder / 'cameras'}: no camera of a truth view")
     med = {key: float(np.median([r[key] for r in out.values()])) for key in next(iter(out.values()))}

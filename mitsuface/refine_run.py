@@ -283,10 +283,9 @@ def _check_config(c: RefineConfig, path) -> None:
         raise InputError(f"{where}: xview_pairs must be \"src->dst\" pairs of views, got {bad}")
     if c.front not in c.views:
         raise InputError(f"{where}: front view '{c.front}' is not in views {list(c.views)}")
-    from mitsuface.refine_geometry import SEM_EDGES
+    from mitsuface.refine_geometry import SEM_EDGES, SEM_FLOWS
     if c.sem_edges not in SEM_EDGES:
         raise InputError(f"{where}: sem_edges must be one of {', '.join(SEM_EDGES)}, got {c.sem_edges!r}")
-    from mitsuface.refine_geometry import SEM_FLOWS
     if c.sem_flow not in SEM_FLOWS:
         raise InputError(f"{where}: sem_flow must be one of {', '.join(SEM_FLOWS)}, got {c.sem_flow!r}")
     if c.sem_flow == "normal" and c.sem_edges != "contour":
