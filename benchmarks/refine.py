@@ -229,6 +229,9 @@ def summarize(runs: list) -> dict:
                      **({"regions_not_below_landmark_fitted": worse_lf} if lf else {}),
                      "flipped_triangles_max": max(r["validity"]["flipped_triangles"] for r in rs),
                      "new_self_intersecting_pairs_max": max(r["validity"]["new_self_intersecting_pairs"] for r in rs),
+                     **({"self_intersecting_pairs_within_parts_max": max(
+                         r["validity"]["self_intersecting_pairs_within_parts"] for r in rs)}
+                        if all("self_intersecting_pairs_within_parts" in r["validity"] for r in rs) else {}),
                      "s_per_iter_median": round(float(np.median([r["s_per_iter_median"] for r in rs])), 3),
                      "seconds_total_median": round(float(np.median([r["seconds_total"] for r in rs])), 1),
                      "peak_rss_mib_max": max(r["peak_rss_mib"] for r in rs)}

@@ -197,7 +197,8 @@ def cmd_refine(args) -> int:
     print(f"refined {args.capture} into {args.out}: {s['outer']} outer iteration(s), views "
           f"{', '.join(s['views'])}; {s['s_per_iter_median']} s/iteration, peak {s['peak_rss_mib']} MiB; "
           f"{v['flipped_triangles']} flipped triangles, {v['new_self_intersecting_pairs']} new "
-          f"self-intersecting pairs; final mesh {args.out}/{s['final_mesh']}")
+          f"self-intersecting pairs, {v.get('self_intersecting_pairs_within_parts', '?')} within one "
+          f"part (a surface crossing itself); final mesh {args.out}/{s['final_mesh']}")
     return 0
 
 

@@ -8,6 +8,12 @@ every pair of selected faces that does not share a vertex and whose bounding box
 tested exactly (an edge of one triangle crosses the other, Möller–Trumbore on segments). Coplanar
 overlaps are not counted. The template itself has intersecting parts (eyeballs in the lids,
 teeth), so what matters is the pairs *new* against the start mesh (:func:`validity_report`).
+
+A *part* is a connected component of the mesh (faces joined through shared vertices): the
+MakeHuman template has six — skin, tongue, two eyeballs, two rows of teeth. A pair of crossing
+triangles is a *self*-intersection of a surface when both lie in the same part; a pair from two
+parts is where one separate object pokes into another (the template at rest has 894 such pairs,
+skin against eyeballs and teeth, and none within a part). :func:`validity_report` counts both.
 """
 from __future__ import annotations
 
@@ -105,14 +111,41 @@ def new_pairs(pairs: np.ndarray, start_pairs: np.ndarray) -> np.ndarray:
     return np.asarray(keep, np.int64).reshape(-1, 2)
 
 
+def face_parts(faces: np.ndarray, n_vertices: int) -> np.ndarray:
+    """(F,) int64 part label per face: the connected component (through shared vertices) it lies
+    in, numbered 0.. by scipy's ``connected_components``. faces: (F, 3) int vertex indices."""
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+    f = np.asarray(faces, np.int64).reshape(-1, 3)
+    adj = sp.coo_matrix((np.ones(f.size), (f.ravel(), np.roll(f, 1, axis=1).ravel())),
+                        shape=(int(n_vertices), int(n_vertices)))
+    return connected_components(adj, directed=False)[1].astype(np.int64)[f[:, 0]]
+
+
+def within_part(pairs: np.ndarray, parts: np.ndarray) -> np.ndarray:
+    """(P,) bool: the face pair (P, 2) lies in one part (``parts``: :func:`face_parts`)."""
+    p = np.asarray(pairs, np.int64).reshape(-1, 2)
+    return parts[p[:, 0]] == parts[p[:, 1]]
+
+
 def validity_report(mesh: Mesh, start: Mesh, start_pairs: np.ndarray | None = None) -> dict:
     """Counts for the log: flipped triangles vs ``start`` (v⁰), self-intersecting pairs of
-    ``mesh`` and of ``start`` and the pairs that are new (in ``mesh`` but not in ``start``)."""
+    ``mesh`` and of ``start`` and the pairs that are new (in ``mesh`` but not in ``start``), each
+    also split into pairs within one part (a surface crossing itself) and between two parts
+    (module docstring)."""
     pairs = self_intersecting_pairs(mesh)
     p0 = self_intersecting_pairs(start) if start_pairs is None else np.asarray(start_pairs)
     new = new_pairs(pairs, p0)
+    parts = face_parts(mesh.faces, mesh.n_vertices)
+    w, w0, wn = within_part(pairs, parts), within_part(p0, parts), within_part(new, parts)
     return {"flipped_triangles": int(len(flipped_triangles(mesh, start))),
             "self_intersecting_pairs": int(len(pairs)),
             "self_intersecting_pairs_start": int(len(p0)),
             "new_self_intersecting_pairs": int(len(new)),
+            "parts": int(parts.max() + 1) if len(parts) else 0,
+            "self_intersecting_pairs_within_parts": int(w.sum()),
+            "self_intersecting_pairs_within_parts_start": int(w0.sum()),
+            "new_self_intersecting_pairs_within_parts": int(wn.sum()),
+            "pairs_between_parts": int((~w).sum()),
+            "pairs_between_parts_start": int((~w0).sum()),
             "faces": int(mesh.n_faces)}

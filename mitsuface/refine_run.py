@@ -1122,7 +1122,9 @@ Scan-to-mesh error (mm, face crop, truth points to the mesh; <code>mitsuface eva
 {log['s_per_iter_median']} s per iteration (median), {log['seconds_total']} s in all, peak memory
 {log['peak_rss_mib']} MiB. Final mesh: {v['flipped_triangles']} flipped triangles (vs the start),
 {v['new_self_intersecting_pairs']} new self-intersecting triangle pairs
-({v['self_intersecting_pairs']} in all, {v['self_intersecting_pairs_start']} already in the start mesh).</p>
+({v['self_intersecting_pairs']} in all, {v['self_intersecting_pairs_start']} already in the start mesh);
+{v.get('self_intersecting_pairs_within_parts', '?')} of them within one part (a surface crossing itself),
+{v.get('pairs_between_parts', '?')} between separate parts ({v.get('parts', '?')} parts: skin, eyeballs, teeth, tongue).</p>
 {_cameras_html(cameras)}
 <h2>Error maps (per truth vertex, 0–3 mm)</h2>
 <p>Before (start: template fitted to the landmarks)</p><img src="{maps.get('before', '')}">

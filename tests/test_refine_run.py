@@ -233,6 +233,26 @@ def test_self_intersection_counter():
     rep = validity_report(m, apart)
     assert rep["self_intersecting_pairs"] == 1 and rep["new_self_intersecting_pairs"] == 1
     assert rep["self_intersecting_pairs_start"] == 0
+    # the two triangles share no vertex: two parts, so the pair is between parts, not within one
+    assert rep["parts"] == 2 and rep["pairs_between_parts"] == 1
+    assert rep["self_intersecting_pairs_within_parts"] == 0
+
+
+def test_a_surface_crossing_itself_counts_within_its_part():
+    # one connected strip: triangle 0 in z = 0, a bridge triangle 1 joined to it by vertex 2, and
+    # triangle 2 joined to the bridge by vertex 4 that pierces triangle 0 vertically
+    v = np.array([[0, 0, 0], [2, 0, 0], [0, 2, 0],        # 0 1 2: flat
+                  [0, 3, 1],                              # 3: bridge
+                  [0.5, 0.5, 1], [0.6, 0.5, -1], [0.5, 0.7, -1]], np.float32)
+    f = np.array([[0, 1, 2], [2, 3, 4], [4, 5, 6]], np.int32)
+    m = Mesh(v, f, np.zeros((1, 2), np.float32), np.zeros_like(f))
+    pairs = self_intersecting_pairs(m)
+    assert pairs.tolist() == [[0, 2]]
+    flat = m.with_vertices(v * np.array([1, 1, 0], np.float32) + np.array([[0, 0, 0]] * 4 + [[0, 0, 5]] * 3, np.float32))
+    rep = validity_report(m, flat)
+    assert rep["parts"] == 1
+    assert rep["self_intersecting_pairs_within_parts"] == 1 and rep["pairs_between_parts"] == 0
+    assert rep["new_self_intersecting_pairs_within_parts"] == 1
 
 
 def test_report_has_error_maps_and_numbers(run, tmp_path):
