@@ -133,6 +133,15 @@ def cmd_evaluate(args) -> int:
                              f"{r['translation_error_mm_head_aligned']:.1f} mm, "
                              f"{r['position_error_mm_head_aligned']:.1f} mm")
                 print(line)
+            bb = run.get("before_bundle")
+            if bb is not None:
+                for v, r in bb["views"].items():
+                    line = (f"{v} before the bundle adjustment: rotation {r['rotation_error_deg']:.2f} deg, "
+                            f"translation {r['translation_error_mm']:.1f} mm")
+                    if "translation_error_mm_head_aligned" in r:
+                        line += (f"; relative to the fitted head {r['rotation_error_deg_head_aligned']:.2f} deg, "
+                                 f"{r['translation_error_mm_head_aligned']:.1f} mm")
+                    print(line)
             ref = run.get("refined")
             if ref is not None:
                 for v, r in ref["views"].items():
@@ -167,7 +176,8 @@ def cmd_align(args) -> int:
     if args.max_size is not None and args.max_size < 0:
         raise InputError(f"--max-size {args.max_size}: expected a size in px (0: no limit)")
     s = align_capture(args.capture, args.out, template=args.template, iters=args.iters,
-                      refine=args.refine, dense=not args.no_dense, max_size=args.max_size)
+                      refine=args.refine, dense=not args.no_dense, max_size=args.max_size,
+                      bundle=not args.no_bundle)
     print(f"aligned {len(s['views'])} view(s) ({', '.join(s['views'])}) into {args.out}")
     return 0
 
@@ -348,6 +358,9 @@ def build_parser() -> argparse.ArgumentParser:
     al.add_argument("--no-dense", action="store_true",
                     help="skip the landmark-free region alignment after the joint landmark fit "
                          "(2-3x faster, less accurate at 45 deg; README: alignment)")
+    al.add_argument("--no-bundle", action="store_true",
+                    help="keep the landmark poses: skip the cross-view bundle adjustment of the "
+                         "front and +-45 deg cameras at the end (README: alignment)")
     from mitsuface.pipeline import MAX_PHOTO_SIZE
     al.add_argument("--max-size", type=int, default=MAX_PHOTO_SIZE,
                     help=f"align photos larger than this (px, longer side; default {MAX_PHOTO_SIZE}, "

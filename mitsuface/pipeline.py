@@ -197,6 +197,85 @@ _PROFILE_YAW = {"left90": 90.0, "right90": -90.0}
 #: pose was within 10.4° of the front PnP pose turned by ±45°.
 PROFILE_PLAUSIBLE_DEG = 20.0
 
+#: Views whose cameras :func:`bundle_aligned` re-solves together at the end of
+#: :func:`align_capture` (front and ±45°; the profiles keep their own poses: their cameras are
+#: the least accurate and their cross-view flow to ±45° the least reliable), and the settings of
+#: that bundle adjustment (:class:`mitsuface.refine_run.RefineConfig` fields): those of the
+#: start bundle of ``scenes/refine_xview.toml``, so a refine run with that preset reuses it.
+ALIGN_BUNDLE_VIEWS = ("front", "left45", "right45")
+#: :func:`bundle_aligned` runs on photos of at least this long side (px). Measured at 1024 px
+#: (three views, seeds 72–81: README); on the 320-px two-view test capture it made the relative
+#: pose of the two cameras worse (2.0 → 2.9°), so smaller photos keep their landmark poses.
+ALIGN_BUNDLE_MIN_PX = 1024
+ALIGN_BUNDLE = {"size": 512, "texture_size": 1024, "xview_bundle_size": 1024,
+                "xview_bundle_rounds": 4, "xview_regauge": "robust"}
+
+
+def bundle_aligned(out: Path, capture: Path, t, views, progress: bool = True,
+                   min_px: int = ALIGN_BUNDLE_MIN_PX) -> dict:
+    """Cross-view bundle adjustment of the aligned cameras of :data:`ALIGN_BUNDLE_VIEWS`
+    (:func:`mitsuface.refine_run.settle_cameras` with :data:`ALIGN_BUNDLE`: the cross-view flow
+    of each photo's projected texture onto the other views on the fitted head of ``out``
+    (:func:`mitsuface.project_photons.fitted_head`, metric scale included, as a refine run reads it),
+    repeated rounds, the set re-gauged onto the landmark-aligned cameras, a disagreeing one left
+    out of the re-gauge). The landmark alignment gives each view its own error; the bundle makes
+    them agree with each other (README: alignment, "Bundle adjustment in the alignment").
+
+    Keeps the landmark poses in ``out/poses_landmarks/<view>.json``, writes the bundled ones to
+    ``out/poses/<view>.json``, re-renders ``segmentation/<view>_render.png`` and the overlay with
+    them and writes ``out/bundle.json`` last (resumable: a run without it starts again from
+    ``poses_landmarks``). Returns the bundle info, or ``{"skipped": why}`` when fewer than two of
+    those views (or no front view) were aligned from landmarks, or a photo's long side is under
+    ``min_px`` (:data:`ALIGN_BUNDLE_MIN_PX`)."""
+    import shutil
+    from dataclasses import replace
+    from mitsuface.camera import Camera
+    from mitsuface.imageio import save_png_srgb8
+    from mitsuface.render import raycast
+    from mitsuface.project_photons import fitted_head
+    from mitsuface.refine_run import RefineConfig, _load_photos, settle_cameras
+    if (out / "bundle.json").is_file():
+        return json.loads((out / "bundle.json").read_text())
+    bviews = [v for v in ALIGN_BUNDLE_VIEWS if v in views
+              and json.loads((out / "poses" / f"{v}.info.json").read_text()).get("source") == "landmarks"]
+    if "front" not in bviews or len(bviews) < 2:
+        return {"skipped": f"{len(bviews)} of {', '.join(ALIGN_BUNDLE_VIEWS)} aligned from landmarks"
+                           + ("" if "front" in bviews else ", no front view")}
+    sizes = {}
+    for v in bviews:
+        c = Camera.from_json((out / "poses" / f"{v}.json").read_text())
+        sizes[v] = max(c.width, c.height)
+    if min(sizes.values()) < min_px:
+        return {"skipped": f"photos of {min(sizes.values())} px, under {min_px} px"}
+    (out / "poses_landmarks").mkdir(exist_ok=True)
+    for v in bviews:
+        kept = out / "poses_landmarks" / f"{v}.json"
+        if not kept.is_file():
+            shutil.copyfile(out / "poses" / f"{v}.json", kept.with_suffix(".tmp"))
+            os.replace(kept.with_suffix(".tmp"), kept)
+    cams = {v: Camera.from_json((out / "poses_landmarks" / f"{v}.json").read_text()) for v in bviews}
+    photos = _load_photos(out, capture, bviews)
+    mesh = fitted_head(out, t)
+    cfg = replace(RefineConfig(), views=list(bviews), front="front", **ALIGN_BUNDLE)
+    new, info = settle_cameras(mesh, bviews, cams, photos, cfg, progress, 0)
+    seg = _segment_module()
+    from mitsuface.align_rigid import pose_change
+    for v in bviews:
+        cam = new[v]
+        if seg is not None:
+            from mitsuface.synth import label_map
+            _write_png_atomic(out / "segmentation" / f"{v}_render.png",
+                              seg.truth_to_seg(label_map(t, mesh, cam), t.region_names))
+        lm = photos[v].landmarks
+        save_png_srgb8(out / "overlay" / f"{v}.png",
+                       _overlay(photos[v].rgb8, lm, raycast(mesh, cam)["mask"]))
+        _write_json_atomic(out / "poses" / f"{v}.json", json.loads(cam.to_json()))
+    change = {v: dict(zip(("rotation_deg", "centre_mm"), (round(x, 4) for x in pose_change(new[v], cams[v]))))
+              for v in bviews}
+    info = {**info, "bundled_views": bviews, "settings": dict(ALIGN_BUNDLE), "change_from_landmarks": change}
+    _write_json_atomic(out / "bundle.json", info)
+    return json.loads((out / "bundle.json").read_text())
+
 
 def implausible_profile(view: str, camera, front_camera, max_deg: float = PROFILE_PLAUSIBLE_DEG):
     """The angle (degrees) between a profile view's ``camera`` and ``front_camera`` turned by the
@@ -461,7 +540,7 @@ def _align_dense(seg, t, w, views, rounds):
 
 
 def align_capture(capture, out, template="makehuman", iters=0, refine="none", progress=True,
-                  dense=True, max_size: int | None = MAX_PHOTO_SIZE) -> dict:
+                  dense=True, max_size: int | None = MAX_PHOTO_SIZE, bundle: bool = True) -> dict:
     """§4.1 rigid alignment of every photo of a capture, then SH lighting over all views.
 
     Per view: MediaPipe landmarks and :func:`~mitsuface.align_rigid.initial_pose` (PnP on the
@@ -492,7 +571,10 @@ def align_capture(capture, out, template="makehuman", iters=0, refine="none", pr
     second images (``<view>_stereo.*`` and ``cameras.json`` ``"stereo": {"baseline_m": B}``),
     :func:`_metric_scale` gives the head and the cameras their metric scale
     (:mod:`mitsuface.metric_scale`; ``identity.json`` ``"scale"``, ``metric_scale.json``).
-    Photos larger than ``max_size`` px (longer side; None or 0: any size) are aligned from the
+    Then, with ``bundle`` (default) and photos of at least :data:`ALIGN_BUNDLE_MIN_PX`,
+    :func:`bundle_aligned` re-solves the front and ±45° cameras together by bundle adjustment on
+    the cross-view flow (``poses_landmarks/`` keeps the poses before it, ``bundle.json`` its log;
+    ``summary.json`` ``"bundle"`` says what it did or why it was skipped). Photos larger than ``max_size`` px (longer side; None or 0: any size) are aligned from the
     downscaled copy :func:`downscale_capture` writes to ``out/capture/``; every later stage
     (``surrogate``, ``refine``) reads the photo named in ``poses/<view>.info.json``, that copy.
 
@@ -662,6 +744,9 @@ def align_capture(capture, out, template="makehuman", iters=0, refine="none", pr
         if ident.get("scale"):
             mesh = mesh.with_vertices((float(ident["scale"]) * mesh.vertices).astype(np.float32))
 
+    # 5. Cross-view bundle adjustment of the front and ±45° cameras on that head.
+    bundle = bundle_aligned(out, capture, t, sorted(views), progress) if bundle else {"skipped": "off"}
+
     if not (out / "lighting.json").is_file():
         light_views = []
         for view, rec in views.items():
@@ -692,6 +777,8 @@ def align_capture(capture, out, template="makehuman", iters=0, refine="none", pr
                "stereo_depth_moved_mm": (json.loads((out / "metric_scale.json").read_text())
                                          .get("own_depth_moved_mm")
                                          if (out / "metric_scale.json").is_file() else None),
+               "bundle": bundle if "skipped" in bundle else {
+                   "views": bundle["bundled_views"], "change_from_landmarks": bundle["change_from_landmarks"]},
                "seconds": round(time.time() - t0, 2)}
     _write_json_atomic(out / "summary.json", summary)
     return summary

@@ -671,6 +671,21 @@ def rebundle_cameras(mesh: Mesh, views, cams: dict, photos: dict, cfg, progress:
             for v in views}, info
 
 
+def aligned_bundle(align_dir: Path, views, cfg) -> dict | None:
+    """``align_dir/bundle.json`` (:func:`mitsuface.pipeline.bundle_aligned`) when ``mitsuface
+    align`` bundled exactly ``views`` with the settings this config's start bundle would use
+    (then its poses are that bundle's result and the refine run reuses them), else None."""
+    f = Path(align_dir) / "bundle.json"
+    if not f.is_file():
+        return None
+    info = json.loads(f.read_text())
+    base = RefineConfig()
+    same = (list(info.get("bundled_views", ())) == list(views)
+            and all(getattr(cfg, k) == v for k, v in info.get("settings", {}).items())
+            and cfg.xview_pairs == base.xview_pairs and cfg.xview_flow == base.xview_flow)
+    return info if same else None
+
+
 #: Rounds of :func:`settle_cameras` stop early once no camera turns by more than this (deg)
 #: from one round to the next.
 BUNDLE_SETTLE_DEG = 0.05
@@ -821,7 +836,11 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
         if not run.done("bundle"):
             t0 = time.perf_counter()
             part = run.partial("bundle")
-            new, info = settle_cameras(mesh0, views_all, cams, photos, cfg, progress, 0)
+            done = aligned_bundle(align_dir, views_all, cfg)
+            if done is not None:      # mitsuface align already bundled these views so
+                new, info = dict(cams), {**done, "reused": "align/bundle.json"}
+            else:
+                new, info = settle_cameras(mesh0, views_all, cams, photos, cfg, progress, 0)
             (part / "poses").mkdir()
             for v in views_all:
                 _json_atomic(part / "poses" / f"{v}.json", json.loads(new[v].to_json()))

@@ -101,6 +101,57 @@ def test_align_cli_writes_the_run(capture):
     assert again.returncode == 2 and "never overwritten" in again.stderr
 
 
+def test_bundle_adjustment_step_keeps_the_landmark_poses_and_resumes(capture, template, tmp_path):
+    """mitsuface align skips its cross-view bundle adjustment on these 320-px photos (under
+    ALIGN_BUNDLE_MIN_PX: there it made the two cameras' relative pose worse, 2.0 → 2.9°); run
+    on a copy of the run regardless, it keeps the landmark poses in poses_landmarks/, writes the
+    bundled ones to poses/, is not redone once bundle.json exists, and evaluate reports both.
+    (Its accuracy at 1024 px: benchmarks, README.)"""
+    import shutil
+    from mitsuface.pipeline import bundle_aligned
+    subj, run, _ = capture
+    assert "under 1024 px" in json.loads((run / "summary.json").read_text())["bundle"]["skipped"]
+    assert not (run / "poses_landmarks").exists()
+    work = tmp_path / "run"
+    shutil.copytree(run, work)
+    views = ["front", "left45"]
+    before = {v: (run / "poses" / f"{v}.json").read_text() for v in views}
+    info = bundle_aligned(work, subj / "capture", template, views, progress=False, min_px=0)
+    assert info["bundled_views"] == views and len(info["rounds"]) >= 2
+    for v in views:
+        assert (work / "poses_landmarks" / f"{v}.json").read_text() == before[v]
+        moved = pose_change(Camera.from_json((work / "poses" / f"{v}.json").read_text()),
+                            Camera.from_json(before[v]))
+        assert moved == pytest.approx((info["change_from_landmarks"][v]["rotation_deg"],
+                                       info["change_from_landmarks"][v]["centre_mm"]), abs=1e-3)
+    assert max(r["rotation_deg"] for r in info["change_from_landmarks"].values()) > 0.05
+    after = {v: (work / "poses" / f"{v}.json").read_text() for v in views}
+    assert bundle_aligned(work, subj / "capture", template, views, progress=False, min_px=0) == info
+    assert {v: (work / "poses" / f"{v}.json").read_text() for v in views} == after
+    from mitsuface.evaluate import evaluate_run
+    ev = evaluate_run(work, subj / "truth")
+    assert set(ev["before_bundle"]["views"]) == set(views)
+    assert ev["before_bundle"]["views"]["front"] != ev["views"]["front"]
+    res = subprocess.run([sys.executable, "-m", "mitsuface", "evaluate", "--run", str(work),
+                          "--truth", str(subj)], capture_output=True, text=True)
+    r = ev["before_bundle"]["views"]["left45"]
+    assert f"left45 before the bundle adjustment: rotation {r['rotation_error_deg']:.2f} deg" in res.stdout
+
+
+def test_a_refine_run_reuses_the_bundle_only_with_its_settings(tmp_path):
+    from dataclasses import replace
+    from mitsuface.pipeline import ALIGN_BUNDLE
+    from mitsuface.refine_run import RefineConfig, aligned_bundle
+    cfg = replace(RefineConfig(), **ALIGN_BUNDLE)
+    assert aligned_bundle(tmp_path, ["front", "left45"], cfg) is None        # no bundle.json
+    (tmp_path / "bundle.json").write_text(json.dumps(
+        {"bundled_views": ["front", "left45"], "settings": ALIGN_BUNDLE}))
+    assert aligned_bundle(tmp_path, ["front", "left45"], cfg)["bundled_views"] == ["front", "left45"]
+    assert aligned_bundle(tmp_path, ["front", "left45", "right45"], cfg) is None
+    assert aligned_bundle(tmp_path, ["front", "left45"], replace(cfg, xview_bundle_rounds=1)) is None
+    assert aligned_bundle(tmp_path, ["front", "left45"], replace(cfg, xview_pairs=("front->left45",))) is None
+
+
 def test_stereo_pairs_give_the_run_its_metric_scale(capture, template):
     from mitsuface.evaluate import align_rigid_landmarks, face_crop, load_mesh_file
     from mitsuface.metric_scale import scaled_camera
