@@ -5,7 +5,10 @@
 Each RUN is a refine run folder of a synthetic capture (``stages.json`` names the capture; its
 ``truth/`` is used). Per run and view, :func:`mitsuface.evaluate.evaluate_run`: the alignment's
 pose errors (``RUN/align``; raw and relative to the fitted head) and the final refined cameras'
-(``RUN/refine_k/cameras``; raw and relative to the refined head ``refine_k/mesh.ply``). The summary
+(``RUN/refine_k/cameras``; raw and relative to the refined head ``refine_k/mesh.ply``), and,
+for runs with a start bundle (``RUN/bundle/poses``), those cameras relative to the fitted head
+(``start_bundle``: what ``mitsuface align`` ends with since session 18) and, for the alignment
+and the start bundle, the worst relative rotation of two of front / ±45°. The summary
 gives, per view, the median over runs of rotation (deg), camera centre (mm) and translation (mm).
 No timing: this reads finished runs.
 """
@@ -31,16 +34,52 @@ def run_row(run: Path) -> dict:
     for src, views in (("align", r["views"]), ("refined", r["refined"]["views"])):
         for v, rec in views.items():
             row[src][v] = {k: rec[k] for k in rec if k.split("_head")[0] in KEYS}
+    if (run / "bundle" / "poses").is_dir():
+        # the start bundle: what `mitsuface align` now ends with (pipeline.bundle_aligned, the
+        # same computation); the other views keep their aligned poses
+        from mitsuface.camera import Camera
+        from mitsuface.evaluate import head_gauge, pose_record
+        truth = json.loads((cap / "truth" / "views.json").read_text())
+        gauge = head_gauge(run / "align", cap / "truth")
+        row["start_bundle"] = dict(row["align"])
+        for pf in sorted((run / "bundle" / "poses").glob("*.json")):
+            rec = pose_record(Camera.from_json(pf.read_text()),
+                              Camera.from_json(truth[pf.stem]["camera"]), gauge)
+            row["start_bundle"][pf.stem] = {k: rec[k] for k in rec if k.split("_head")[0] in KEYS}
+        row["pair_rotation_deg"] = {src: worst_pair(run / folder, truth) for src, folder in
+                                    (("align", "align/poses"), ("start_bundle", "bundle/poses"))}
     return row
+
+
+def worst_pair(folder: Path, truth: dict, views=("front", "left45", "right45")) -> float | None:
+    """Largest rotation error (deg) of one camera relative to another among ``views``
+    (R_b R_aᵀ against the truth's): how well the cameras agree, whatever the head."""
+    from mitsuface.camera import Camera
+    cams = {v: Camera.from_json((folder / f"{v}.json").read_text()) for v in views
+            if (folder / f"{v}.json").is_file()}
+    tr = {v: Camera.from_json(truth[v]["camera"]) for v in cams}
+    worst = None
+    for i, a in enumerate(cams):
+        for b in list(cams)[i + 1:]:
+            d = (cams[b].R @ cams[a].R.T) @ (tr[b].R @ tr[a].R.T).T
+            ang = float(np.degrees(np.arccos(np.clip((np.trace(d) - 1) / 2, -1.0, 1.0))))
+            worst = ang if worst is None else max(worst, ang)
+    return None if worst is None else round(worst, 4)
 
 
 def summarize(rows) -> dict:
     out = {}
-    for src in ("align", "refined"):
-        views = sorted({v for r in rows for v in r[src]})
+    for src in ("align", "start_bundle", "refined"):
+        if not any(src in r for r in rows):
+            continue
+        views = sorted({v for r in rows if src in r for v in r[src]})
         out[src] = {}
+        pairs = [r["pair_rotation_deg"][src] for r in rows if src in r.get("pair_rotation_deg", {})
+                 and r["pair_rotation_deg"][src] is not None]
+        if pairs:
+            out[src]["worst_pair_rotation_deg"] = round(float(np.median(pairs)), 3)
         for v in views:
-            recs = [r[src][v] for r in rows if v in r[src]]
+            recs = [r[src][v] for r in rows if src in r and v in r[src]]
             keys = [k for k in recs[0] if all(k in x for x in recs)]
             out[src][v] = {k: round(float(np.median([x[k] for x in recs])), 3) for k in keys}
             out[src][v]["n"] = len(recs)
@@ -61,7 +100,10 @@ def main(argv=None) -> int:
     tmp.replace(a.out)
     for src, views in res["median"].items():
         for v, m in views.items():
-            print(src, v, {k: m[k] for k in m if k != "n"}, "n =", m["n"])
+            if isinstance(m, dict):
+                print(src, v, {k: m[k] for k in m if k != "n"}, "n =", m["n"])
+            else:
+                print(src, v, m)
     return 0
 
 
