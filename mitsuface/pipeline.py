@@ -216,7 +216,7 @@ def bundle_aligned(out: Path, capture: Path, t, views, progress: bool = True,
     """Cross-view bundle adjustment of the aligned cameras of :data:`ALIGN_BUNDLE_VIEWS`
     (:func:`mitsuface.refine_run.settle_cameras` with :data:`ALIGN_BUNDLE`: the cross-view flow
     of each photo's projected texture onto the other views on the fitted head of ``out``
-    (:func:`mitsuface.project_photons.fitted_head`, metric scale included, as a refine run reads it),
+    (:func:`mitsuface.project_photons.fitted_head`, metric scale included, as refine reads it),
     repeated rounds, the set re-gauged onto the landmark-aligned cameras, a disagreeing one left
     out of the re-gauge). The landmark alignment gives each view its own error; the bundle makes
     them agree with each other (README: alignment, "Bundle adjustment in the alignment").
@@ -229,11 +229,13 @@ def bundle_aligned(out: Path, capture: Path, t, views, progress: bool = True,
     ``min_px`` (:data:`ALIGN_BUNDLE_MIN_PX`)."""
     import shutil
     from dataclasses import replace
+    from mitsuface.align_rigid import pose_change
     from mitsuface.camera import Camera
     from mitsuface.imageio import save_png_srgb8
-    from mitsuface.render import raycast
     from mitsuface.project_photons import fitted_head
     from mitsuface.refine_run import RefineConfig, _load_photos, settle_cameras
+    from mitsuface.render import raycast
+    from mitsuface.synth import label_map
     if (out / "bundle.json").is_file():
         return json.loads((out / "bundle.json").read_text())
     bviews = [v for v in ALIGN_BUNDLE_VIEWS if v in views
@@ -259,16 +261,13 @@ def bundle_aligned(out: Path, capture: Path, t, views, progress: bool = True,
     cfg = replace(RefineConfig(), views=list(bviews), front="front", **ALIGN_BUNDLE)
     new, info = settle_cameras(mesh, bviews, cams, photos, cfg, progress, 0)
     seg = _segment_module()
-    from mitsuface.align_rigid import pose_change
     for v in bviews:
         cam = new[v]
         if seg is not None:
-            from mitsuface.synth import label_map
             _write_png_atomic(out / "segmentation" / f"{v}_render.png",
                               seg.truth_to_seg(label_map(t, mesh, cam), t.region_names))
-        lm = photos[v].landmarks
         save_png_srgb8(out / "overlay" / f"{v}.png",
-                       _overlay(photos[v].rgb8, lm, raycast(mesh, cam)["mask"]))
+                       _overlay(photos[v].rgb8, photos[v].landmarks, raycast(mesh, cam)["mask"]))
         _write_json_atomic(out / "poses" / f"{v}.json", json.loads(cam.to_json()))
     change = {v: dict(zip(("rotation_deg", "centre_mm"), (round(x, 4) for x in pose_change(new[v], cams[v]))))
               for v in bviews}
@@ -574,9 +573,10 @@ def align_capture(capture, out, template="makehuman", iters=0, refine="none", pr
     Then, with ``bundle`` (default) and photos of at least :data:`ALIGN_BUNDLE_MIN_PX`,
     :func:`bundle_aligned` re-solves the front and ±45° cameras together by bundle adjustment on
     the cross-view flow (``poses_landmarks/`` keeps the poses before it, ``bundle.json`` its log;
-    ``summary.json`` ``"bundle"`` says what it did or why it was skipped). Photos larger than ``max_size`` px (longer side; None or 0: any size) are aligned from the
-    downscaled copy :func:`downscale_capture` writes to ``out/capture/``; every later stage
-    (``surrogate``, ``refine``) reads the photo named in ``poses/<view>.info.json``, that copy.
+    ``summary.json`` ``"bundle"`` says what it did or why it was skipped). Photos larger than
+    ``max_size`` px (longer side; None or 0: any size) are aligned from the downscaled copy
+    :func:`downscale_capture` writes to ``out/capture/``; every later stage (``surrogate``,
+    ``refine``) reads the photo named in ``poses/<view>.info.json``, that copy.
 
     Writes ``out/poses/<view>.json`` (Camera.to_json), ``identity.json``, ``landmarks/<view>.json``,
     ``segmentation/<view>_{photo,render}.png``, ``overlay/<view>.png``, ``lighting.json``,
