@@ -7,7 +7,9 @@ Each RUN is a refine run folder of a synthetic capture (``stages.json`` names th
 pose errors (``RUN/align``; raw and relative to the fitted head) and the final refined cameras'
 (``RUN/refine_k/cameras``; raw and relative to the refined head ``refine_k/mesh.ply``), and,
 for runs with a start bundle (``RUN/bundle/poses``), those cameras relative to the fitted head
-(``start_bundle``: what ``mitsuface align`` ends with since session 18) and, for the alignment
+(``start_bundle``: what ``mitsuface align`` ends with since session 18; for an alignment that
+bundled them itself, ``RUN/align/poses`` are those and ``align`` is taken from
+``RUN/align/poses_landmarks``) and, for the alignment
 and the start bundle, the worst relative rotation of two of front / ±45°. The summary
 gives, per view, the median over runs of rotation (deg), camera centre (mm) and translation (mm).
 No timing: this reads finished runs.
@@ -31,15 +33,22 @@ def run_row(run: Path) -> dict:
     r = evaluate_run(run, cap / "truth")
     row = {"run": str(run), "capture": str(cap), "align": {}, "refined": {},
            "refined_outer": r["refined"]["outer"]}
-    for src, views in (("align", r["views"]), ("refined", r["refined"]["views"])):
+    bb = r.get("before_bundle")      # mitsuface align bundled these cameras itself
+    landmark = {**r["views"], **bb["views"]} if bb else r["views"]
+    for src, views in (("align", landmark), ("refined", r["refined"]["views"])):
         for v, rec in views.items():
             row[src][v] = {k: rec[k] for k in rec if k.split("_head")[0] in KEYS}
-    if (run / "bundle" / "poses").is_dir():
+    truth = json.loads((cap / "truth" / "views.json").read_text())
+    if bb:
+        row["start_bundle"] = {v: {k: rec[k] for k in rec if k.split("_head")[0] in KEYS}
+                               for v, rec in r["views"].items()}
+        row["pair_rotation_deg"] = {src: worst_pair(run / folder, truth) for src, folder in
+                                    (("align", "align/poses_landmarks"), ("start_bundle", "align/poses"))}
+    elif (run / "bundle" / "poses").is_dir():
         # the start bundle: what `mitsuface align` now ends with (pipeline.bundle_aligned, the
         # same computation); the other views keep their aligned poses
         from mitsuface.camera import Camera
         from mitsuface.evaluate import head_gauge, pose_record
-        truth = json.loads((cap / "truth" / "views.json").read_text())
         gauge = head_gauge(run / "align", cap / "truth")
         row["start_bundle"] = dict(row["align"])
         for pf in sorted((run / "bundle" / "poses").glob("*.json")):
