@@ -204,8 +204,9 @@ PROFILE_PLAUSIBLE_DEG = 20.0
 #: start bundle of ``scenes/refine_xview.toml``, so a refine run with that preset reuses it.
 ALIGN_BUNDLE_VIEWS = ("front", "left45", "right45")
 #: :func:`bundle_aligned` runs on photos of at least this long side (px). Measured at 1024 px
-#: (three views, seeds 72–81: README); on the 320-px two-view test capture it made the relative
-#: pose of the two cameras worse (2.0 → 2.9°), so smaller photos keep their landmark poses.
+#: (three views, seeds 72–86: README; front + left 45° only, seeds 77 / 80 / 82: their relative
+#: rotation error 2.88 / 1.18 / 4.78 → 0.10 / 0.12 / 0.09°); on the 320-px two-view test capture
+#: it made that relative pose worse (2.0 → 2.9°), so smaller photos keep their landmark poses.
 ALIGN_BUNDLE_MIN_PX = 1024
 ALIGN_BUNDLE = {"size": 512, "texture_size": 1024, "xview_bundle_size": 1024,
                 "xview_bundle_rounds": 4, "xview_regauge": "robust"}
