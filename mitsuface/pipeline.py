@@ -213,7 +213,7 @@ ALIGN_BUNDLE = {"size": 512, "texture_size": 1024, "xview_bundle_size": 1024,
 
 
 def bundle_aligned(out: Path, capture: Path, t, views, progress: bool = True,
-                   min_px: int = ALIGN_BUNDLE_MIN_PX) -> dict:
+                   min_px: int = ALIGN_BUNDLE_MIN_PX, bundle_views=ALIGN_BUNDLE_VIEWS) -> dict:
     """Cross-view bundle adjustment of the aligned cameras of :data:`ALIGN_BUNDLE_VIEWS`
     (:func:`mitsuface.refine_run.settle_cameras` with :data:`ALIGN_BUNDLE`: the cross-view flow
     of each photo's projected texture onto the other views on the fitted head of ``out``
@@ -225,9 +225,11 @@ def bundle_aligned(out: Path, capture: Path, t, views, progress: bool = True,
     Keeps the landmark poses in ``out/poses_landmarks/<view>.json``, writes the bundled ones to
     ``out/poses/<view>.json``, re-renders ``segmentation/<view>_render.png`` and the overlay with
     them and writes ``out/bundle.json`` last (resumable: a run without it starts again from
-    ``poses_landmarks``). Returns the bundle info, or ``{"skipped": why}`` when fewer than two of
-    those views (or no front view) were aligned from landmarks, or a photo's long side is under
-    ``min_px`` (:data:`ALIGN_BUNDLE_MIN_PX`)."""
+    ``poses_landmarks``). ``bundle_views``: the views to bundle (default
+    :data:`ALIGN_BUNDLE_VIEWS`; only those placed from landmarks take part). Returns the bundle
+    info, or ``{"skipped": why}`` when fewer than two of those views (or no front view) were
+    aligned from landmarks, or a photo's long side is under ``min_px``
+    (:data:`ALIGN_BUNDLE_MIN_PX`)."""
     import shutil
     from dataclasses import replace
     from mitsuface.align_rigid import pose_change
@@ -239,10 +241,10 @@ def bundle_aligned(out: Path, capture: Path, t, views, progress: bool = True,
     from mitsuface.synth import label_map
     if (out / "bundle.json").is_file():
         return json.loads((out / "bundle.json").read_text())
-    bviews = [v for v in ALIGN_BUNDLE_VIEWS if v in views
+    bviews = [v for v in bundle_views if v in views
               and json.loads((out / "poses" / f"{v}.info.json").read_text()).get("source") == "landmarks"]
     if "front" not in bviews or len(bviews) < 2:
-        return {"skipped": f"{len(bviews)} of {', '.join(ALIGN_BUNDLE_VIEWS)} aligned from landmarks"
+        return {"skipped": f"{len(bviews)} of {', '.join(bundle_views)} aligned from landmarks"
                            + ("" if "front" in bviews else ", no front view")}
     sizes = {}
     for v in bviews:
