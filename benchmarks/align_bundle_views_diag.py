@@ -1,0 +1,80 @@
+"""Diagnostic: the alignment's bundle adjustment over another set of views (e.g. all five).
+
+    .venv/bin/python benchmarks/align_bundle_views_diag.py --seeds 77 82 --views front left45 right45 left90 right90 \\
+        --work /tmp/fiveview --out benchmarks/results/X.json
+
+Per seed: a copy of ``runs/bench/align1024/seed<S>`` in ``WORK/seed<S>`` with its landmark poses
+restored (``poses_landmarks`` of an alignment that bundled already), every view of ``--views``
+marked as taking part (profiles placed from the pose prior included: ``bundle_aligned`` itself
+only bundles views placed from landmarks), then :func:`mitsuface.pipeline.bundle_aligned` with
+``bundle_views`` = those views (resumable: a copy that has ``bundle.json`` is only evaluated),
+then :func:`mitsuface.evaluate.evaluate_run` against ``runs/bench/refine_captures/seed<S>_1024/truth``:
+rotation, translation and camera-centre error before (``poses_landmarks``) and after, raw and
+relative to the fitted head. Seconds are the bundle's (0 when reused). Not a default: README
+"Bundle adjustment in the alignment".
+"""
+import argparse
+import json
+import shutil
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+
+def prepare(src: Path, work: Path, views) -> None:
+    shutil.copytree(src, work)
+    (work / "bundle.json").unlink(missing_ok=True)
+    if (work / "poses_landmarks").is_dir():
+        for f in (work / "poses_landmarks").glob("*.json"):
+            shutil.copyfile(f, work / "poses" / f.name)
+        shutil.rmtree(work / "poses_landmarks")
+    for v in views:
+        f = work / "poses" / f"{v}.info.json"
+        if f.is_file():
+            d = json.loads(f.read_text())
+            d["source_aligned"], d["source"] = d.get("source"), "landmarks"
+            f.write_text(json.dumps(d))
+
+
+def main(argv=None) -> int:
+    from mitsuface.evaluate import evaluate_run
+    from mitsuface.pipeline import bundle_aligned
+    from mitsuface.template import load_template
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--seeds", type=int, nargs="+", required=True)
+    ap.add_argument("--views", nargs="+", default=["front", "left45", "right45", "left90", "right90"])
+    ap.add_argument("--work", type=Path, required=True, help="folder for the copies")
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--note", default="")
+    a = ap.parse_args(argv)
+    t = load_template("makehuman")
+    rows = []
+    for seed in a.seeds:
+        work = a.work / f"seed{seed:04d}"
+        if not work.exists():
+            prepare(REPO / f"runs/bench/align1024/seed{seed:04d}", work, a.views)
+        cap = REPO / f"runs/bench/refine_captures/seed{seed:04d}_1024"
+        t0 = time.perf_counter()
+        reused = (work / "bundle.json").is_file()
+        info = bundle_aligned(work, cap, t, list(a.views), progress=False, bundle_views=tuple(a.views))
+        ev = evaluate_run(work, cap / "truth")
+        rows.append({"seed": seed, "seconds": 0.0 if reused else round(time.perf_counter() - t0, 1),
+                     "robust_dropped": (info.get("regauge") or {}).get("robust_dropped"),
+                     "before": ev["before_bundle"]["views"], "after": {v: ev["views"][v] for v in a.views}})
+        print(seed, {v: (rows[-1]["before"][v]["rotation_error_deg_head_aligned"],
+                         rows[-1]["after"][v]["rotation_error_deg_head_aligned"]) for v in a.views}, flush=True)
+    res = {"benchmark": "align_bundle_views_diag", "note": a.note, "views": a.views, "runs": rows}
+    a.out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = a.out.with_suffix(".tmp")
+    tmp.write_text(json.dumps(res, indent=1))
+    tmp.replace(a.out)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
