@@ -93,7 +93,9 @@ class RefineConfig:
     the cameras of L_xview's triangulation only); xview_bundle: after the start geometry, re-solve
     every camera by bundle adjustment on the L_xview correspondences among the used views and
     re-gauge them onto the aligned ones (:func:`mitsuface.xview_bundle.bundle_cameras`; stage
-    ``bundle``, its poses replace the alignment's for every later stage; off by default, on in
+    ``bundle``, its poses replace the alignment's for every later stage; taken from the
+    alignment's own ``bundle.json`` when that was the same computation, :func:`aligned_bundle`;
+    off by default, on in
     ``scenes/refine_xview.toml``: lower on 12 of 20 runs of 512-px captures, much worse on one,
     and on 9 of 10 runs of 1024-px captures, README; in every later outer iteration k the
     cameras are re-solved the same way on v^k's correspondences, in place of the sliding
@@ -1143,7 +1145,7 @@ Scan-to-mesh error (mm, face crop, truth points to the mesh; <code>mitsuface eva
 {v['new_self_intersecting_pairs']} new self-intersecting triangle pairs
 ({v['self_intersecting_pairs']} in all, {v['self_intersecting_pairs_start']} already in the start mesh);
 {v.get('self_intersecting_pairs_within_parts', '?')} of them within one part (a surface crossing itself),
-{v.get('pairs_between_parts', '?')} between separate parts ({v.get('parts', '?')} parts: skin, eyeballs, teeth, tongue).</p>
+{v.get('pairs_between_parts', '?')} between separate parts of the mesh ({v.get('parts', '?')} parts, e.g. the eyeballs and teeth against the skin).</p>
 {_cameras_html(cameras)}
 <h2>Error maps (per truth vertex, 0–3 mm)</h2>
 <p>Before (start: template fitted to the landmarks)</p><img src="{maps.get('before', '')}">
