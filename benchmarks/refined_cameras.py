@@ -63,6 +63,7 @@ def run_row(run: Path) -> dict:
 def worst_pair(folder: Path, truth: dict, views=("front", "left45", "right45")) -> float | None:
     """Largest rotation error (deg) of one camera relative to another among ``views``
     (R_b R_aᵀ against the truth's): how well the cameras agree, whatever the head."""
+    from mitsuface.align_rigid import rotation_angle_deg
     from mitsuface.camera import Camera
     cams = {v: Camera.from_json((folder / f"{v}.json").read_text()) for v in views
             if (folder / f"{v}.json").is_file()}
@@ -70,8 +71,7 @@ def worst_pair(folder: Path, truth: dict, views=("front", "left45", "right45")) 
     worst = None
     for i, a in enumerate(cams):
         for b in list(cams)[i + 1:]:
-            d = (cams[b].R @ cams[a].R.T) @ (tr[b].R @ tr[a].R.T).T
-            ang = float(np.degrees(np.arccos(np.clip((np.trace(d) - 1) / 2, -1.0, 1.0))))
+            ang = rotation_angle_deg(cams[b].R @ cams[a].R.T, tr[b].R @ tr[a].R.T)
             worst = ang if worst is None else max(worst, ang)
     return None if worst is None else round(worst, 4)
 
