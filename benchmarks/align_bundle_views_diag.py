@@ -12,6 +12,10 @@ then :func:`mitsuface.evaluate.evaluate_run` against ``runs/bench/refine_capture
 rotation, translation and camera-centre error before (``poses_landmarks``) and after, raw and
 relative to the fitted head. Seconds are the bundle's (0 when reused). Not a default: README
 "Bundle adjustment in the alignment".
+
+With ``--gate DEG`` it runs the alignment's own default instead (nothing marked: the front and
+±45° bundle, then the profile gate of :func:`mitsuface.pipeline.gated_profiles` at DEG, README
+"Profiles in the bundle") and reports every view of ``--views``.
 """
 import argparse
 import json
@@ -26,14 +30,14 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 
-def prepare(src: Path, work: Path, views) -> None:
+def prepare(src: Path, work: Path, views, mark: bool = True) -> None:
     shutil.copytree(src, work)
     (work / "bundle.json").unlink(missing_ok=True)
     if (work / "poses_landmarks").is_dir():
         for f in (work / "poses_landmarks").glob("*.json"):
             shutil.copyfile(f, work / "poses" / f.name)
         shutil.rmtree(work / "poses_landmarks")
-    for v in views:
+    for v in views if mark else ():
         f = work / "poses" / f"{v}.info.json"
         if f.is_file():
             d = json.loads(f.read_text())
@@ -51,28 +55,35 @@ def main(argv=None) -> int:
     ap.add_argument("--work", type=Path, required=True, help="folder for the copies")
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--note", default="")
+    ap.add_argument("--gate", type=float, default=None,
+                    help="run the default bundle with this profile gate (deg) instead")
     a = ap.parse_args(argv)
     t = load_template("makehuman")
     rows = []
     for seed in a.seeds:
         work = a.work / f"seed{seed:04d}"
         if not work.exists():
-            prepare(REPO / f"runs/bench/align1024/seed{seed:04d}", work, a.views)
+            prepare(REPO / f"runs/bench/align1024/seed{seed:04d}", work, a.views, mark=a.gate is None)
         cap = REPO / f"runs/bench/refine_captures/seed{seed:04d}_1024"
         t0 = time.perf_counter()
         reused = (work / "bundle.json").is_file()
-        info = bundle_aligned(work, cap, t, list(a.views), progress=False, bundle_views=tuple(a.views))
+        if a.gate is None:
+            info = bundle_aligned(work, cap, t, list(a.views), progress=False, bundle_views=tuple(a.views))
+        else:
+            info = bundle_aligned(work, cap, t, list(a.views), progress=False, profile_gate_deg=a.gate)
         ev = evaluate_run(work, cap / "truth")
         rows.append({"seed": seed, "seconds": 0.0 if reused else round(time.perf_counter() - t0, 1),
                      "robust_dropped": (info.get("regauge") or {}).get("robust_dropped"),
+                     "bundled_views": info.get("bundled_views"), "profile_gate": info.get("profile_gate"),
                      "before": ev["before_bundle"]["views"], "after": {v: ev["views"][v] for v in a.views}})
         print(seed, {v: (rows[-1]["before"][v]["rotation_error_deg_head_aligned"],
                          rows[-1]["after"][v]["rotation_error_deg_head_aligned"]) for v in a.views}, flush=True)
-    res = {"benchmark": "align_bundle_views_diag", "note": a.note, "views": a.views, "runs": rows}
-    a.out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = a.out.with_suffix(".tmp")
-    tmp.write_text(json.dumps(res, indent=1))
-    tmp.replace(a.out)
+        res = {"benchmark": "align_bundle_views_diag", "note": a.note, "views": a.views, "gate": a.gate,
+               "runs": rows}
+        a.out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = a.out.with_suffix(".tmp")
+        tmp.write_text(json.dumps(res, indent=1))
+        tmp.replace(a.out)
     return 0
 
 

@@ -175,10 +175,21 @@ def cmd_align(args) -> int:
     from mitsuface.pipeline import align_capture
     if args.max_size is not None and args.max_size < 0:
         raise InputError(f"--max-size {args.max_size}: expected a size in px (0: no limit)")
+    if args.profile_gate < 0:
+        raise InputError(f"--profile-gate {args.profile_gate:g}: expected an angle in degrees (0: off)")
     s = align_capture(args.capture, args.out, template=args.template, iters=args.iters,
                       refine=args.refine, dense=not args.no_dense, max_size=args.max_size,
-                      bundle=not args.no_bundle)
+                      bundle=not args.no_bundle, profile_gate_deg=args.profile_gate)
     print(f"aligned {len(s['views'])} view(s) ({', '.join(s['views'])}) into {args.out}")
+    b = s.get("bundle") or {}
+    if "skipped" in b:
+        print(f"bundle adjustment skipped: {b['skipped']}")
+    elif b:
+        gate = b.get("profile_gate") or {}
+        out = [f"{v} {d:.1f} deg from the front turned by 90 deg"
+               for v, d in (gate.get("angles_deg") or {}).items() if v not in b["views"]]
+        print(f"bundle adjustment of {', '.join(b['views'])}"
+              + (f" (left out: {'; '.join(out)})" if out else ""))
     return 0
 
 
@@ -361,6 +372,11 @@ def build_parser() -> argparse.ArgumentParser:
     al.add_argument("--no-bundle", action="store_true",
                     help="keep the landmark poses: skip the cross-view bundle adjustment of the "
                          "front and +-45 deg cameras at the end (README: alignment)")
+    from mitsuface.pipeline import PROFILE_GATE_DEG
+    al.add_argument("--profile-gate", type=float, default=PROFILE_GATE_DEG, metavar="DEG",
+                    help="a profile view joins the bundle adjustment when its camera is within "
+                         f"DEG of the bundled front turned by 90 deg (default {PROFILE_GATE_DEG:g}; "
+                         "0: profiles keep their own poses)")
     from mitsuface.pipeline import MAX_PHOTO_SIZE
     al.add_argument("--max-size", type=int, default=MAX_PHOTO_SIZE,
                     help=f"align photos larger than this (px, longer side; default {MAX_PHOTO_SIZE}, "

@@ -210,22 +210,35 @@ ALIGN_BUNDLE_VIEWS = ("front", "left45", "right45")
 ALIGN_BUNDLE_MIN_PX = 1024
 ALIGN_BUNDLE = {"size": 512, "texture_size": 1024, "xview_bundle_size": 1024,
                 "xview_bundle_rounds": 4, "xview_regauge": "robust"}
+#: A profile (``left90``/``right90``) joins the bundle when its aligned pose is within this many
+#: degrees of the three-view-bundled front camera turned by the nominal ±90°
+#: (:func:`gated_profiles`); the bundle is then solved again over all of them from the poses
+#: before it. Measured on seeds 77, 79, 81, 82, 86 (session 18 diagnostic): profiles that ended
+#: within 6° of the truth were 1.9–5.3° from that turned front, the wrong ones 11.7–45.8°; a wrong
+#: profile in the bundle drags every camera (up to 53° off), good ones bring the front to
+#: 0.07–0.48° on 77 / 82 (three views: 0.65 / 2.10°). None or 0: the profiles never join.
+PROFILE_GATE_DEG = 10.0
 
 
 def bundle_aligned(out: Path, capture: Path, t, views, progress: bool = True,
-                   min_px: int = ALIGN_BUNDLE_MIN_PX, bundle_views=ALIGN_BUNDLE_VIEWS) -> dict:
+                   min_px: int = ALIGN_BUNDLE_MIN_PX, bundle_views=ALIGN_BUNDLE_VIEWS,
+                   profile_gate_deg: float | None = PROFILE_GATE_DEG) -> dict:
     """Cross-view bundle adjustment of the aligned cameras of :data:`ALIGN_BUNDLE_VIEWS`
     (:func:`mitsuface.refine_run.settle_cameras` with :data:`ALIGN_BUNDLE`: the cross-view flow
     of each photo's projected texture onto the other views on the fitted head of ``out``
     (:func:`mitsuface.project_photons.fitted_head`, metric scale included, as refine reads it),
     repeated rounds, the set re-gauged onto the landmark-aligned cameras, a disagreeing one left
     out of the re-gauge). The landmark alignment gives each view its own error; the bundle makes
-    them agree with each other (README: alignment, "Bundle adjustment in the alignment").
+    them agree with each other (README: alignment, "Bundle adjustment in the alignment"). Then
+    the profile gate: the aligned ``left90``/``right90`` cameras (placed from landmarks or from
+    the pose prior) within ``profile_gate_deg`` of the bundled front turned by ±90°
+    (:func:`gated_profiles`, :data:`PROFILE_GATE_DEG`) join, and the bundle is solved again over
+    all of them from the poses before it (README: "Profiles in the bundle").
 
     Keeps the landmark poses in ``out/poses_landmarks/<view>.json``, writes the bundled ones to
     ``out/poses/<view>.json``, re-renders ``segmentation/<view>_render.png`` and the overlay with
-    them and writes ``out/bundle.json`` last (resumable: a run without it starts again from
-    ``poses_landmarks``). ``bundle_views``: the views to bundle (default
+    them and writes ``out/bundle.json`` last (``"profile_gate"``: each profile's angle, the ones
+    that joined; resumable: a run without it starts again from ``poses_landmarks``). ``bundle_views``: the views to bundle (default
     :data:`ALIGN_BUNDLE_VIEWS`; only those placed from landmarks take part). Returns the bundle
     info, or ``{"skipped": why}`` when fewer than two of those views (or no front view) were
     aligned from landmarks, or a photo's long side is under ``min_px``
@@ -252,8 +265,10 @@ def bundle_aligned(out: Path, capture: Path, t, views, progress: bool = True,
         sizes[v] = max(c.width, c.height)
     if min(sizes.values()) < min_px:
         return {"skipped": f"photos of {min(sizes.values())} px, under {min_px} px"}
+    profiles = [v for v in _PROFILE_YAW if profile_gate_deg and v in views and v not in bviews
+                and (out / "poses" / f"{v}.json").is_file()]
     (out / "poses_landmarks").mkdir(exist_ok=True)
-    for v in bviews:
+    for v in bviews + profiles:
         kept = out / "poses_landmarks" / f"{v}.json"
         if not kept.is_file():
             shutil.copyfile(out / "poses" / f"{v}.json", kept.with_suffix(".tmp"))
@@ -263,6 +278,21 @@ def bundle_aligned(out: Path, capture: Path, t, views, progress: bool = True,
     mesh = fitted_head(out, t)
     cfg = replace(RefineConfig(), views=list(bviews), front="front", **ALIGN_BUNDLE)
     new, info = settle_cameras(mesh, bviews, cams, photos, cfg, progress, 0)
+    gate = None
+    if profiles:
+        pcams = {v: Camera.from_json((out / "poses_landmarks" / f"{v}.json").read_text()) for v in profiles}
+        joined, angles = gated_profiles(pcams, new["front"], profile_gate_deg)
+        gate = {"max_deg": profile_gate_deg, "angles_deg": {v: round(d, 3) for v, d in angles.items()},
+                "joined": joined}
+        if joined:   # again over all of them, from the poses before the bundle
+            gate["three_view_change_from_landmarks"] = {
+                v: dict(zip(("rotation_deg", "centre_mm"), (round(x, 4) for x in pose_change(new[v], cams[v]))))
+                for v in bviews}
+            bviews = bviews + joined
+            cams.update({v: pcams[v] for v in joined})
+            photos.update(_load_photos(out, capture, joined))
+            new, info = settle_cameras(mesh, bviews, cams, photos, replace(cfg, views=list(bviews)),
+                                       progress, 0)
     seg = _segment_module()
     for v in bviews:
         cam = new[v]
@@ -274,9 +304,22 @@ def bundle_aligned(out: Path, capture: Path, t, views, progress: bool = True,
         _write_json_atomic(out / "poses" / f"{v}.json", json.loads(cam.to_json()))
     change = {v: dict(zip(("rotation_deg", "centre_mm"), (round(x, 4) for x in pose_change(new[v], cams[v]))))
               for v in bviews}
-    info = {**info, "bundled_views": bviews, "settings": dict(ALIGN_BUNDLE), "change_from_landmarks": change}
+    info = {**info, "bundled_views": bviews, "settings": dict(ALIGN_BUNDLE), "change_from_landmarks": change,
+            "profile_gate": gate}
     _write_json_atomic(out / "bundle.json", info)
     return json.loads((out / "bundle.json").read_text())
+
+
+def gated_profiles(profile_cams: dict, front_camera, max_deg: float | None = PROFILE_GATE_DEG):
+    """``(joined, angles)``: the profile views of ``profile_cams`` ({view: Camera}) whose camera
+    is within ``max_deg`` degrees of ``front_camera`` turned by the view's nominal yaw
+    (:data:`_PROFILE_YAW`), in ``profile_cams`` order, and {view: that angle (deg)} for every
+    profile view. Views that are not profiles are ignored; ``max_deg`` None or 0 joins none."""
+    from mitsuface.align_rigid import rotation_angle_deg, yawed_camera
+    angles = {v: float(rotation_angle_deg(c.R, yawed_camera(front_camera, _PROFILE_YAW[v]).R))
+              for v, c in profile_cams.items() if v in _PROFILE_YAW}
+    joined = [v for v, d in angles.items() if max_deg and d <= max_deg]
+    return joined, angles
 
 
 def implausible_profile(view: str, camera, front_camera, max_deg: float = PROFILE_PLAUSIBLE_DEG):
@@ -542,7 +585,8 @@ def _align_dense(seg, t, w, views, rounds):
 
 
 def align_capture(capture, out, template="makehuman", iters=0, refine="none", progress=True,
-                  dense=True, max_size: int | None = MAX_PHOTO_SIZE, bundle: bool = True) -> dict:
+                  dense=True, max_size: int | None = MAX_PHOTO_SIZE, bundle: bool = True,
+                  profile_gate_deg: float | None = PROFILE_GATE_DEG) -> dict:
     """§4.1 rigid alignment of every photo of a capture, then SH lighting over all views.
 
     Per view: MediaPipe landmarks and :func:`~mitsuface.align_rigid.initial_pose` (PnP on the
@@ -575,8 +619,9 @@ def align_capture(capture, out, template="makehuman", iters=0, refine="none", pr
     (:mod:`mitsuface.metric_scale`; ``identity.json`` ``"scale"``, ``metric_scale.json``).
     Then, with ``bundle`` (default) and photos of at least :data:`ALIGN_BUNDLE_MIN_PX`,
     :func:`bundle_aligned` re-solves the front and ±45° cameras together by bundle adjustment on
-    the cross-view flow (``poses_landmarks/`` keeps the poses before it, ``bundle.json`` its log;
-    ``summary.json`` ``"bundle"`` says what it did or why it was skipped). Photos larger than
+    the cross-view flow, then again with the profiles that pass the gate ``profile_gate_deg``
+    (:data:`PROFILE_GATE_DEG`; ``poses_landmarks/`` keeps the poses before it, ``bundle.json``
+    its log; ``summary.json`` ``"bundle"`` says what it did or why it was skipped). Photos larger than
     ``max_size`` px (longer side; None or 0: any size) are aligned from the downscaled copy
     :func:`downscale_capture` writes to ``out/capture/``; every later stage (``surrogate``,
     ``refine``) reads the photo named in ``poses/<view>.info.json``, that copy.
@@ -748,7 +793,8 @@ def align_capture(capture, out, template="makehuman", iters=0, refine="none", pr
             mesh = mesh.with_vertices((float(ident["scale"]) * mesh.vertices).astype(np.float32))
 
     # 5. Cross-view bundle adjustment of the front and ±45° cameras on that head.
-    bundle = bundle_aligned(out, capture, t, sorted(views), progress) if bundle else {"skipped": "off"}
+    bundle = (bundle_aligned(out, capture, t, sorted(views), progress, profile_gate_deg=profile_gate_deg)
+              if bundle else {"skipped": "off"})
 
     if not (out / "lighting.json").is_file():
         light_views = []
@@ -781,7 +827,8 @@ def align_capture(capture, out, template="makehuman", iters=0, refine="none", pr
                                          .get("own_depth_moved_mm")
                                          if (out / "metric_scale.json").is_file() else None),
                "bundle": bundle if "skipped" in bundle else {
-                   "views": bundle["bundled_views"], "change_from_landmarks": bundle["change_from_landmarks"]},
+                   "views": bundle["bundled_views"], "change_from_landmarks": bundle["change_from_landmarks"],
+                   "profile_gate": bundle.get("profile_gate")},
                "seconds": round(time.time() - t0, 2)}
     _write_json_atomic(out / "summary.json", summary)
     return summary

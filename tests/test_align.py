@@ -150,6 +150,27 @@ def test_a_refine_run_reuses_the_bundle_only_with_its_settings(tmp_path):
     assert aligned_bundle(tmp_path, ["front", "left45", "right45"], cfg) is None
     assert aligned_bundle(tmp_path, ["front", "left45"], replace(cfg, xview_bundle_rounds=1)) is None
     assert aligned_bundle(tmp_path, ["front", "left45"], replace(cfg, xview_pairs=("front->left45",))) is None
+    (tmp_path / "bundle.json").write_text(json.dumps(   # profiles joined through the gate
+        {"bundled_views": ["front", "left45", "right45", "left90"], "settings": ALIGN_BUNDLE}))
+    assert aligned_bundle(tmp_path, ["front", "left45", "right45"], cfg) is not None
+    assert aligned_bundle(tmp_path, ["front", "left45", "right45", "right90"], cfg) is None
+
+
+def test_the_profile_gate_joins_profiles_near_the_front_turned_by_90_degrees():
+    """gated_profiles measures each profile camera against the front turned by its nominal yaw:
+    4° off joins at 10°, 15° off does not, other views are ignored, gate 0 joins none."""
+    from mitsuface.align_rigid import yawed_camera
+    from mitsuface.camera import Camera
+    from mitsuface.pipeline import gated_profiles
+    K = np.array([[800.0, 0, 256], [0, 800.0, 256], [0, 0, 1]])
+    front = Camera(K, 512, 512, np.diag([1.0, -1.0, -1.0]), np.array([0.0, 0.0, 0.5]))
+    cams = {"left90": yawed_camera(front, 94.0), "right90": yawed_camera(front, -75.0),
+            "left45": yawed_camera(front, 45.0)}
+    joined, angles = gated_profiles(cams, front, 10.0)
+    assert joined == ["left90"]
+    assert set(angles) == {"left90", "right90"}
+    assert angles["left90"] == pytest.approx(4.0, abs=1e-6) and angles["right90"] == pytest.approx(15.0, abs=1e-6)
+    assert gated_profiles(cams, front, 0)[0] == [] and gated_profiles(cams, front, 20.0)[0] == ["left90", "right90"]
 
 
 def test_stereo_pairs_give_the_run_its_metric_scale(capture, template):
