@@ -840,7 +840,9 @@ def evaluate_run(run_dir, truth_dir) -> dict:
     camera relative to the head it was fitted with; ``head_gauge`` reports that map.
 
     A run whose cameras ``mitsuface align`` bundle-adjusted (``RUN/poses_landmarks/``) also gets
-    the errors of the landmark poses before the bundle under ``"before_bundle"``.
+    the errors of the landmark poses before the bundle under ``"before_bundle"``, and one whose
+    profiles joined the bundle (``RUN/poses_three_view/``) those of the front/±45° bundle before
+    they did under ``"three_view_bundle"``.
 
     A ``mitsuface refine`` run (``RUN/align/poses`` and a finished ``refine_k`` in
     ``RUN/stages.json``) is evaluated through its ``align`` folder, and its final cameras are added
@@ -909,14 +911,16 @@ def evaluate_run(run_dir, truth_dir) -> dict:
         keys += [k + "_head_aligned" for k in keys]
     med = {k: float(np.median([r[k] for r in out.values()])) for k in keys}
     res = {"views": out, "median": med}
-    if (run_dir / "poses_landmarks").is_dir():
-        # the landmark poses the bundle adjustment of mitsuface align started from
-        before = {pf.stem: pose_record(Camera.from_json(pf.read_text()),
-                                       Camera.from_json(truth[pf.stem]["camera"]), gauge)
-                  for pf in sorted((run_dir / "poses_landmarks").glob("*.json")) if pf.stem in truth}
-        if before:
-            res["before_bundle"] = {"views": before, "median": {
-                k: float(np.median([r[k] for r in before.values()])) for k in keys}}
+    # the landmark poses the bundle adjustment of mitsuface align started from, and its
+    # front/±45° bundle before the profiles joined (pipeline.bundle_aligned)
+    for folder, key in (("poses_landmarks", "before_bundle"), ("poses_three_view", "three_view_bundle")):
+        if (run_dir / folder).is_dir():
+            before = {pf.stem: pose_record(Camera.from_json(pf.read_text()),
+                                           Camera.from_json(truth[pf.stem]["camera"]), gauge)
+                      for pf in sorted((run_dir / folder).glob("*.json")) if pf.stem in truth}
+            if before:
+                res[key] = {"views": before, "median": {
+                    k: float(np.median([r[k] for r in before.values()])) for k in keys}}
     if gauge is not None:
         res["head_gauge"] = {"rotation_deg": gauge["rotation_deg"], "translation_mm": gauge["translation_mm"],
                              "n_vertices": gauge["n_vertices"]}

@@ -238,7 +238,8 @@ def bundle_aligned(out: Path, capture: Path, t, views, progress: bool = True,
     Keeps the landmark poses in ``out/poses_landmarks/<view>.json``, writes the bundled ones to
     ``out/poses/<view>.json``, re-renders ``segmentation/<view>_render.png`` and the overlay with
     them and writes ``out/bundle.json`` last (``"profile_gate"``: each profile's angle, the ones
-    that joined; resumable: a run without it starts again from ``poses_landmarks``). ``bundle_views``: the views to bundle (default
+    that joined; resumable: a run without it starts again from ``poses_landmarks``); when
+    profiles joined, the front/±45° bundle before they did goes to ``out/poses_three_view/``. ``bundle_views``: the views to bundle (default
     :data:`ALIGN_BUNDLE_VIEWS`; only those placed from landmarks take part). Returns the bundle
     info, or ``{"skipped": why}`` when fewer than two of those views (or no front view) were
     aligned from landmarks, or a photo's long side is under ``min_px``
@@ -288,6 +289,9 @@ def bundle_aligned(out: Path, capture: Path, t, views, progress: bool = True,
             gate["three_view_change_from_landmarks"] = {
                 v: dict(zip(("rotation_deg", "centre_mm"), (round(x, 4) for x in pose_change(new[v], cams[v]))))
                 for v in bviews}
+            (out / "poses_three_view").mkdir(exist_ok=True)
+            for v in bviews:   # the front/±45° bundle before the profiles joined, for comparison
+                _write_json_atomic(out / "poses_three_view" / f"{v}.json", json.loads(new[v].to_json()))
             bviews = bviews + joined
             cams.update({v: pcams[v] for v in joined})
             photos.update(_load_photos(out, capture, joined))

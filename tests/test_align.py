@@ -132,6 +132,10 @@ def test_bundle_adjustment_step_keeps_the_landmark_poses_and_resumes(capture, te
     ev = evaluate_run(work, subj / "truth")
     assert set(ev["before_bundle"]["views"]) == set(views)
     assert ev["before_bundle"]["views"]["front"] != ev["views"]["front"]
+    assert "three_view_bundle" not in ev          # no profile joined (none in this capture)
+    shutil.copytree(work / "poses_landmarks", work / "poses_three_view")   # as if one had
+    assert evaluate_run(work, subj / "truth")["three_view_bundle"] == ev["before_bundle"]
+    shutil.rmtree(work / "poses_three_view")
     res = subprocess.run([sys.executable, "-m", "mitsuface", "evaluate", "--run", str(work),
                           "--truth", str(subj)], capture_output=True, text=True)
     r = ev["before_bundle"]["views"]["left45"]
