@@ -4,18 +4,20 @@
         --work /tmp/fiveview --out benchmarks/results/X.json
 
 Per seed: a copy of ``runs/bench/align1024/seed<S>`` in ``WORK/seed<S>`` with its landmark poses
-restored (``poses_landmarks`` of an alignment that bundled already), every view of ``--views``
+restored (``poses_landmarks`` of an alignment that bundled already; ``--work runs/bench/align1024``
+evaluates the alignments themselves), every view of ``--views``
 marked as taking part (profiles placed from the pose prior included: ``bundle_aligned`` itself
 only bundles views placed from landmarks), then :func:`mitsuface.pipeline.bundle_aligned` with
 ``bundle_views`` = those views (resumable: a copy that has ``bundle.json`` is only evaluated),
 then :func:`mitsuface.evaluate.evaluate_run` against ``runs/bench/refine_captures/seed<S>_1024/truth``:
 rotation, translation and camera-centre error before (``poses_landmarks``) and after, raw and
-relative to the fitted head. Seconds are the bundle's (0 when reused). Not a default: README
+relative to the fitted head, and where profiles joined through the gate the front/±45° bundle
+before they did (``three_view``). Seconds are the bundle's (0 when reused). Not a default: README
 "Bundle adjustment in the alignment".
 
-With ``--gate DEG`` it runs the alignment's own default instead (nothing marked: the front and
-±45° bundle, then the profile gate of :func:`mitsuface.pipeline.gated_profiles` at DEG, README
-"Profiles in the bundle") and reports every view of ``--views``.
+With ``--gate DEG`` it runs the alignment's own bundle instead (nothing marked: the front and
+±45° bundle, then the profile gate of :func:`mitsuface.pipeline.gated_profiles` at DEG, 0: no
+profile joins, the default; README "Profiles in the bundle") and reports every view of ``--views``.
 """
 import argparse
 import json
@@ -76,6 +78,8 @@ def main(argv=None) -> int:
                      "robust_dropped": (info.get("regauge") or {}).get("robust_dropped"),
                      "bundled_views": info.get("bundled_views"), "profile_gate": info.get("profile_gate"),
                      "before": ev["before_bundle"]["views"], "after": {v: ev["views"][v] for v in a.views}})
+        if "three_view_bundle" in ev:     # profiles joined: the front/±45° bundle before they did
+            rows[-1]["three_view"] = ev["three_view_bundle"]["views"]
         print(seed, {v: (rows[-1]["before"][v]["rotation_error_deg_head_aligned"],
                          rows[-1]["after"][v]["rotation_error_deg_head_aligned"]) for v in a.views}, flush=True)
         res = {"benchmark": "align_bundle_views_diag", "note": a.note, "views": a.views, "gate": a.gate,

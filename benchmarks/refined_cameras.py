@@ -9,7 +9,9 @@ pose errors (``RUN/align``; raw and relative to the fitted head) and the final r
 for runs with a start bundle (``RUN/bundle/poses``), those cameras relative to the fitted head
 (``start_bundle``: what ``mitsuface align`` ends with since session 18; for an alignment that
 bundled them itself, ``RUN/align/poses`` are those and ``align`` is taken from
-``RUN/align/poses_landmarks``) and, for the alignment
+``RUN/align/poses_landmarks``; ``three_view_bundle``: the same without the profile gate, i.e.
+the front/±45° bundle of ``RUN/align/poses_three_view`` where profiles joined, the profiles at
+their landmark poses) and, for the alignment
 and the start bundle, the worst relative rotation of two of front / ±45°. The summary
 gives, per view, the median over runs of rotation (deg), camera centre (mm) and translation (mm).
 No timing: this reads finished runs.
@@ -42,8 +44,18 @@ def run_row(run: Path) -> dict:
     if bb:
         row["start_bundle"] = {v: {k: rec[k] for k in rec if k.split("_head")[0] in KEYS}
                                for v, rec in r["views"].items()}
+        # without the profile gate: the front/±45° bundle, the profiles at their landmark poses
+        # (the same as start_bundle where no profile joined)
+        tv = r.get("three_view_bundle")
+        row["three_view_bundle"] = ({**row["align"], **{v: {k: rec[k] for k in rec if k.split("_head")[0] in KEYS}
+                                                       for v, rec in tv["views"].items()}}
+                                    if tv else dict(row["start_bundle"]))
+        tv_folder = "align/poses_three_view" if tv else "align/poses"
         row["pair_rotation_deg"] = {src: worst_pair(run / folder, truth) for src, folder in
-                                    (("align", "align/poses_landmarks"), ("start_bundle", "align/poses"))}
+                                    (("align", "align/poses_landmarks"), ("start_bundle", "align/poses"),
+                                     ("three_view_bundle", tv_folder))}
+        row["profiles_joined"] = json.loads((run / "align" / "bundle.json").read_text()).get(
+            "profile_gate", {}).get("joined") if (run / "align" / "bundle.json").is_file() else None
     elif (run / "bundle" / "poses").is_dir():
         # the start bundle: what `mitsuface align` now ends with (pipeline.bundle_aligned, the
         # same computation); the other views keep their aligned poses
@@ -78,7 +90,7 @@ def worst_pair(folder: Path, truth: dict, views=("front", "left45", "right45")) 
 
 def summarize(rows) -> dict:
     out = {}
-    for src in ("align", "start_bundle", "refined"):
+    for src in ("align", "three_view_bundle", "start_bundle", "refined"):
         if not any(src in r for r in rows):
             continue
         views = sorted({v for r in rows if src in r for v in r[src]})

@@ -375,8 +375,8 @@ def build_parser() -> argparse.ArgumentParser:
     from mitsuface.pipeline import PROFILE_GATE_DEG
     al.add_argument("--profile-gate", type=float, default=PROFILE_GATE_DEG, metavar="DEG",
                     help="a profile view joins the bundle adjustment when its camera is within "
-                         f"DEG of the bundled front turned by 90 deg (default {PROFILE_GATE_DEG:g}; "
-                         "0: profiles keep their own poses)")
+                         f"DEG of the bundled front turned by 90 deg (default {PROFILE_GATE_DEG:g}: "
+                         "off, profiles keep their own poses; README: 'Profiles in the bundle')")
     from mitsuface.pipeline import MAX_PHOTO_SIZE
     al.add_argument("--max-size", type=int, default=MAX_PHOTO_SIZE,
                     help=f"align photos larger than this (px, longer side; default {MAX_PHOTO_SIZE}, "

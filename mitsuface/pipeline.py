@@ -198,8 +198,9 @@ _PROFILE_YAW = {"left90": 90.0, "right90": -90.0}
 PROFILE_PLAUSIBLE_DEG = 20.0
 
 #: Views whose cameras :func:`bundle_aligned` re-solves together at the end of
-#: :func:`align_capture` (front and ±45°; the profiles keep their own poses: their cameras are
-#: the least accurate and their cross-view flow to ±45° the least reliable), and the settings of
+#: :func:`align_capture` (front and ±45°; a profile joins only through the gate of
+#: :data:`PROFILE_GATE_DEG`: profile cameras are the least accurate, and a wrong one in the
+#: bundle drags every other camera), and the settings of
 #: that bundle adjustment (:class:`mitsuface.refine_run.RefineConfig` fields): those of the
 #: start bundle of ``scenes/refine_xview.toml``, so a refine run with that preset reuses it.
 ALIGN_BUNDLE_VIEWS = ("front", "left45", "right45")
@@ -217,7 +218,11 @@ ALIGN_BUNDLE = {"size": 512, "texture_size": 1024, "xview_bundle_size": 1024,
 #: within 6° of the truth were 1.9–5.3° from that turned front, the wrong ones 11.7–45.8°; a wrong
 #: profile in the bundle drags every camera (up to 53° off), good ones bring the front to
 #: 0.07–0.48° on 77 / 82 (three views: 0.65 / 2.10°). None or 0: the profiles never join.
-PROFILE_GATE_DEG = 10.0
+#: Off by default since the check on fresh seeds 87 / 88 (session 19): their four profiles were
+#: all placed from the pose prior (no face found), 1.6–7.4° from the turned front yet two of them
+#: 7.9° and 9.8° off the truth; they joined, and seed 87's front / ±45° went from 0.56 / 0.61 /
+#: 0.55° (three views) to 2.74 / 2.38 / 2.52° (README "Profiles in the bundle").
+PROFILE_GATE_DEG = 0.0
 
 
 def bundle_aligned(out: Path, capture: Path, t, views, progress: bool = True,
@@ -239,7 +244,8 @@ def bundle_aligned(out: Path, capture: Path, t, views, progress: bool = True,
     ``out/poses/<view>.json``, re-renders ``segmentation/<view>_render.png`` and the overlay with
     them and writes ``out/bundle.json`` last (``"profile_gate"``: each profile's angle, the ones
     that joined; resumable: a run without it starts again from ``poses_landmarks``); when
-    profiles joined, the front/±45° bundle before they did goes to ``out/poses_three_view/``. ``bundle_views``: the views to bundle (default
+    profiles joined, the front/±45° bundle before they did goes to ``out/poses_three_view/``.
+    ``bundle_views``: the views to bundle (default
     :data:`ALIGN_BUNDLE_VIEWS`; only those placed from landmarks take part). Returns the bundle
     info, or ``{"skipped": why}`` when fewer than two of those views (or no front view) were
     aligned from landmarks, or a photo's long side is under ``min_px``
