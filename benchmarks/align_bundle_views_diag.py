@@ -35,6 +35,7 @@ sys.path.insert(0, str(REPO))
 def prepare(src: Path, work: Path, views, mark: bool = True) -> None:
     shutil.copytree(src, work)
     (work / "bundle.json").unlink(missing_ok=True)
+    shutil.rmtree(work / "poses_three_view", ignore_errors=True)
     if (work / "poses_landmarks").is_dir():
         for f in (work / "poses_landmarks").glob("*.json"):
             shutil.copyfile(f, work / "poses" / f.name)
@@ -80,7 +81,7 @@ def main(argv=None) -> int:
                      "before": ev["before_bundle"]["views"], "after": {v: ev["views"][v] for v in a.views}})
         if "three_view_bundle" in ev:     # profiles joined: the front/±45° bundle before they did
             rows[-1]["three_view"] = ev["three_view_bundle"]["views"]
-        print(seed, {v: (rows[-1]["before"][v]["rotation_error_deg_head_aligned"],
+        print(seed, {v: (rows[-1]["before"].get(v, rows[-1]["after"][v])["rotation_error_deg_head_aligned"],
                          rows[-1]["after"][v]["rotation_error_deg_head_aligned"]) for v in a.views}, flush=True)
         res = {"benchmark": "align_bundle_views_diag", "note": a.note, "views": a.views, "gate": a.gate,
                "runs": rows}

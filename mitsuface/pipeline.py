@@ -266,6 +266,7 @@ def bundle_aligned(out: Path, capture: Path, t, views, progress: bool = True,
     if "front" not in bviews or len(bviews) < 2:
         return {"skipped": f"{len(bviews)} of {', '.join(bundle_views)} aligned from landmarks"
                            + ("" if "front" in bviews else ", no front view")}
+    shutil.rmtree(out / "poses_three_view", ignore_errors=True)   # of an earlier, unfinished try
     sizes = {}
     for v in bviews:
         c = Camera.from_json((out / "poses" / f"{v}.json").read_text())
