@@ -54,8 +54,9 @@ def run_row(run: Path) -> dict:
         row["pair_rotation_deg"] = {src: worst_pair(run / folder, truth) for src, folder in
                                     (("align", "align/poses_landmarks"), ("start_bundle", "align/poses"),
                                      ("three_view_bundle", tv_folder))}
-        row["profiles_joined"] = json.loads((run / "align" / "bundle.json").read_text()).get(
-            "profile_gate", {}).get("joined") if (run / "align" / "bundle.json").is_file() else None
+        bundle = run / "align" / "bundle.json"
+        row["profiles_joined"] = ((json.loads(bundle.read_text()).get("profile_gate") or {}).get("joined")
+                                  if bundle.is_file() else None)
     elif (run / "bundle" / "poses").is_dir():
         # the start bundle: what `mitsuface align` now ends with (pipeline.bundle_aligned, the
         # same computation); the other views keep their aligned poses
