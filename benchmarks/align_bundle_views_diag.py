@@ -48,6 +48,28 @@ def prepare(src: Path, work: Path, views, mark: bool = True) -> None:
             f.write_text(json.dumps(d))
 
 
+def regauged_profiles(work: Path, truth: Path, info: dict) -> dict:
+    """The joined profiles' errors had the alignment kept its three-view front/±45° and carried
+    the profiles onto them (``pipeline.PROFILE_REGAUGE``: ``align_rigid.camera_set_map`` of the
+    five-view front/±45° onto the three-view ones, then ``moved_camera``), computed from this
+    run's five-view ``poses/`` and ``poses_three_view/`` (``bundle.json`` without a regauge)."""
+    from mitsuface.align_rigid import camera_set_map, moved_camera
+    from mitsuface.camera import Camera
+    from mitsuface.evaluate import head_gauge, pose_record
+    gate = info.get("profile_gate") or {}
+    if "regauge" in gate:
+        return {}
+    three = {p.stem: Camera.from_json(p.read_text()) for p in sorted((work / "poses_three_view").glob("*.json"))}
+    five = {v: Camera.from_json((work / "poses" / f"{v}.json").read_text()) for v in info["bundled_views"]}
+    Q, d, worst = camera_set_map(five, three, list(three))
+    tv = json.loads((truth / "views.json").read_text())
+    gauge = head_gauge(work, truth)
+    out = {v: pose_record(moved_camera(five[v], Q, d), Camera.from_json(tv[v]["camera"]), gauge)
+           for v in gate.get("joined", [])}
+    out["_worst_residual_deg"] = round(worst, 4)
+    return out
+
+
 def main(argv=None) -> int:
     from mitsuface.evaluate import evaluate_run
     from mitsuface.pipeline import bundle_aligned
@@ -81,6 +103,7 @@ def main(argv=None) -> int:
                      "before": ev["before_bundle"]["views"], "after": {v: ev["views"][v] for v in a.views}})
         if "three_view_bundle" in ev:     # profiles joined: the front/±45° bundle before they did
             rows[-1]["three_view"] = ev["three_view_bundle"]["views"]
+            rows[-1]["regauged_profiles"] = regauged_profiles(work, cap / "truth", info)
         print(seed, {v: (rows[-1]["before"].get(v, rows[-1]["after"][v])["rotation_error_deg_head_aligned"],
                          rows[-1]["after"][v]["rotation_error_deg_head_aligned"]) for v in a.views}, flush=True)
         res = {"benchmark": "align_bundle_views_diag", "note": a.note, "views": a.views, "gate": a.gate,

@@ -108,6 +108,27 @@ def pose_change(a: Camera, b: Camera) -> tuple[float, float]:
     return rotation_angle_deg(a.R, b.R), float(np.linalg.norm(a.center - b.center) * 1e3)
 
 
+def camera_set_map(src: dict, dst: dict, views) -> tuple:
+    """The rigid head-frame map (Q, d), x' = Q x + d, that best carries the cameras ``src[v]``
+    onto ``dst[v]`` over ``views`` ({view: Camera}): Q the chordal mean of R_dstᵀ R_src (an
+    orthogonal Procrustes fit, det +1), d the mean of c_dst − Q c_src over the camera centres c.
+    A camera moved with the head frame keeps its view of the head: :func:`moved_camera`.
+    Returns ``(Q (3, 3), d (3,) m, worst rotation of a moved src camera against its dst, deg)``."""
+    M = sum(np.asarray(dst[v].R).T @ np.asarray(src[v].R) for v in views)
+    U, _, Wt = np.linalg.svd(M)
+    Q = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Wt))]) @ Wt
+    d = np.mean([dst[v].center - Q @ src[v].center for v in views], axis=0)
+    worst = max(rotation_angle_deg(moved_camera(src[v], Q, d).R, dst[v].R) for v in views)
+    return Q, d, worst
+
+
+def moved_camera(camera: Camera, Q: np.ndarray, d: np.ndarray) -> Camera:
+    """``camera`` after its head frame is mapped by x' = Q x + d: R' = R Qᵀ, centre c' = Q c + d
+    (t' = −R' c'); the image of a head point x, moved to x', is unchanged."""
+    R = np.asarray(camera.R) @ np.asarray(Q).T
+    return Camera(camera.K, camera.width, camera.height, R, -R @ (np.asarray(Q) @ camera.center + d))
+
+
 def head_yaw_from_camera(camera: Camera) -> float:
     """Head yaw ψ (degrees) of a view whose head-frame camera is ``camera``.
 

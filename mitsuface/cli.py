@@ -179,7 +179,8 @@ def cmd_align(args) -> int:
         raise InputError(f"--profile-gate {args.profile_gate:g}: expected an angle in degrees (0: off)")
     s = align_capture(args.capture, args.out, template=args.template, iters=args.iters,
                       refine=args.refine, dense=not args.no_dense, max_size=args.max_size,
-                      bundle=not args.no_bundle, profile_gate_deg=args.profile_gate)
+                      bundle=not args.no_bundle, profile_gate_deg=args.profile_gate,
+                      profile_regauge=args.profile_regauge == "on")
     print(f"aligned {len(s['views'])} view(s) ({', '.join(s['views'])}) into {args.out}")
     b = s.get("bundle") or {}
     if "skipped" in b:
@@ -377,6 +378,11 @@ def build_parser() -> argparse.ArgumentParser:
                     help="a profile view joins the bundle adjustment when its camera is within "
                          f"DEG of the bundled front turned by 90 deg (default {PROFILE_GATE_DEG:g}: "
                          "off, profiles keep their own poses; README: 'Profiles in the bundle')")
+    from mitsuface.pipeline import PROFILE_REGAUGE
+    al.add_argument("--profile-regauge", choices=("on", "off"), default="on" if PROFILE_REGAUGE else "off",
+                    help="with profiles in the bundle: keep the front and +-45 deg cameras of the "
+                         "three-view bundle and carry the profiles onto them (default "
+                         f"{'on' if PROFILE_REGAUGE else 'off'})")
     from mitsuface.pipeline import MAX_PHOTO_SIZE
     al.add_argument("--max-size", type=int, default=MAX_PHOTO_SIZE,
                     help=f"align photos larger than this (px, longer side; default {MAX_PHOTO_SIZE}, "

@@ -223,11 +223,17 @@ ALIGN_BUNDLE = {"size": 512, "texture_size": 1024, "xview_bundle_size": 1024,
 #: 7.9° and 9.8° off the truth; they joined, and seed 87's front / ±45° went from 0.56 / 0.61 /
 #: 0.55° (three views) to 2.74 / 2.38 / 2.52° (README "Profiles in the bundle").
 PROFILE_GATE_DEG = 0.0
+#: With profiles in the bundle: keep the front/±45° cameras of the three-view bundle and move the
+#: profiles' five-view cameras by the rigid map that carries the five-view front/±45° set onto
+#: the three-view one (:func:`mitsuface.align_rigid.camera_set_map`): a profile then keeps its
+#: place relative to the other cameras without turning them (README "Profiles in the bundle").
+PROFILE_REGAUGE = False
 
 
 def bundle_aligned(out: Path, capture: Path, t, views, progress: bool = True,
                    min_px: int = ALIGN_BUNDLE_MIN_PX, bundle_views=ALIGN_BUNDLE_VIEWS,
-                   profile_gate_deg: float | None = PROFILE_GATE_DEG) -> dict:
+                   profile_gate_deg: float | None = PROFILE_GATE_DEG,
+                   profile_regauge: bool = PROFILE_REGAUGE) -> dict:
     """Cross-view bundle adjustment of the aligned cameras of :data:`ALIGN_BUNDLE_VIEWS`
     (:func:`mitsuface.refine_run.settle_cameras` with :data:`ALIGN_BUNDLE`: the cross-view flow
     of each photo's projected texture onto the other views on the fitted head of ``out``
@@ -238,7 +244,9 @@ def bundle_aligned(out: Path, capture: Path, t, views, progress: bool = True,
     the profile gate: the aligned ``left90``/``right90`` cameras (placed from landmarks or from
     the pose prior) within ``profile_gate_deg`` of the bundled front turned by ±90°
     (:func:`gated_profiles`, :data:`PROFILE_GATE_DEG`) join, and the bundle is solved again over
-    all of them from the poses before it (README: "Profiles in the bundle").
+    all of them from the poses before it (README: "Profiles in the bundle"); with
+    ``profile_regauge`` (:data:`PROFILE_REGAUGE`) the front/±45° cameras stay those of the first
+    bundle and the profiles are carried onto them.
 
     Keeps the landmark poses in ``out/poses_landmarks/<view>.json``, writes the bundled ones to
     ``out/poses/<view>.json``, re-renders ``segmentation/<view>_render.png`` and the overlay with
@@ -299,11 +307,19 @@ def bundle_aligned(out: Path, capture: Path, t, views, progress: bool = True,
             (out / "poses_three_view").mkdir(exist_ok=True)
             for v in bviews:   # the front/±45° bundle before the profiles joined, for comparison
                 _write_json_atomic(out / "poses_three_view" / f"{v}.json", json.loads(new[v].to_json()))
+            three = dict(new)
             bviews = bviews + joined
             cams.update({v: pcams[v] for v in joined})
             photos.update(_load_photos(out, capture, joined))
             new, info = settle_cameras(mesh, bviews, cams, photos, replace(cfg, views=list(bviews)),
                                        progress, 0)
+            if profile_regauge:
+                from mitsuface.align_rigid import camera_set_map, moved_camera, rotation_angle_deg
+                Q, d, worst = camera_set_map(new, three, list(three))
+                gate["regauge"] = {"set_rotation_deg": round(rotation_angle_deg(Q, np.eye(3)), 4),
+                                   "set_shift_mm": round(float(np.linalg.norm(d)) * 1e3, 3),
+                                   "worst_residual_deg": round(worst, 4)}
+                new = {**three, **{v: moved_camera(new[v], Q, d) for v in joined}}
     seg = _segment_module()
     for v in bviews:
         cam = new[v]
@@ -597,7 +613,8 @@ def _align_dense(seg, t, w, views, rounds):
 
 def align_capture(capture, out, template="makehuman", iters=0, refine="none", progress=True,
                   dense=True, max_size: int | None = MAX_PHOTO_SIZE, bundle: bool = True,
-                  profile_gate_deg: float | None = PROFILE_GATE_DEG) -> dict:
+                  profile_gate_deg: float | None = PROFILE_GATE_DEG,
+                  profile_regauge: bool = PROFILE_REGAUGE) -> dict:
     """§4.1 rigid alignment of every photo of a capture, then SH lighting over all views.
 
     Per view: MediaPipe landmarks and :func:`~mitsuface.align_rigid.initial_pose` (PnP on the
@@ -631,7 +648,9 @@ def align_capture(capture, out, template="makehuman", iters=0, refine="none", pr
     Then, with ``bundle`` (default) and photos of at least :data:`ALIGN_BUNDLE_MIN_PX`,
     :func:`bundle_aligned` re-solves the front and ±45° cameras together by bundle adjustment on
     the cross-view flow, then again with the profiles that pass the gate ``profile_gate_deg``
-    (:data:`PROFILE_GATE_DEG`; ``poses_landmarks/`` keeps the poses before it, ``bundle.json``
+    (:data:`PROFILE_GATE_DEG`; ``profile_regauge``: keeping the first bundle's front/±45° and
+    carrying the profiles onto them, :data:`PROFILE_REGAUGE`; ``poses_landmarks/`` keeps the
+    poses before it, ``bundle.json``
     its log; ``summary.json`` ``"bundle"`` says what it did or why it was skipped). Photos larger than
     ``max_size`` px (longer side; None or 0: any size) are aligned from the downscaled copy
     :func:`downscale_capture` writes to ``out/capture/``; every later stage (``surrogate``,
@@ -804,7 +823,8 @@ def align_capture(capture, out, template="makehuman", iters=0, refine="none", pr
             mesh = mesh.with_vertices((float(ident["scale"]) * mesh.vertices).astype(np.float32))
 
     # 5. Cross-view bundle adjustment of the front and ±45° cameras on that head.
-    bundle = (bundle_aligned(out, capture, t, sorted(views), progress, profile_gate_deg=profile_gate_deg)
+    bundle = (bundle_aligned(out, capture, t, sorted(views), progress, profile_gate_deg=profile_gate_deg,
+                             profile_regauge=profile_regauge)
               if bundle else {"skipped": "off"})
 
     if not (out / "lighting.json").is_file():

@@ -177,6 +177,31 @@ def test_the_profile_gate_joins_profiles_near_the_front_turned_by_90_degrees():
     assert gated_profiles(cams, front, 0)[0] == [] and gated_profiles(cams, front, 20.0)[0] == ["left90", "right90"]
 
 
+def test_a_camera_set_map_carries_cameras_with_the_head_frame():
+    """camera_set_map recovers a known rigid head-frame map from three cameras (residual 0);
+    moved_camera carries a fourth camera with it, and a head point moved by the map projects to
+    the same pixel in the moved camera; with one camera perturbed the residual shows it."""
+    from mitsuface.align_rigid import camera_set_map, moved_camera, rotation_angle_deg, yawed_camera
+    from mitsuface.camera import Camera
+    from scipy.spatial.transform import Rotation
+    K = np.array([[800.0, 0, 256], [0, 800.0, 256], [0, 0, 1]])
+    front = Camera(K, 512, 512, np.diag([1.0, -1.0, -1.0]), np.array([0.01, -0.02, 0.5]))
+    src = {"front": front, "left45": yawed_camera(front, 45.0), "right45": yawed_camera(front, -45.0),
+           "left90": yawed_camera(front, 88.0)}
+    Q = Rotation.from_rotvec([0.02, -0.04, 0.01]).as_matrix()
+    d = np.array([0.003, -0.002, 0.004])
+    dst = {v: moved_camera(c, Q, d) for v, c in src.items()}
+    Qe, de, worst = camera_set_map(src, dst, ["front", "left45", "right45"])
+    assert np.allclose(Qe, Q, atol=1e-9) and np.allclose(de, d, atol=1e-9) and worst < 1e-6
+    moved = moved_camera(src["left90"], Qe, de)
+    assert rotation_angle_deg(moved.R, dst["left90"].R) < 1e-6
+    assert np.allclose(moved.center, dst["left90"].center, atol=1e-9)
+    x = np.array([[0.01, 0.02, 0.03]])
+    assert np.allclose(moved.project(x @ Q.T + d), src["left90"].project(x), atol=1e-6)
+    dst["right45"] = yawed_camera(dst["right45"], 2.0)
+    assert camera_set_map(src, dst, ["front", "left45", "right45"])[2] > 1.0
+
+
 def test_stereo_pairs_give_the_run_its_metric_scale(capture, template):
     from mitsuface.evaluate import align_rigid_landmarks, face_crop, load_mesh_file
     from mitsuface.metric_scale import scaled_camera
