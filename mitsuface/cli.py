@@ -376,8 +376,8 @@ def build_parser() -> argparse.ArgumentParser:
     from mitsuface.pipeline import PROFILE_GATE_DEG
     al.add_argument("--profile-gate", type=float, default=PROFILE_GATE_DEG, metavar="DEG",
                     help="a profile view joins the bundle adjustment when its camera is within "
-                         f"DEG of the bundled front turned by 90 deg (default {PROFILE_GATE_DEG:g}: "
-                         "off, profiles keep their own poses; README: 'Profiles in the bundle')")
+                         f"DEG of the bundled front turned by 90 deg (default {PROFILE_GATE_DEG:g}; "
+                         "0: profiles keep their own poses; README: 'Profiles in the bundle')")
     from mitsuface.pipeline import PROFILE_REGAUGE
     al.add_argument("--profile-regauge", choices=("on", "off"), default="on" if PROFILE_REGAUGE else "off",
                     help="with profiles in the bundle: keep the front and +-45 deg cameras of the "

@@ -218,16 +218,20 @@ ALIGN_BUNDLE = {"size": 512, "texture_size": 1024, "xview_bundle_size": 1024,
 #: within 6° of the truth were 1.9–5.3° from that turned front, the wrong ones 11.7–45.8°; a wrong
 #: profile in the bundle drags every camera (up to 53° off), good ones bring the front to
 #: 0.07–0.48° on 77 / 82 (three views: 0.65 / 2.10°). None or 0: the profiles never join.
-#: Off by default since the check on fresh seeds 87 / 88 (session 19): their four profiles were
-#: all placed from the pose prior (no face found), 1.6–7.4° from the turned front yet two of them
+#: On fresh seeds 87 / 88 (session 19) the gate alone failed: their four profiles were all
+#: placed from the pose prior (no face found), 1.6–7.4° from the turned front yet two of them
 #: 7.9° and 9.8° off the truth; they joined, and seed 87's front / ±45° went from 0.56 / 0.61 /
-#: 0.55° (three views) to 2.74 / 2.38 / 2.52° (README "Profiles in the bundle").
-PROFILE_GATE_DEG = 0.0
+#: 0.55° (three views) to 2.74 / 2.38 / 2.52°. Hence :data:`PROFILE_REGAUGE`, which keeps the
+#: three-view front / ±45° whatever joins; the gate still keeps grossly wrong profiles out.
+PROFILE_GATE_DEG = 10.0
 #: With profiles in the bundle: keep the front/±45° cameras of the three-view bundle and move the
 #: profiles' five-view cameras by the rigid map that carries the five-view front/±45° set onto
 #: the three-view one (:func:`mitsuface.align_rigid.camera_set_map`): a profile then keeps its
-#: place relative to the other cameras without turning them (README "Profiles in the bundle").
-PROFILE_REGAUGE = False
+#: place relative to the other cameras without turning them. Seeds 87–92 (session 19, every
+#: profile joined): profile rotation relative to the fitted head, median left / right 90°
+#: 1.62 / 3.23° → 0.90 / 0.75°, worst 9.76° → 1.73°; front / ±45° unchanged (README
+#: "Profiles in the bundle").
+PROFILE_REGAUGE = True
 
 
 def bundle_aligned(out: Path, capture: Path, t, views, progress: bool = True,
