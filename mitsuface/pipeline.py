@@ -199,8 +199,9 @@ PROFILE_PLAUSIBLE_DEG = 20.0
 
 #: Views whose cameras :func:`bundle_aligned` re-solves together at the end of
 #: :func:`align_capture` (front and ±45°; a profile joins only through the gate of
-#: :data:`PROFILE_GATE_DEG`: profile cameras are the least accurate, and a wrong one in the
-#: bundle drags every other camera), and the settings of
+#: :data:`PROFILE_GATE_DEG` and is re-gauged onto them, :data:`PROFILE_REGAUGE`: profile
+#: cameras are the least accurate, and one in the bundle turns every other camera), and the
+#: settings of
 #: that bundle adjustment (:class:`mitsuface.refine_run.RefineConfig` fields): those of the
 #: start bundle of ``scenes/refine_xview.toml``, so a refine run with that preset reuses it.
 ALIGN_BUNDLE_VIEWS = ("front", "left45", "right45")

@@ -676,15 +676,19 @@ def rebundle_cameras(mesh: Mesh, views, cams: dict, photos: dict, cfg, progress:
 def aligned_bundle(align_dir: Path, views, cfg) -> dict | None:
     """``align_dir/bundle.json`` (:func:`mitsuface.pipeline.bundle_aligned`) when ``mitsuface
     align`` bundled ``views`` with the settings this config's start bundle would use (then its
-    poses are that bundle's result and the refine run reuses them), else None. A bundle over
-    more views than ``views`` (profiles that passed the alignment's profile gate) counts: its
-    cameras of ``views`` are the same adjustment with more constraints."""
+    poses are that bundle's result and the refine run reuses them), else None. Profiles that
+    joined through the alignment's profile gate and were re-gauged onto the first bundle
+    (``"profile_gate"`` ``"regauge"``) do not count: the other views' cameras are that first
+    bundle's; without the re-gauge every camera is the bundle over all of them."""
     f = Path(align_dir) / "bundle.json"
     if not f.is_file():
         return None
     info = json.loads(f.read_text())
+    gate = info.get("profile_gate") or {}
+    solved = [v for v in info.get("bundled_views", ())
+              if "regauge" not in gate or v not in gate.get("joined", ())]
     base = RefineConfig()
-    same = (len(views) > 0 and set(views) <= set(info.get("bundled_views", ()))
+    same = (solved == list(views)
             and all(getattr(cfg, k) == v for k, v in info.get("settings", {}).items())
             and cfg.xview_pairs == base.xview_pairs and cfg.xview_flow == base.xview_flow)
     return info if same else None

@@ -154,10 +154,14 @@ def test_a_refine_run_reuses_the_bundle_only_with_its_settings(tmp_path):
     assert aligned_bundle(tmp_path, ["front", "left45", "right45"], cfg) is None
     assert aligned_bundle(tmp_path, ["front", "left45"], replace(cfg, xview_bundle_rounds=1)) is None
     assert aligned_bundle(tmp_path, ["front", "left45"], replace(cfg, xview_pairs=("front->left45",))) is None
-    (tmp_path / "bundle.json").write_text(json.dumps(   # profiles joined through the gate
-        {"bundled_views": ["front", "left45", "right45", "left90"], "settings": ALIGN_BUNDLE}))
+    joined = {"bundled_views": ["front", "left45", "right45", "left90"], "settings": ALIGN_BUNDLE,
+              "profile_gate": {"joined": ["left90"], "regauge": {"worst_residual_deg": 0.2}}}
+    (tmp_path / "bundle.json").write_text(json.dumps(joined))   # a profile joined, re-gauged
     assert aligned_bundle(tmp_path, ["front", "left45", "right45"], cfg) is not None
     assert aligned_bundle(tmp_path, ["front", "left45", "right45", "right90"], cfg) is None
+    del joined["profile_gate"]["regauge"]    # then front/±45° are the four-view bundle's
+    (tmp_path / "bundle.json").write_text(json.dumps(joined))
+    assert aligned_bundle(tmp_path, ["front", "left45", "right45"], cfg) is None
 
 
 def test_the_profile_gate_joins_profiles_near_the_front_turned_by_90_degrees():
