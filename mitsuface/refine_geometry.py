@@ -452,9 +452,11 @@ def label_edge_band(seg: np.ndarray, covered: np.ndarray, radius_px: float) -> n
 #: :func:`contour_normal_flow`: Gaussian σ (px) of the signed distance whose gradient gives the
 #: contour normal (smooths the pixel staircase of the rasterized silhouette).
 CONTOUR_NORMAL_SIGMA_PX = 1.5
-#: [run] sem_flow: the flow L_sem pulls its samples by — "full" f, or "normal" (its component
-#: along the occluding contour's normal, :func:`contour_normal_flow`).
-SEM_FLOWS = ("full", "normal")
+#: [run] sem_flow: the flow L_sem pulls its samples by — "full" f, "normal" (its component
+#: along the occluding contour's normal, :func:`contour_normal_flow`) or "distance" (no label
+#: flow: the normal offset between the two silhouettes' signed distances,
+#: :func:`contour_distance_flow`).
+SEM_FLOWS = ("full", "normal", "distance")
 
 
 def contour_normal_flow(flow: np.ndarray, seg_render: np.ndarray,
@@ -487,6 +489,50 @@ def contour_normal_flow(flow: np.ndarray, seg_render: np.ndarray,
     norm = np.linalg.norm(n, axis=2, keepdims=True)
     n = np.where(norm > 1e-6, n / np.maximum(norm, 1e-6), 0.0)
     return (np.sum(f * n, axis=2, keepdims=True) * n).astype(np.float32)
+
+
+def _signed_distance(fg: np.ndarray, sigma_px: float) -> np.ndarray:
+    """(H, W) float32 px, distance to the boundary of ``fg`` (H, W) bool, positive outside,
+    Gaussian-blurred by ``sigma_px`` (0 = not blurred). Exact Euclidean distances between pixel
+    centres, less half a pixel: the boundary lies between the last pixel in and the first out."""
+    import cv2
+    from scipy import ndimage
+    m = np.asarray(fg, bool)
+    if m.all() or not m.any():
+        return np.full(m.shape, -1e3 if m.all() else 1e3, np.float32)
+    sd = np.where(m, 0.5 - ndimage.distance_transform_edt(m),
+                  ndimage.distance_transform_edt(~m) - 0.5).astype(np.float32)
+    return cv2.GaussianBlur(sd, (0, 0), sigma_px) if sigma_px > 0 else sd
+
+
+def contour_distance_flow(seg_photo: np.ndarray, seg_render: np.ndarray,
+                          sigma_px: float = CONTOUR_NORMAL_SIGMA_PX) -> np.ndarray:
+    """The silhouette offset as a flow: f(x) = (s_R(x) − s_P(x)) n_P(x), (H, W, 2) float32 px.
+
+    seg_photo: (H, W) int Seg(I^R) of the photo, seg_render: (H, W) int Seg(I^{S,k}) of the
+    render (0 = background, same grid). s_P, s_R: signed distances (px, outside positive, blurred
+    by ``sigma_px``) to the face/background boundaries of the two; n_P = ∇s_P / ‖∇s_P‖. To first
+    order s_P(x + f(x)) = s_R(x): a sample d px inside the render's silhouette is sent to the
+    point d px inside the photo's, along the photo silhouette's normal.
+    Why (the "distance" [run] sem_flow, for L_sem's occluding-contour samples, ``sem_edges =
+    "contour"``): the label flow f^k at those samples is a dense flow's value at a boundary and
+    carries what its smoothness brings in from the label edges nearby. Measured on the preset's
+    runs of seeds 87–92 (512 px, both outer iterations, front / ±45°): its targets land on the
+    photo's silhouette (median |s_P| 1.4 px), but 0–305 samples per view move ≥ 3 px further than
+    the photo silhouette is from them, and those carry 0–83 % of Σ‖f‖² (seed 88, outer iteration
+    1, front: 11 samples at the jaw corner, where the render's contour meets its chin/neck label
+    edge, with f·n ≈ +9.7 px against a silhouette ~2 px away).
+    """
+    p, r = np.asarray(seg_photo), np.asarray(seg_render)
+    if p.shape != r.shape or p.ndim != 2:
+        raise ValueError(f"contour_distance_flow(): seg_photo {p.shape} and seg_render {r.shape} "
+                         f"must be the same (H, W)")
+    import cv2
+    sp, sr = _signed_distance(p > 0, sigma_px), _signed_distance(r > 0, sigma_px)
+    n = np.dstack([cv2.Sobel(sp, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(sp, cv2.CV_32F, 0, 1, ksize=3)])
+    norm = np.linalg.norm(n, axis=2, keepdims=True)
+    n = np.where(norm > 1e-6, n / np.maximum(norm, 1e-6), 0.0)
+    return ((sr - sp)[..., None] * n).astype(np.float32)
 
 
 def sem_targets(samples: SemSamples, flow: np.ndarray) -> np.ndarray:

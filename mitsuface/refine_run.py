@@ -71,8 +71,10 @@ class RefineConfig:
     recomputed on v^k in every outer iteration); sem_edges: the Seg(I^{S,k}) boundaries L_sem
     samples near — "all", "no_label" (not the chin/neck and hairline label edges) or "contour"
     (only the occluding contour; :func:`~mitsuface.refine_geometry.sem_mask`); sem_flow: the flow
-    L_sem pulls its samples by, "full" or "normal" (only its component across the occluding
-    contour, :func:`~mitsuface.refine_geometry.contour_normal_flow`); xview_exclude:
+    L_sem pulls its samples by, "full", "normal" (only its component across the occluding
+    contour, :func:`~mitsuface.refine_geometry.contour_normal_flow`) or "distance" (no label
+    flow: the offset between the photo's and the render's silhouettes along the photo's normal,
+    :func:`~mitsuface.refine_geometry.contour_distance_flow`); xview_exclude:
     template region names whose faces L_xview does not sample in the refinement (the bundle
     adjustment still uses them; ``["ears"]`` measured on seeds 37, 43, 44: the ears of seed 43
     1.53 → 1.23 mm, still not below the landmark-fitted start, seed 37's ears and seed 44's
@@ -290,8 +292,8 @@ def _check_config(c: RefineConfig, path) -> None:
         raise InputError(f"{where}: sem_edges must be one of {', '.join(SEM_EDGES)}, got {c.sem_edges!r}")
     if c.sem_flow not in SEM_FLOWS:
         raise InputError(f"{where}: sem_flow must be one of {', '.join(SEM_FLOWS)}, got {c.sem_flow!r}")
-    if c.sem_flow == "normal" and c.sem_edges != "contour":
-        raise InputError(f"{where}: sem_flow = \"normal\" needs sem_edges = \"contour\" (the normal "
+    if c.sem_flow in ("normal", "distance") and c.sem_edges != "contour":
+        raise InputError(f"{where}: sem_flow = \"{c.sem_flow}\" needs sem_edges = \"contour\" (it "
                          f"is the occluding contour's), got sem_edges = {c.sem_edges!r}")
     from mitsuface.cross_view import FLOW_SETTINGS
     from mitsuface.xview_bundle import REGAUGE_MODES
@@ -769,7 +771,8 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
     from tqdm import tqdm
     from mitsuface.mesh_validity import self_intersecting_pairs, validity_report
     from mitsuface.pipeline import align_capture
-    from mitsuface.refine_geometry import RefineView, contour_normal_flow, refine_views, sem_mask
+    from mitsuface.refine_geometry import (RefineView, contour_distance_flow, contour_normal_flow,
+                                           refine_views, sem_mask)
     from mitsuface.template import load_template
     from mitsuface.imageio import load_image, save_exr
     cfg = config if isinstance(config, RefineConfig) else load_config(config)
@@ -924,6 +927,8 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
                                      cfg.sem_edges)
                     if cfg.sem_flow == "normal":  # [run] sem_flow
                         flow = contour_normal_flow(flow, seg_k)
+                    elif cfg.sem_flow == "distance":
+                        flow = contour_distance_flow(seg, seg_k)
                 rviews.append(RefineView(textures[v], cam, img, seg > 0, flow=flow, sem_mask=seg_r))
                 small[v] = (img, cam, seg > 0)
             xview_info = None

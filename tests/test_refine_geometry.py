@@ -542,6 +542,32 @@ def test_contour_normal_flow_keeps_only_the_motion_across_the_silhouette():
         contour_normal_flow(shift[:10], seg)
 
 
+def test_contour_distance_flow_sends_the_render_silhouette_onto_the_photos():
+    """Render silhouette a disc of radius 30 px; photo silhouettes (a) a concentric disc of radius
+    33 px: a sample d px inside the render's contour is sent d px inside the photo's (|x + f −
+    c| = |x − c| + 3, along the radius); (b) the render disc shifted by (2, −1) px: f = the
+    shift's component along the normal. Errors, 95th percentile over the 2-px band, within 10 %
+    of the offset; where render and photo agree the flow vanishes."""
+    from mitsuface.refine_geometry import contour_distance_flow
+    H = W = 96
+    yy, xx = np.mgrid[0:H, 0:W].astype(np.float64)
+    dx, dy = xx - 47.5, yy - 47.5
+    r = np.hypot(dx, dy)
+    render = (r < 30).astype(np.int32) * 3
+    band = (r > 27.5) & (r < 30)
+    n = np.dstack([dx / r, dy / r])
+    out = contour_distance_flow((r < 33).astype(np.int32), render)
+    assert np.percentile(np.linalg.norm(out[band] - 3.0 * n[band], axis=1), 95) < 0.3
+    shifted = (np.hypot(xx - 49.5, yy - 46.5) < 30).astype(np.int32) * 2
+    out = contour_distance_flow(shifted, render)
+    shift = np.array([2.0, -1.0])
+    want = np.sum(shift * n, axis=2, keepdims=True) * n
+    assert np.percentile(np.linalg.norm(out[band] - want[band], axis=1), 95) < 0.1 * np.hypot(2.0, 1.0) + 0.1
+    assert np.abs(contour_distance_flow(render, render)[band]).max() < 1e-5
+    with pytest.raises(ValueError, match="contour_distance_flow"):
+        contour_distance_flow(render[:10], render)
+
+
 
 # ------------------------------------------------------------------------------ joint camera refinement
 def _rigid_offset_q(cam, deg=(0.6, -0.9, 0.4), mm=(3.0, -2.0, 6.0)):

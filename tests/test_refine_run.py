@@ -158,6 +158,7 @@ def test_stopped_run_resumes_from_the_last_finished_stage(run, tmp_path):
     ("[run]\nxview_flow = \"coarse\"\n", ["bad.toml", "xview_flow", "fine"]),
     ("[run]\nsem_flow = \"tangent\"\n", ["bad.toml", "sem_flow", "normal"]),
     ("[run]\nsem_flow = \"normal\"\nsem_edges = \"all\"\n", ["bad.toml", "sem_flow", "sem_edges"]),
+    ("[run]\nsem_flow = \"distance\"\nsem_edges = \"no_label\"\n", ["bad.toml", "sem_flow", "sem_edges"]),
     ("[run]\nxview_regauge = \"rotation\"\n", ["bad.toml", "xview_regauge", "auto"]),
     ("[weights]\nlr_final = 0.0\n", ["bad.toml", "lr_final", "(0, 1]"]),
     ("[run]\nxview_bundle_size = 8\n", ["bad.toml", "xview_bundle_size", ">= 32"]),
