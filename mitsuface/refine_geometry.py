@@ -517,9 +517,10 @@ def contour_distance_flow(seg_photo: np.ndarray, seg_render: np.ndarray,
     Why (the "distance" [run] sem_flow, for L_sem's occluding-contour samples, ``sem_edges =
     "contour"``): the label flow f^k at those samples is a dense flow's value at a boundary and
     carries what its smoothness brings in from the label edges nearby. Measured on the preset's
-    runs of seeds 87–92 (512 px, both outer iterations, front / ±45°): its targets land on the
-    photo's silhouette (median |s_P| 1.4 px), but 0–305 samples per view move ≥ 3 px further than
-    the photo silhouette is from them, and those carry 0–83 % of Σ‖f‖² (seed 88, outer iteration
+    runs of seeds 87–92 (512 px, both outer iterations, front / ±45°;
+    ``benchmarks/sem_contour_flow_diag.py``): its targets land on the photo's silhouette (median
+    |s_P| 0.9 px), but 0–337 samples per view (of 458–1052) move ≥ 3 px further than the photo
+    silhouette is from them, and those carry 0–87 % of Σ‖f‖² (seed 88, outer iteration
     1, front: 11 samples at the jaw corner, where the render's contour meets its chin/neck label
     edge, with f·n ≈ +9.7 px against a silhouette ~2 px away).
     """
