@@ -455,8 +455,12 @@ CONTOUR_NORMAL_SIGMA_PX = 1.5
 #: [run] sem_flow: the flow L_sem pulls its samples by — "full" f, "normal" (its component
 #: along the occluding contour's normal, :func:`contour_normal_flow`) or "distance" (no label
 #: flow: the normal offset between the two silhouettes' signed distances,
-#: :func:`contour_distance_flow`).
-SEM_FLOWS = ("full", "normal", "distance")
+#: :func:`contour_distance_flow`) or "gated" (f, without the samples f moves ≥
+#: :data:`SEM_GATE_PX` further than the photo silhouette is from them, :func:`contour_flow_gate`).
+SEM_FLOWS = ("full", "normal", "distance", "gated")
+#: :func:`contour_flow_gate`: the most (px) a contour sample's flow may exceed its distance to the
+#: photo silhouette.
+SEM_GATE_PX = 3.0
 
 
 def contour_normal_flow(flow: np.ndarray, seg_render: np.ndarray,
@@ -534,6 +538,24 @@ def contour_distance_flow(seg_photo: np.ndarray, seg_render: np.ndarray,
     norm = np.linalg.norm(n, axis=2, keepdims=True)
     n = np.where(norm > 1e-6, n / np.maximum(norm, 1e-6), 0.0)
     return ((sr - sp)[..., None] * n).astype(np.float32)
+
+
+def contour_flow_gate(flow: np.ndarray, seg_photo: np.ndarray, excess_px: float = SEM_GATE_PX) -> np.ndarray:
+    """(H, W) bool: pixels x whose flow is at most ``excess_px`` longer than their distance to
+    the photo's silhouette, ‖f(x)‖ − |s_P(x)| < ``excess_px`` (the "gated" [run] sem_flow: L_sem
+    keeps only these contour samples).
+
+    flow: (H, W, 2) px, ``compute_flow(seg_photo, seg_render)``; seg_photo: (H, W) int Seg(I^R)
+    (0 = background); s_P its signed distance (px). A contour sample has to travel about
+    |s_P(x)| to reach the photo's silhouette; a flow much longer than that slides it along the
+    contour or carries a label edge's offset (:func:`contour_distance_flow`'s measurements).
+    """
+    f = np.asarray(flow, np.float32)
+    p = np.asarray(seg_photo)
+    if f.ndim != 3 or f.shape[2] != 2 or f.shape[:2] != p.shape:
+        raise ValueError(f"contour_flow_gate(): flow {f.shape} and seg_photo {p.shape} "
+                         f"must be (H, W, 2) and (H, W)")
+    return np.linalg.norm(f, axis=2) - np.abs(_signed_distance(p > 0, 0.0)) < excess_px
 
 
 def sem_targets(samples: SemSamples, flow: np.ndarray) -> np.ndarray:

@@ -74,7 +74,8 @@ class RefineConfig:
     L_sem pulls its samples by, "full", "normal" (only its component across the occluding
     contour, :func:`~mitsuface.refine_geometry.contour_normal_flow`) or "distance" (no label
     flow: the offset between the photo's and the render's silhouettes along the photo's normal,
-    :func:`~mitsuface.refine_geometry.contour_distance_flow`); xview_exclude:
+    :func:`~mitsuface.refine_geometry.contour_distance_flow`) or "gated" (f, less the samples it
+    moves much further than the photo silhouette is, :func:`~mitsuface.refine_geometry.contour_flow_gate`); xview_exclude:
     template region names whose faces L_xview does not sample in the refinement (the bundle
     adjustment still uses them; ``["ears"]`` measured on seeds 37, 43, 44: the ears of seed 43
     1.53 → 1.23 mm, still not below the landmark-fitted start, seed 37's ears and seed 44's
@@ -292,7 +293,7 @@ def _check_config(c: RefineConfig, path) -> None:
         raise InputError(f"{where}: sem_edges must be one of {', '.join(SEM_EDGES)}, got {c.sem_edges!r}")
     if c.sem_flow not in SEM_FLOWS:
         raise InputError(f"{where}: sem_flow must be one of {', '.join(SEM_FLOWS)}, got {c.sem_flow!r}")
-    if c.sem_flow in ("normal", "distance") and c.sem_edges != "contour":
+    if c.sem_flow in ("normal", "distance", "gated") and c.sem_edges != "contour":
         raise InputError(f"{where}: sem_flow = \"{c.sem_flow}\" needs sem_edges = \"contour\" (it "
                          f"is the occluding contour's), got sem_edges = {c.sem_edges!r}")
     from mitsuface.cross_view import FLOW_SETTINGS
@@ -771,8 +772,8 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
     from tqdm import tqdm
     from mitsuface.mesh_validity import self_intersecting_pairs, validity_report
     from mitsuface.pipeline import align_capture
-    from mitsuface.refine_geometry import (RefineView, contour_distance_flow, contour_normal_flow,
-                                           refine_views, sem_mask)
+    from mitsuface.refine_geometry import (RefineView, contour_distance_flow, contour_flow_gate,
+                                           contour_normal_flow, refine_views, sem_mask)
     from mitsuface.template import load_template
     from mitsuface.imageio import load_image, save_exr
     cfg = config if isinstance(config, RefineConfig) else load_config(config)
@@ -929,6 +930,8 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
                         flow = contour_normal_flow(flow, seg_k)
                     elif cfg.sem_flow == "distance":
                         flow = contour_distance_flow(seg, seg_k)
+                    elif cfg.sem_flow == "gated":
+                        seg_r &= contour_flow_gate(flow, seg)
                 rviews.append(RefineView(textures[v], cam, img, seg > 0, flow=flow, sem_mask=seg_r))
                 small[v] = (img, cam, seg > 0)
             xview_info = None

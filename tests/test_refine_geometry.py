@@ -568,6 +568,26 @@ def test_contour_distance_flow_sends_the_render_silhouette_onto_the_photos():
         contour_distance_flow(render[:10], render)
 
 
+def test_contour_flow_gate_drops_samples_the_flow_carries_past_the_photo_silhouette():
+    """Photo silhouette a disc of radius 33 px, render disc 30 px, flow = the true radial 3 px
+    everywhere except a 20° wedge where it is 9 px along the contour (tangential): the band keeps
+    every sample outside the wedge and none inside it."""
+    from mitsuface.refine_geometry import contour_flow_gate
+    H = W = 96
+    yy, xx = np.mgrid[0:H, 0:W].astype(np.float64)
+    dx, dy = xx - 47.5, yy - 47.5
+    r = np.hypot(dx, dy)
+    band = (r > 27.5) & (r < 30)
+    n = np.dstack([dx / r, dy / r])
+    flow = (3.0 * n).astype(np.float32)
+    wedge = np.abs(np.degrees(np.arctan2(dy, dx))) < 10
+    flow[wedge] = 9.0 * np.dstack([-n[..., 1], n[..., 0]])[wedge]
+    keep = contour_flow_gate(flow, (r < 33).astype(np.int32))
+    assert keep[band & ~wedge].all() and not keep[band & wedge].any()
+    with pytest.raises(ValueError, match="contour_flow_gate"):
+        contour_flow_gate(flow[:10], (r < 33).astype(np.int32))
+
+
 
 # ------------------------------------------------------------------------------ joint camera refinement
 def _rigid_offset_q(cam, deg=(0.6, -0.9, 0.4), mm=(3.0, -2.0, 6.0)):
