@@ -233,6 +233,14 @@ PROFILE_GATE_DEG = 10.0
 #: 1.62 / 3.23° → 0.90 / 0.75°, worst 9.76° → 1.73°; front / ±45° unchanged (README
 #: "Profiles in the bundle").
 PROFILE_REGAUGE = True
+#: The re-gauge carries the profiles only when the rigid map leaves every front/±45° camera of
+#: the five-view bundle within this many degrees of the three-view one (``worst_residual_deg``);
+#: otherwise the five-view bundle is a different adjustment (the profiles dragged it) and the
+#: profiles keep their aligned poses. Measured (session 20): 0.08–0.41° on the ten fresh
+#: subjects 87–94, 97 whose re-gauged profiles ended 0.3–1.7° off the truth; 0.96° on seed 96,
+#: whose left 90° camera (7.7° off, 2.4° from the turned front) joined, the five-view bundle
+#: turned the set by 5.3°, and the re-gauged left 90° camera ended 34.4° off.
+PROFILE_REGAUGE_MAX_DEG = 0.6
 
 
 def bundle_aligned(out: Path, capture: Path, t, views, progress: bool = True,
@@ -251,7 +259,9 @@ def bundle_aligned(out: Path, capture: Path, t, views, progress: bool = True,
     (:func:`gated_profiles`, :data:`PROFILE_GATE_DEG`) join, and the bundle is solved again over
     all of them from the poses before it (README: "Profiles in the bundle"); with
     ``profile_regauge`` (:data:`PROFILE_REGAUGE`) the front/±45° cameras stay those of the first
-    bundle and the profiles are carried onto them.
+    bundle and the profiles are carried onto them, unless the carrying map leaves a front/±45°
+    camera more than :data:`PROFILE_REGAUGE_MAX_DEG` off (``"regauge": {"rejected": true}``: the
+    profiles keep their aligned poses and ``bundled_views`` is the three views).
 
     Keeps the landmark poses in ``out/poses_landmarks/<view>.json``, writes the bundled ones to
     ``out/poses/<view>.json``, re-renders ``segmentation/<view>_render.png`` and the overlay with
@@ -312,19 +322,18 @@ def bundle_aligned(out: Path, capture: Path, t, views, progress: bool = True,
             (out / "poses_three_view").mkdir(exist_ok=True)
             for v in bviews:   # the front/±45° bundle before the profiles joined, for comparison
                 _write_json_atomic(out / "poses_three_view" / f"{v}.json", json.loads(new[v].to_json()))
-            three = dict(new)
+            three, three_views, three_info = dict(new), list(bviews), info
             bviews = bviews + joined
             cams.update({v: pcams[v] for v in joined})
             photos.update(_load_photos(out, capture, joined))
             new, info = settle_cameras(mesh, bviews, cams, photos, replace(cfg, views=list(bviews)),
                                        progress, 0)
             if profile_regauge:
-                from mitsuface.align_rigid import camera_set_map, moved_camera, rotation_angle_deg
-                Q, d, worst = camera_set_map(new, three, list(three))
-                gate["regauge"] = {"set_rotation_deg": round(rotation_angle_deg(Q, np.eye(3)), 4),
-                                   "set_shift_mm": round(float(np.linalg.norm(d)) * 1e3, 3),
-                                   "worst_residual_deg": round(worst, 4)}
-                new = {**three, **{v: moved_camera(new[v], Q, d) for v in joined}}
+                moved, gate["regauge"] = regauge_profiles(new, three, joined)
+                if moved is None:   # the profiles keep their aligned poses
+                    new, bviews, info = three, three_views, three_info
+                else:
+                    new = moved
     seg = _segment_module()
     for v in bviews:
         cam = new[v]
@@ -340,6 +349,24 @@ def bundle_aligned(out: Path, capture: Path, t, views, progress: bool = True,
             "profile_gate": gate}
     _write_json_atomic(out / "bundle.json", info)
     return json.loads((out / "bundle.json").read_text())
+
+
+def regauge_profiles(five: dict, three: dict, profiles, max_deg: float = PROFILE_REGAUGE_MAX_DEG):
+    """Carry the ``profiles`` of the five-view bundle ``five`` (view → Camera) onto the three-view
+    bundle ``three`` (front/±45° → Camera) by the rigid head-frame map of five's front/±45° onto
+    three's (:func:`mitsuface.align_rigid.camera_set_map`). Returns ``(cameras, info)``:
+    cameras = ``three`` plus the moved profiles, or None when the map leaves one of those views
+    more than ``max_deg`` off (:data:`PROFILE_REGAUGE_MAX_DEG`); info = {"set_rotation_deg",
+    "set_shift_mm", "worst_residual_deg", "max_residual_deg", "rejected"}."""
+    from mitsuface.align_rigid import camera_set_map, moved_camera, rotation_angle_deg
+    Q, d, worst = camera_set_map(five, three, list(three))
+    info = {"set_rotation_deg": round(rotation_angle_deg(Q, np.eye(3)), 4),
+            "set_shift_mm": round(float(np.linalg.norm(d)) * 1e3, 3),
+            "worst_residual_deg": round(worst, 4), "max_residual_deg": max_deg,
+            "rejected": bool(worst > max_deg)}
+    if worst > max_deg:
+        return None, info
+    return {**three, **{v: moved_camera(five[v], Q, d) for v in profiles}}, info
 
 
 def gated_profiles(profile_cams: dict, front_camera, max_deg: float | None = PROFILE_GATE_DEG):

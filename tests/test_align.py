@@ -206,6 +206,33 @@ def test_a_camera_set_map_carries_cameras_with_the_head_frame():
     assert camera_set_map(src, dst, ["front", "left45", "right45"])[2] > 1.0
 
 
+def test_profiles_are_carried_only_when_the_two_bundles_agree():
+    """regauge_profiles: a five-view set that is the three-view one moved rigidly carries its
+    profile onto the three-view frame (the moved profile = the three-view frame's one, front/±45°
+    kept as they were); with one of its front/±45° turned by 1° more than the others (beyond
+    PROFILE_REGAUGE_MAX_DEG) it is rejected and nothing is carried."""
+    from mitsuface.align_rigid import moved_camera, rotation_angle_deg, yawed_camera
+    from mitsuface.camera import Camera
+    from mitsuface.pipeline import PROFILE_REGAUGE_MAX_DEG, regauge_profiles
+    from scipy.spatial.transform import Rotation
+    K = np.array([[800.0, 0, 256], [0, 800.0, 256], [0, 0, 1]])
+    front = Camera(K, 512, 512, np.diag([1.0, -1.0, -1.0]), np.array([0.01, -0.02, 0.5]))
+    three = {"front": front, "left45": yawed_camera(front, 45.0), "right45": yawed_camera(front, -45.0)}
+    truth_left90 = yawed_camera(front, 88.0)
+    Q = Rotation.from_rotvec([0.03, -0.05, 0.02]).as_matrix()
+    d = np.array([0.004, -0.002, 0.006])
+    five = {v: moved_camera(c, Q, d) for v, c in {**three, "left90": truth_left90}.items()}
+    cams, info = regauge_profiles(five, three, ["left90"])
+    assert not info["rejected"] and info["worst_residual_deg"] < 1e-6
+    assert info["set_rotation_deg"] == pytest.approx(np.degrees(np.linalg.norm([0.03, -0.05, 0.02])), abs=1e-3)
+    assert all(cams[v] is three[v] for v in three)
+    assert rotation_angle_deg(cams["left90"].R, truth_left90.R) < 1e-4
+    assert np.allclose(cams["left90"].center, truth_left90.center, atol=1e-9)
+    five["right45"] = yawed_camera(five["right45"], 3.0 * PROFILE_REGAUGE_MAX_DEG)
+    cams, info = regauge_profiles(five, three, ["left90"])
+    assert cams is None and info["rejected"] and info["worst_residual_deg"] > PROFILE_REGAUGE_MAX_DEG
+
+
 def test_stereo_pairs_give_the_run_its_metric_scale(capture, template):
     from mitsuface.evaluate import align_rigid_landmarks, face_crop, load_mesh_file
     from mitsuface.metric_scale import scaled_camera
