@@ -32,3 +32,18 @@ def write_json(path, obj) -> Path:
     tmp.write_text(json.dumps(obj, indent=2) + "\n")
     os.replace(tmp, path)
     return path
+
+
+def runs_cli(doc: str, benchmark: str, diagnose, **extra) -> dict:
+    """The command line of a diagnostic over finished run folders: ``RUN... --out JSON``;
+    ``{"benchmark": benchmark, **extra, "runs": [diagnose(run) for run in RUN...]}`` is written
+    to JSON (atomically) and returned. doc: the script's docstring (its first paragraph is the
+    ``--help`` description)."""
+    import argparse
+    ap = argparse.ArgumentParser(description=doc.split("\n\n")[0])
+    ap.add_argument("runs", nargs="+", type=Path, help="finished `mitsuface refine` run folders")
+    ap.add_argument("--out", type=Path, required=True, help="the results JSON")
+    a = ap.parse_args()
+    res = {"benchmark": benchmark, **extra, "runs": [diagnose(r) for r in a.runs]}
+    write_json(a.out, res)
+    return res

@@ -23,7 +23,6 @@ error the face may turn into.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from pathlib import Path
@@ -32,6 +31,8 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import runs_cli  # noqa: E402  (benchmarks/common.py)
 
 
 def diagnose(run: Path) -> dict:
@@ -86,15 +87,7 @@ def diagnose(run: Path) -> dict:
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("runs", nargs="+", type=Path, help="finished mitsuface refine run folders")
-    ap.add_argument("--out", type=Path, required=True, help="JSON file to write")
-    a = ap.parse_args()
-    res = {"benchmark": "ears_gauge_diag", "runs": [diagnose(r) for r in a.runs]}
-    a.out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = a.out.with_suffix(".tmp")
-    tmp.write_text(json.dumps(res, indent=1))
-    tmp.replace(a.out)
+    res = runs_cli(__doc__, "ears_gauge_diag", diagnose)
     for r in res["runs"]:
         print(r["run"], "face turn", r["gauge_change_rotvec_deg"], "cameras", r.get("camera_rotvec_deg_head_aligned"),
               "ears", r["ears_start_mm"], "->", r["ears_refined_mm"], "(start gauge", r["ears_refined_in_start_gauge_mm"], ")")

@@ -22,7 +22,6 @@ silhouette (px, outside positive). Writes JSON (``--out``).
 """
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from pathlib import Path
@@ -31,6 +30,8 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import runs_cli  # noqa: E402  (benchmarks/common.py)
 
 EXCESS_PX = 3.0
 
@@ -131,16 +132,7 @@ def diagnose(run: Path) -> dict:
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("runs", nargs="+", type=Path, help="finished mitsuface refine run folders")
-    ap.add_argument("--out", type=Path, required=True, help="JSON file to write")
-    a = ap.parse_args()
-    res = {"benchmark": "sem_contour_flow_diag", "excess_px": EXCESS_PX,
-           "runs": [diagnose(r) for r in a.runs]}
-    a.out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = a.out.with_suffix(".tmp")
-    tmp.write_text(json.dumps(res, indent=1))
-    tmp.replace(a.out)
+    res = runs_cli(__doc__, "sem_contour_flow_diag", diagnose, excess_px=EXCESS_PX)
     for r in res["runs"]:
         for k, rec in r["outer"].items():
             for v, s in rec.items():
