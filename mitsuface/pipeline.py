@@ -236,7 +236,7 @@ PROFILE_REGAUGE = True
 #: The re-gauge carries the profiles only when the rigid map leaves every front/±45° camera of
 #: the five-view bundle within this many degrees of the three-view one (``worst_residual_deg``);
 #: otherwise the five-view bundle is a different adjustment (the profiles dragged it) and the
-#: profiles keep their aligned poses. Measured (session 20): 0.08–0.41° on the ten fresh
+#: profiles keep their aligned poses. Measured (session 20): 0.08–0.41° on the nine fresh
 #: subjects 87–94, 97 whose re-gauged profiles ended 0.3–1.7° off the truth; 0.96° on seed 96,
 #: whose left 90° camera (7.7° off, 2.4° from the turned front) joined, the five-view bundle
 #: turned the set by 5.3°, and the re-gauged left 90° camera ended 34.4° off.

@@ -453,7 +453,7 @@ def label_edge_band(seg: np.ndarray, covered: np.ndarray, radius_px: float) -> n
 #: contour normal (smooths the pixel staircase of the rasterized silhouette).
 CONTOUR_NORMAL_SIGMA_PX = 1.5
 #: [run] sem_flow: the flow L_sem pulls its samples by — "full" f, "normal" (its component
-#: along the occluding contour's normal, :func:`contour_normal_flow`) or "distance" (no label
+#: along the occluding contour's normal, :func:`contour_normal_flow`), "distance" (no label
 #: flow: the normal offset between the two silhouettes' signed distances,
 #: :func:`contour_distance_flow`) or "gated" (f, without the samples f moves ≥
 #: :data:`SEM_GATE_PX` further than the photo silhouette is from them, :func:`contour_flow_gate`).

@@ -72,10 +72,11 @@ class RefineConfig:
     samples near — "all", "no_label" (not the chin/neck and hairline label edges) or "contour"
     (only the occluding contour; :func:`~mitsuface.refine_geometry.sem_mask`); sem_flow: the flow
     L_sem pulls its samples by, "full", "normal" (only its component across the occluding
-    contour, :func:`~mitsuface.refine_geometry.contour_normal_flow`) or "distance" (no label
+    contour, :func:`~mitsuface.refine_geometry.contour_normal_flow`), "distance" (no label
     flow: the offset between the photo's and the render's silhouettes along the photo's normal,
-    :func:`~mitsuface.refine_geometry.contour_distance_flow`) or "gated" (f, less the samples it
-    moves much further than the photo silhouette is, :func:`~mitsuface.refine_geometry.contour_flow_gate`); xview_exclude:
+    :func:`~mitsuface.refine_geometry.contour_distance_flow`) or "gated" (f, less the samples
+    it moves much further than the photo silhouette is,
+    :func:`~mitsuface.refine_geometry.contour_flow_gate`); xview_exclude:
     template region names whose faces L_xview does not sample in the refinement (the bundle
     adjustment still uses them; ``["ears"]`` measured on seeds 37, 43, 44: the ears of seed 43
     1.53 → 1.23 mm, still not below the landmark-fitted start, seed 37's ears and seed 44's
