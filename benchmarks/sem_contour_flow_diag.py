@@ -11,7 +11,8 @@ refine size):
 * ``excess``: samples moved ≥ 3 px further than the photo silhouette is from them
   (|f| − |s_P(x)| ≥ 3), their count and share of Σ‖f‖² (L_sem's sum at the start);
 * ``jaw_profile``: the samples on the truth's jaw/profile evaluation region (template topology),
-  their median label-flow component along the render silhouette's outward normal;
+  their median label-flow component along the render silhouette's outward normal
+  (``refine_geometry.contour_normal``);
 
 for the label flow the run used (``prepare_k/<view>_flow.npy``, or what its [run] sem_flow made of
 it) and for ``contour_distance_flow`` on the same samples. s_P: signed distance to the photo
@@ -41,15 +42,6 @@ def _sd(fg: np.ndarray) -> np.ndarray:
     return _signed_distance(fg, 0.0)
 
 
-def _normal(seg_render: np.ndarray) -> np.ndarray:
-    """(H, W, 2) outward unit normal of the render silhouette (as contour_normal_flow)."""
-    import cv2
-    from mitsuface.refine_geometry import CONTOUR_NORMAL_SIGMA_PX, _signed_distance
-    sd = _signed_distance(seg_render > 0, CONTOUR_NORMAL_SIGMA_PX)
-    n = np.dstack([cv2.Sobel(sd, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(sd, cv2.CV_32F, 0, 1, ksize=3)])
-    return n / np.maximum(np.linalg.norm(n, axis=2, keepdims=True), 1e-6)
-
-
 def _stats(flow, ys, xs, dp) -> dict:
     f = flow[ys, xs].astype(np.float64)
     fm = np.linalg.norm(f, axis=1)
@@ -73,7 +65,8 @@ def diagnose(run: Path) -> dict:
     from mitsuface.camera import Camera
     from mitsuface.evaluate import REGION_NAMES, evaluation_regions, load_mesh_file
     from mitsuface.render import raycast
-    from mitsuface.refine_geometry import contour_distance_flow, contour_normal_flow, sem_mask
+    from mitsuface.refine_geometry import (contour_distance_flow, contour_normal, contour_normal_flow,
+                                           sem_mask)
     from mitsuface.refine_run import scale_camera
     from mitsuface.template import load_template
     st = json.loads((run / "stages.json").read_text())
@@ -118,7 +111,7 @@ def diagnose(run: Path) -> dict:
                 fid = raycast(mesh, cam)["face_id"][ys, xs]
                 on = (fid >= 0) & jaw_faces[np.maximum(fid, 0)]
                 if on.any():
-                    fn = np.sum(flow[ys[on], xs[on]] * _normal(seg_k)[ys[on], xs[on]], axis=1)
+                    fn = np.sum(flow[ys[on], xs[on]] * contour_normal(seg_k)[ys[on], xs[on]], axis=1)
                     jaw = {"samples": int(on.sum()),
                            "label_flow_normal_px_median": round(float(np.median(fn)), 3),
                            "photo_contour_px_median": round(float(np.median(np.abs(dp[ys[on], xs[on]]))), 3)}

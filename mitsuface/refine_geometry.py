@@ -478,21 +478,35 @@ def contour_normal_flow(flow: np.ndarray, seg_render: np.ndarray,
     the preset's runs of seeds 73–75 (outer iteration 1, front / ±45°, contour samples): median
     |normal| 0.28–0.83 px against |tangential| 0.45–3.39 px.
     """
-    import cv2
     f = np.asarray(flow, np.float32)
     seg = np.asarray(seg_render)
     if f.ndim != 3 or f.shape[2] != 2 or f.shape[:2] != seg.shape:
         raise ValueError(f"contour_normal_flow(): flow {f.shape} and seg_render {seg.shape} "
                          f"must be (H, W, 2) and (H, W)")
-    fg = (seg > 0).astype(np.uint8)
+    n = contour_normal(seg, sigma_px)
+    return (np.sum(f * n, axis=2, keepdims=True) * n).astype(np.float32)
+
+
+def contour_normal(seg_render: np.ndarray, sigma_px: float = CONTOUR_NORMAL_SIGMA_PX) -> np.ndarray:
+    """(H, W, 2) float32 outward unit normal n of the silhouette of ``seg_render`` (H, W) int
+    (0 = background): the normalised gradient of its signed distance (outside positive, OpenCV's
+    5×5 L2 distance transform), blurred by ``sigma_px``; (0, 0) where the gradient vanishes."""
+    import cv2
+    fg = (np.asarray(seg_render) > 0).astype(np.uint8)
     sd = (cv2.distanceTransform(1 - fg, cv2.DIST_L2, 5)
           - cv2.distanceTransform(fg, cv2.DIST_L2, 5)).astype(np.float32)
     if sigma_px > 0:
         sd = cv2.GaussianBlur(sd, (0, 0), sigma_px)
+    return _unit_gradient(sd)
+
+
+def _unit_gradient(sd: np.ndarray) -> np.ndarray:
+    """(H, W, 2) float32: ∇sd / ‖∇sd‖ of an (H, W) float32 field (3×3 Sobel), (0, 0) where it
+    vanishes."""
+    import cv2
     n = np.dstack([cv2.Sobel(sd, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(sd, cv2.CV_32F, 0, 1, ksize=3)])
     norm = np.linalg.norm(n, axis=2, keepdims=True)
-    n = np.where(norm > 1e-6, n / np.maximum(norm, 1e-6), 0.0)
-    return (np.sum(f * n, axis=2, keepdims=True) * n).astype(np.float32)
+    return np.where(norm > 1e-6, n / np.maximum(norm, 1e-6), 0.0).astype(np.float32)
 
 
 def _signed_distance(fg: np.ndarray, sigma_px: float) -> np.ndarray:
@@ -532,12 +546,8 @@ def contour_distance_flow(seg_photo: np.ndarray, seg_render: np.ndarray,
     if p.shape != r.shape or p.ndim != 2:
         raise ValueError(f"contour_distance_flow(): seg_photo {p.shape} and seg_render {r.shape} "
                          f"must be the same (H, W)")
-    import cv2
     sp, sr = _signed_distance(p > 0, sigma_px), _signed_distance(r > 0, sigma_px)
-    n = np.dstack([cv2.Sobel(sp, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(sp, cv2.CV_32F, 0, 1, ksize=3)])
-    norm = np.linalg.norm(n, axis=2, keepdims=True)
-    n = np.where(norm > 1e-6, n / np.maximum(norm, 1e-6), 0.0)
-    return ((sr - sp)[..., None] * n).astype(np.float32)
+    return ((sr - sp)[..., None] * _unit_gradient(sp)).astype(np.float32)
 
 
 def contour_flow_gate(flow: np.ndarray, seg_photo: np.ndarray, excess_px: float = SEM_GATE_PX) -> np.ndarray:
