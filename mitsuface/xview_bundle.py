@@ -125,7 +125,8 @@ def _tracks(pairs, cams: dict, views: list, mesh, max_points: int, salt: int, me
 
 def bundle_adjust(cams: dict, pairs, mesh, fixed=(), sigma_px: float = SIGMA_PX,
                   sigma_mesh_m: float = SIGMA_MESH_M, max_points: int = MAX_POINTS,
-                  seed: int = 0, iters: int = 30, huber: float = 1.0, merge: bool = True) -> tuple:
+                  seed: int = 0, iters: int = 30, huber: float = 1.0, merge: bool = True,
+                  return_points: bool = False) -> tuple:
     """Cameras re-solved on the L_xview correspondences (module docstring).
 
     cams: {view: :class:`Camera`} at the size the pairs were computed at; pairs: iterable of
@@ -137,14 +138,15 @@ def bundle_adjust(cams: dict, pairs, mesh, fixed=(), sigma_px: float = SIGMA_PX,
     cameras with the points eliminated by their 3 × 3 blocks, Huber weights at ``huber`` σ);
     merge: join the pairs' correspondences into tracks (:func:`_tracks`).
     Returns ``(cams, info)``: the new cameras (same sizes) and per view the rotation (deg) and
-    centre (mm) change, with the residual statistics before and after.
+    centre (mm) change, with the residual statistics before and after; with ``return_points``
+    ``(cams, info, X)``, X (P, 3) m the triangulated structure in the new cameras' frame.
     """
     views = sorted(cams)
     free = [v for v in views if v not in set(fixed)]
     opt, ovw, UO, X, XS, N = _tracks(pairs, cams, views, mesh, max_points, int(seed), merge)
     n = len(X)
     if n == 0 or not free:
-        return dict(cams), {"points": n, "views": {}}
+        return (dict(cams), {"points": n, "views": {}}) + ((X,) if return_points else ())
     V = len(views)
     R = np.stack([cams[v].R for v in views])
     t = np.stack([cams[v].t for v in views])
@@ -245,7 +247,7 @@ def bundle_adjust(cams: dict, pairs, mesh, fixed=(), sigma_px: float = SIGMA_PX,
                             "centre_change_mm": round(float(1e3 * np.linalg.norm(new.center - C0[i])), 3),
                             "observations": int((ovw == i).sum())}
         out[v] = new
-    return out, info
+    return (out, info, X) if return_points else (out, info)
 
 
 def regauge(cams: dict, ref: dict, points: np.ndarray, scale: bool = True,
@@ -343,8 +345,11 @@ AUTO_REGAUGE_DEG = 1.0
 #: estimates of the head's orientation with errors of the same size (seeds 21–25, 37–51:
 #: median 0.80 / 0.98 / 1.16° front / left 45° / right 45° with the similarity, 0.88 / 0.93 /
 #: 1.10° with translation only; README "Which re-gauge, per capture").
-REGAUGE_ROTATION = {"similarity": 1.0, "average": 0.5, "translation": 0.0, "robust": 1.0}
-REGAUGE_MODES = ("similarity", "translation", "average", "auto", "robust")
+REGAUGE_ROTATION = {"similarity": 1.0, "average": 0.5, "translation": 0.0, "robust": 1.0, "icp": 1.0}
+REGAUGE_MODES = ("similarity", "translation", "average", "auto", "robust", "icp")
+#: ``regauge="icp"``: the trimmed fraction and the iterations of the ICP of the bundle's
+#: structure onto the mesh (:func:`icp_regauge`).
+ICP_TRIM, ICP_ITERS = 0.1, 50
 #: ``regauge="robust"``: a view whose leaving out turns the similarity's rotation by more than
 #: this (deg) is left out of it. On seeds 21–23, 52–54, 57–61 (cameras only,
 #: ``benchmarks/xview_regauge_robust_diag.py``) leaving one view out turned it 0.12–2.20°, except
@@ -364,7 +369,10 @@ def bundle_cameras(mesh, cams: dict, pairs, regauge_mode: str = "similarity",
     only), "average" (half the similarity's rotation, translation and scale), "auto" (the
     similarity unless its rotation exceeds :data:`AUTO_REGAUGE_DEG`, then translation and scale
     only), "robust" (the similarity, fitted without the one view whose aligned camera alone turns
-    it by more than :data:`ROBUST_DROP_DEG`, if there is one: :func:`regauge` ``robust``).
+    it by more than :data:`ROBUST_DROP_DEG`, if there is one: :func:`regauge` ``robust``),
+    "icp" ("robust", then every camera moved so that the bundle's triangulated structure lies on
+    ``mesh``: :func:`icp_regauge`, ``info["regauge"]["icp"]``; with fewer than 100 points it is
+    "robust").
     sigma_px: :func:`bundle_adjust`'s reprojection σ (px at the cameras' size).
     Returns ``({view: Camera}, info)``; ``info["regauge"]`` carries
     the re-gauge used (``mode``; with "auto" also the full similarity's rotation,
@@ -373,7 +381,7 @@ def bundle_cameras(mesh, cams: dict, pairs, regauge_mode: str = "similarity",
     if regauge_mode not in REGAUGE_MODES:
         raise ValueError(f"bundle_cameras(): regauge_mode must be one of {', '.join(REGAUGE_MODES)}, "
                          f"got {regauge_mode!r}")
-    adjusted, info = bundle_adjust(cams, pairs, mesh, sigma_px=sigma_px)
+    adjusted, info, structure = bundle_adjust(cams, pairs, mesh, sigma_px=sigma_px, return_points=True)
     pts = [_interp(mesh.vertices.astype(np.float64), mesh, p.samples.face, p.samples.bary)
            for p in pairs if len(p.samples.face)]
     if not pts or not info.get("views"):
@@ -383,9 +391,41 @@ def bundle_cameras(mesh, cams: dict, pairs, regauge_mode: str = "similarity",
         out, rg = regauge_auto(adjusted, cams, X)
     else:
         out, rg = regauge(adjusted, cams, X, rotation=REGAUGE_ROTATION[regauge_mode],
-                          robust=regauge_mode == "robust")
+                          robust=regauge_mode in ("robust", "icp"))
         rg["mode"] = regauge_mode
+        if regauge_mode == "icp" and len(structure) >= 100:
+            Y = structure_moved(adjusted, out, structure, rg["scale"])
+            out, rg["icp"] = icp_regauge(out, mesh, Y)
     return out, {**info, "regauge": rg}
+
+
+def structure_moved(cams_from: dict, cams_to: dict, X: np.ndarray, scale: float) -> np.ndarray:
+    """The structure X (P, 3) m of the frame of ``cams_from`` in that of ``cams_to``, which is
+    cams_from moved by one similarity of scale ``scale`` (:func:`regauge`): through any one
+    camera c, R_to Y + t_to = (R_from X + t_from) / scale (every camera gives the same Y)."""
+    v = next(iter(cams_to))
+    a, b = cams_from[v], cams_to[v]
+    xc = (np.asarray(X, np.float64) @ a.R.T + a.t) / scale
+    return (xc - b.t) @ b.R
+
+
+def icp_regauge(cams: dict, mesh, structure: np.ndarray, trim: float = ICP_TRIM,
+                iters: int = ICP_ITERS) -> tuple:
+    """``cams`` moved by the rigid map that lays the bundle's ``structure`` (P, 3) m (points in
+    their frame, triangulated from two or three photos) onto ``mesh`` by point-to-plane ICP
+    (:func:`mitsuface.evaluate.icp`, closest points, the worst ``trim`` fraction dropped): the
+    head is then placed against the cameras where its surface best fits the surface the photos
+    triangulate, as the evaluation places it against the truth, instead of where the landmark
+    cameras put it on average (:func:`regauge`). A camera that saw a structure point Y sees the
+    moved point Y' = R_I Y + t_I at the same pixel: R_c' = R_c R_Iᵀ, t_c' = t_c − R_c R_Iᵀ t_I.
+    Returns ``(cams, info)``: info = {"rotation_deg", "shift_mm", "points"}."""
+    from mitsuface.evaluate import gauge_camera, icp
+    R, t = icp(mesh.vertices.astype(np.float64), mesh.faces, structure, iters=iters, trim=trim)
+    Ri, ti = R.T, -R.T @ t        # structure → mesh frame
+    ang = float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))))
+    return ({v: gauge_camera(c, Ri, ti) for v, c in cams.items()},
+            {"rotation_deg": round(ang, 4), "shift_mm": round(float(np.linalg.norm(t)) * 1e3, 3),
+             "points": int(len(structure))})
 
 
 def regauge_auto(cams: dict, ref: dict, points: np.ndarray,

@@ -240,3 +240,58 @@ def test_regauge_robust_is_not_dragged_by_one_misaligned_camera():
     assert info["robust_dropped"] is None and max(info["robust_shift_deg"].values()) < ROBUST_DROP_DEG
     for v in YAWS:
         assert np.array_equal(robust[v].R, plain[v].R) and np.array_equal(robust[v].t, plain[v].t)
+
+
+def test_icp_regauge_puts_the_cameras_where_the_structure_fits_the_mesh():
+    """The three truth cameras and a structure of surface points all moved by one rigid map
+    (1.2°, 4 mm: the common error the landmark cameras leave): the structure projects through the
+    moved cameras where the surface does through the truth. icp_regauge lays it back on the
+    mesh and brings every camera within 0.02° and 0.1 mm of the truth. structure_moved carries a
+    structure through a similarity re-gauge (the same pixels in every camera)."""
+    from mitsuface.xview_bundle import _rot, icp_regauge, regauge, structure_moved
+    mesh = _head(32, 48)
+    truth = {v: Camera.orbit(y, 0.0, 0.5, width=512, height=512) for v, y in YAWS.items()}
+    rng = np.random.default_rng(3)
+    V, F = mesh.vertices.astype(np.float64), mesh.faces
+    X = np.einsum("nk,nkd->nd", rng.dirichlet(np.ones(3), 3000), V[F[rng.integers(0, len(F), 3000)]])
+    X = X[X[:, 2] > -0.02]                                   # the part the photos see
+    RS, tS = _rot(np.radians(1.2) * np.array([0.3, 1.0, -0.2]) / np.linalg.norm([0.3, 1.0, -0.2])), \
+        np.array([0.003, -0.002, 0.0025])
+    Y = X @ RS.T + tS
+    moved = {v: Camera(c.K, c.width, c.height, c.R @ RS.T, c.t - c.R @ RS.T @ tS) for v, c in truth.items()}
+    for v in YAWS:
+        assert np.abs(moved[v].project(Y) - truth[v].project(X)).max() < 1e-6
+        assert _rot_err(moved[v], truth[v]) > 1.1
+    out, info = icp_regauge(moved, mesh, Y)
+    assert abs(info["rotation_deg"] - 1.2) < 0.05
+    for v in YAWS:
+        assert _rot_err(out[v], truth[v]) < 0.02, v
+        assert np.linalg.norm(out[v].center - truth[v].center) < 1e-4, v
+    sim, rg = regauge(moved, truth, X)
+    Z = structure_moved(moved, sim, Y, rg["scale"])
+    for v in YAWS:
+        assert np.abs(sim[v].project(Z) - moved[v].project(Y)).max() < 1e-6
+
+
+def test_bundle_cameras_icp_is_not_held_to_the_aligned_cameras_common_error():
+    """Exact correspondences of the truth cameras; the input (aligned) cameras share a 1.5° turn
+    and 3 mm shift plus their own 0.3–0.5° (the alignment's error relative to the head). "robust"
+    re-gauges the bundle onto their mean and keeps the shared turn (> 1°); "icp" lays the bundle's
+    triangulated structure on the mesh and ends within 0.05° and 1 mm of the truth (measured:
+    robust 1.50°, 13–15 mm; icp 0.015°, 0.4–0.5 mm)."""
+    from mitsuface.xview_bundle import _rot, bundle_cameras
+    mesh = _head(32, 48)
+    truth = {v: Camera.orbit(y, 0.0, 0.5, fov_deg=30, width=512, height=512) for v, y in YAWS.items()}
+    RS, tS = _rot(np.radians(1.5) * np.array([0.2, 1.0, 0.1]) / np.linalg.norm([0.2, 1.0, 0.1])), \
+        np.array([0.002, 0.002, -0.002])
+    own = {"front": [0.3, 0.0, 0.0], "left45": [0.0, -0.4, 0.2], "right45": [-0.2, 0.3, 0.0]}
+    cams = {v: Camera(c.K, c.width, c.height, _rot(np.radians(own[v])) @ c.R @ RS.T,
+                      c.t - c.R @ RS.T @ tS) for v, c in truth.items()}
+    pairs = _pairs(mesh, truth, cams, shared=True)
+    robust, _ = bundle_cameras(mesh, cams, pairs, regauge_mode="robust")
+    icp, info = bundle_cameras(mesh, cams, pairs, regauge_mode="icp")
+    assert info["regauge"]["mode"] == "icp" and info["regauge"]["icp"]["points"] > 1000
+    assert max(_rot_err(robust[v], truth[v]) for v in YAWS) > 1.0
+    for v in YAWS:
+        assert _rot_err(icp[v], truth[v]) < 0.05, (v, _rot_err(icp[v], truth[v]))
+        assert np.linalg.norm(icp[v].center - truth[v].center) < 1e-3, v
