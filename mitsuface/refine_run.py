@@ -652,20 +652,23 @@ def stiff_weight(template, cfg) -> np.ndarray | None:
     return w
 
 
-def rebundle_cameras(mesh: Mesh, views, cams: dict, photos: dict, cfg, progress: bool, k: int):
+def rebundle_cameras(mesh: Mesh, views, cams: dict, photos: dict, cfg, progress: bool, k: int,
+                     ref: dict | None = None):
     """The cameras of ``views`` re-solved by bundle adjustment on ``mesh``'s L_xview
     correspondences at ``cfg.xview_bundle_size`` (0: ``cfg.size``; the texture T'_j at
     ``texture_size`` × that / ``size``, the reprojection σ :data:`~mitsuface.xview_bundle.SIGMA_PX`
     × that / ``size``: the same weights in the refinement's px; :func:`_xview_pairs`,
     :func:`mitsuface.xview_bundle.bundle_cameras`), returned at full size with the input
-    intrinsics: ``({view: Camera}, info)``."""
+    intrinsics: ``({view: Camera}, info)``. ref: full-size cameras to re-gauge onto (default
+    ``cams``; :func:`mitsuface.xview_bundle.bundle_cameras`)."""
     from mitsuface.xview_bundle import SIGMA_PX, bundle_cameras
     small, bcfg = _flow_views(views, cams, photos, cfg, cfg.xview_bundle_size)
     size = bcfg.size
     prs, _ = _xview_pairs(mesh, views, small, bcfg, progress, k)
     new, info = bundle_cameras(mesh, {v: c for v, (_, c, _) in small.items()}, prs,
                                regauge_mode=cfg.xview_regauge,
-                               sigma_px=SIGMA_PX * size / cfg.size)
+                               sigma_px=SIGMA_PX * size / cfg.size,
+                               ref=None if ref is None else {v: scale_camera(ref[v], size) for v in views})
     info["size"] = size
     dropped = (info.get("regauge") or {}).get("robust_dropped")
     if dropped:
@@ -709,11 +712,16 @@ def settle_cameras(mesh: Mesh, views, cams: dict, photos: dict, cfg, progress: b
     badly aligned cameras is itself biased towards them, so one bundle corrects a bad start only
     part of the way); stops early when no camera turns by more than :data:`BUNDLE_SETTLE_DEG`.
     Returns ``({view: Camera}, info)``: the last round's info plus ``"rounds"``, per round the
-    largest rotation (deg) and camera-centre move (mm) against the round's input cameras."""
+    largest rotation (deg) and camera-centre move (mm) against the round's input cameras.
+    With ``"icp_average"`` (a fraction of the ICP map) every round re-gauges onto the first
+    round's input cameras (the fractions would otherwise compound over the rounds towards the
+    full ICP fit)."""
     from mitsuface.align_rigid import pose_change
+    from mitsuface.xview_bundle import ICP_FRACTION
     rounds, info = [], {}
+    ref = dict(cams) if ICP_FRACTION.get(cfg.xview_regauge, 1.0) < 1.0 else None
     for r in range(max(1, cfg.xview_bundle_rounds)):
-        new, info = rebundle_cameras(mesh, views, cams, photos, cfg, progress, k)
+        new, info = rebundle_cameras(mesh, views, cams, photos, cfg, progress, k, ref=ref)
         moves = [pose_change(new[v], cams[v]) for v in views]
         rounds.append({"max_rotation_deg": round(max(m[0] for m in moves), 4),
                        "max_centre_mm": round(max(m[1] for m in moves), 3)})

@@ -345,8 +345,12 @@ AUTO_REGAUGE_DEG = 1.0
 #: estimates of the head's orientation with errors of the same size (seeds 21–25, 37–51:
 #: median 0.80 / 0.98 / 1.16° front / left 45° / right 45° with the similarity, 0.88 / 0.93 /
 #: 1.10° with translation only; README "Which re-gauge, per capture").
-REGAUGE_ROTATION = {"similarity": 1.0, "average": 0.5, "translation": 0.0, "robust": 1.0, "icp": 1.0}
-REGAUGE_MODES = ("similarity", "translation", "average", "auto", "robust", "icp")
+REGAUGE_ROTATION = {"similarity": 1.0, "average": 0.5, "translation": 0.0, "robust": 1.0, "icp": 1.0,
+                    "icp_average": 1.0}
+REGAUGE_MODES = ("similarity", "translation", "average", "auto", "robust", "icp", "icp_average")
+#: The fraction of the ICP map each ICP mode applies (:func:`icp_regauge`): "icp_average" goes
+#: half-way from the landmark cameras' mean orientation to the structure's fit on the mesh.
+ICP_FRACTION = {"icp": 1.0, "icp_average": 0.5}
 #: ``regauge="icp"``: the trimmed fraction and the iterations of the ICP of the bundle's
 #: structure onto the mesh (:func:`icp_regauge`).
 ICP_TRIM, ICP_ITERS = 0.1, 50
@@ -360,7 +364,7 @@ ROBUST_DROP_DEG = 3.0
 
 
 def bundle_cameras(mesh, cams: dict, pairs, regauge_mode: str = "similarity",
-                   sigma_px: float = SIGMA_PX) -> tuple:
+                   sigma_px: float = SIGMA_PX, ref: dict | None = None) -> tuple:
     """The refinement's entry: :func:`bundle_adjust` of ``cams`` ({view: Camera} at the size the
     ``pairs`` were computed at; ``pairs`` the :class:`~mitsuface.cross_view.XViewPair` among them,
     e.g. from :func:`mitsuface.refine_run._xview_pairs`) with tracks and the loose gauge, then
@@ -372,8 +376,10 @@ def bundle_cameras(mesh, cams: dict, pairs, regauge_mode: str = "similarity",
     it by more than :data:`ROBUST_DROP_DEG`, if there is one: :func:`regauge` ``robust``),
     "icp" ("robust", then every camera moved so that the bundle's triangulated structure lies on
     ``mesh``: :func:`icp_regauge`, ``info["regauge"]["icp"]``; with fewer than 100 points it is
-    "robust").
-    sigma_px: :func:`bundle_adjust`'s reprojection σ (px at the cameras' size).
+    "robust"), "icp_average" (the same with half the ICP map: :data:`ICP_FRACTION`).
+    sigma_px: :func:`bundle_adjust`'s reprojection σ (px at the cameras' size); ref: the cameras
+    to re-gauge onto (default ``cams``; :func:`mitsuface.refine_run.settle_cameras` keeps its
+    first round's input there for "icp_average", so that the rounds do not compound the move).
     Returns ``({view: Camera}, info)``; ``info["regauge"]`` carries
     the re-gauge used (``mode``; with "auto" also the full similarity's rotation,
     ``similarity_rotation_deg``: :func:`regauge_auto`)."""
@@ -387,15 +393,16 @@ def bundle_cameras(mesh, cams: dict, pairs, regauge_mode: str = "similarity",
     if not pts or not info.get("views"):
         return dict(cams), {**info, "regauge": None}
     X = np.concatenate(pts)[::4]
+    ref = cams if ref is None else ref
     if regauge_mode == "auto":
-        out, rg = regauge_auto(adjusted, cams, X)
+        out, rg = regauge_auto(adjusted, ref, X)
     else:
-        out, rg = regauge(adjusted, cams, X, rotation=REGAUGE_ROTATION[regauge_mode],
-                          robust=regauge_mode in ("robust", "icp"))
+        out, rg = regauge(adjusted, ref, X, rotation=REGAUGE_ROTATION[regauge_mode],
+                          robust=regauge_mode in ("robust", "icp", "icp_average"))
         rg["mode"] = regauge_mode
-        if regauge_mode == "icp" and len(structure) >= 100:
+        if regauge_mode in ICP_FRACTION and len(structure) >= 100:
             Y = structure_moved(adjusted, out, structure, rg["scale"])
-            out, rg["icp"] = icp_regauge(out, mesh, Y)
+            out, rg["icp"] = icp_regauge(out, mesh, Y, fraction=ICP_FRACTION[regauge_mode])
     return out, {**info, "regauge": rg}
 
 
@@ -410,7 +417,7 @@ def structure_moved(cams_from: dict, cams_to: dict, X: np.ndarray, scale: float)
 
 
 def icp_regauge(cams: dict, mesh, structure: np.ndarray, trim: float = ICP_TRIM,
-                iters: int = ICP_ITERS) -> tuple:
+                iters: int = ICP_ITERS, fraction: float = 1.0) -> tuple:
     """``cams`` moved by the rigid map that lays the bundle's ``structure`` (P, 3) m (points in
     their frame, triangulated from two or three photos) onto ``mesh`` by point-to-plane ICP
     (:func:`mitsuface.evaluate.icp`, closest points, the worst ``trim`` fraction dropped): the
@@ -418,14 +425,26 @@ def icp_regauge(cams: dict, mesh, structure: np.ndarray, trim: float = ICP_TRIM,
     triangulate, as the evaluation places it against the truth, instead of where the landmark
     cameras put it on average (:func:`regauge`). A camera that saw a structure point Y sees the
     moved point Y' = R_I Y + t_I at the same pixel: R_c' = R_c R_Iᵀ, t_c' = t_c − R_c R_Iᵀ t_I.
-    Returns ``(cams, info)``: info = {"rotation_deg", "shift_mm", "points"}."""
+    fraction ∈ [0, 1]: that part of the map (rotation f·ω about the structure's centroid c, c
+    moved by f of its full displacement): 0.5 puts the cameras half-way between the input ones
+    and the ICP fit, two estimates of the head's place whose errors are largely independent.
+    Returns ``(cams, info)``: info = {"rotation_deg", "shift_mm" (the full map's), "points",
+    "fraction"}."""
+    from scipy.spatial.transform import Rotation
     from mitsuface.evaluate import gauge_camera, icp
+    if not 0.0 <= fraction <= 1.0:
+        raise ValueError(f"icp_regauge(): fraction must be in [0, 1], got {fraction!r}")
     R, t = icp(mesh.vertices.astype(np.float64), mesh.faces, structure, iters=iters, trim=trim)
     Ri, ti = R.T, -R.T @ t        # structure → mesh frame
+    if fraction < 1.0:
+        cen = np.asarray(structure, np.float64).mean(0)
+        Rf = Rotation.from_rotvec(Rotation.from_matrix(Ri).as_rotvec() * fraction).as_matrix()
+        ti = cen + fraction * (Ri @ cen + ti - cen) - Rf @ cen
+        Ri = Rf
     ang = float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))))
     return ({v: gauge_camera(c, Ri, ti) for v, c in cams.items()},
             {"rotation_deg": round(ang, 4), "shift_mm": round(float(np.linalg.norm(t)) * 1e3, 3),
-             "points": int(len(structure))})
+             "points": int(len(structure)), "fraction": fraction})
 
 
 def regauge_auto(cams: dict, ref: dict, points: np.ndarray,

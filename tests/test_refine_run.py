@@ -372,8 +372,11 @@ def test_settle_cameras_repeats_the_bundle_from_its_own_cameras(monkeypatch):
     target = {"front": 0.0, "left45": 45.0}
     calls, outs = [], []
 
-    def fake(mesh, views, cams, photos, cfg, progress, k):
+    refs = []
+
+    def fake(mesh, views, cams, photos, cfg, progress, k, ref=None):
         calls.append({v: cams[v] for v in views})
+        refs.append(ref)
         out = {}
         for v in views:
             yaw = np.degrees(Rotation.from_matrix(cams[v].R).as_euler("yxz")[0])
@@ -397,6 +400,13 @@ def test_settle_cameras_repeats_the_bundle_from_its_own_cameras(monkeypatch):
     _, info1 = rr.settle_cameras(None, ["front", "left45"], start, {},
                                  RefineConfig(xview_bundle_rounds=1), False, 0)
     assert len(calls) == 1 and len(info1["rounds"]) == 1
+    # the ICP modes: "icp" re-gauges onto each round's input like the others; "icp_average"
+    # onto the first round's input in every round (its half ICP map must not compound)
+    assert all(r is None for r in refs)
+    refs.clear()
+    rr.settle_cameras(None, ["front", "left45"], start, {},
+                      RefineConfig(xview_bundle_rounds=3, xview_regauge="icp_average"), False, 0)
+    assert len(refs) == 3 and all(r == start for r in refs)
 
 
 def test_xview_bundle_rounds_reach_the_bundle_stage(run, tmp_path):

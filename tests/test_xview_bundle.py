@@ -278,7 +278,8 @@ def test_bundle_cameras_icp_is_not_held_to_the_aligned_cameras_common_error():
     and 3 mm shift plus their own 0.3–0.5° (the alignment's error relative to the head). "robust"
     re-gauges the bundle onto their mean and keeps the shared turn (> 1°); "icp" lays the bundle's
     triangulated structure on the mesh and ends within 0.05° and 1 mm of the truth (measured:
-    robust 1.50°, 13–15 mm; icp 0.015°, 0.4–0.5 mm)."""
+    robust 1.50°, 13–15 mm; icp 0.015°, 0.4–0.5 mm); "icp_average" half-way (0.75°, 7 mm:
+    within 0.05° of half the robust error, and half-way between the two camera centres)."""
     from mitsuface.xview_bundle import _rot, bundle_cameras
     mesh = _head(32, 48)
     truth = {v: Camera.orbit(y, 0.0, 0.5, fov_deg=30, width=512, height=512) for v, y in YAWS.items()}
@@ -295,3 +296,8 @@ def test_bundle_cameras_icp_is_not_held_to_the_aligned_cameras_common_error():
     for v in YAWS:
         assert _rot_err(icp[v], truth[v]) < 0.05, (v, _rot_err(icp[v], truth[v]))
         assert np.linalg.norm(icp[v].center - truth[v].center) < 1e-3, v
+    half, info = bundle_cameras(mesh, cams, pairs, regauge_mode="icp_average")
+    assert info["regauge"]["icp"]["fraction"] == 0.5
+    for v in YAWS:
+        assert abs(_rot_err(half[v], truth[v]) - 0.5 * _rot_err(robust[v], truth[v])) < 0.05, v
+        assert np.linalg.norm(half[v].center - 0.5 * (robust[v].center + icp[v].center)) < 1e-3, v
