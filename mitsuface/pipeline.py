@@ -211,7 +211,12 @@ ALIGN_BUNDLE_VIEWS = ("front", "left45", "right45")
 #: it made that relative pose worse (2.0 → 2.9°), so smaller photos keep their landmark poses.
 ALIGN_BUNDLE_MIN_PX = 1024
 ALIGN_BUNDLE = {"size": 512, "texture_size": 1024, "xview_bundle_size": 1024,
-                "xview_bundle_rounds": 4, "xview_regauge": "robust"}
+                "xview_bundle_rounds": 4, "xview_regauge": "icp_average"}
+#: (``xview_regauge`` "icp_average" since session 21: the set half-way between the landmark
+#: cameras' mean orientation and the place where the bundle's structure fits the fitted head,
+#: :func:`mitsuface.xview_bundle.icp_regauge`; seeds 89, 91, 93–99 rotation relative to the
+#: fitted head 1.12 / 1.20 / 1.11° → 0.77 / 0.74 / 0.69°, README "The head's place against the
+#: bundled cameras".)
 #: A profile (``left90``/``right90``) joins the bundle when its aligned pose is within this many
 #: degrees of the three-view-bundled front camera turned by the nominal ±90°
 #: (:func:`gated_profiles`); the bundle is then solved again over all of them from the poses

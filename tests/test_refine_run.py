@@ -327,7 +327,10 @@ def test_shipped_configs_parse_and_the_default_is_the_builtin():
     xv = load_config(scenes / "refine_xview.toml")
     assert xv.sem_edges == "contour" and xv.views == ("front", "left45", "right45")
     assert weights_of(xv).xview == 0.01 and xv.outer == 2 and not xv.warp and xv.xview_bundle
-    assert xv.xview_rebundle and xv.xview_regauge == "robust"
+    assert xv.xview_rebundle and xv.xview_regauge == "icp_average"
+    # the alignment's start bundle is the same computation, so a refine run reuses it
+    from mitsuface.pipeline import ALIGN_BUNDLE
+    assert all(getattr(xv, k) == v for k, v in ALIGN_BUNDLE.items())
 
 
 def test_xview_bundle_stage_replaces_the_cameras_and_resumes(run, tmp_path):
