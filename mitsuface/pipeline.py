@@ -214,9 +214,9 @@ ALIGN_BUNDLE = {"size": 512, "texture_size": 1024, "xview_bundle_size": 1024,
                 "xview_bundle_rounds": 4, "xview_regauge": "icp_average"}
 #: (``xview_regauge`` "icp_average" since session 21: the set half-way between the landmark
 #: cameras' mean orientation and the place where the bundle's structure fits the fitted head,
-#: :func:`mitsuface.xview_bundle.icp_regauge`; seeds 89, 91, 93–99 rotation relative to the
-#: fitted head 1.12 / 1.20 / 1.11° → 0.77 / 0.74 / 0.69°, README "The head's place against the
-#: bundled cameras".)
+#: :func:`mitsuface.xview_bundle.icp_regauge`; seeds 89, 91, 93–98 rotation relative to the
+#: fitted head, median, 1.12 / 1.20 / 1.11° → 0.77 / 0.74 / 0.69° (fresh 99: 0.53–0.58 →
+#: 0.80–0.84°), README "The head's place against the bundled cameras".)
 #: A profile (``left90``/``right90``) joins the bundle when its aligned pose is within this many
 #: degrees of the three-view-bundled front camera turned by the nominal ±90°
 #: (:func:`gated_profiles`); the bundle is then solved again over all of them from the poses
