@@ -116,7 +116,10 @@ class RefineConfig:
     the mesh, README "Which re-gauge, per capture") or "robust" (the similarity, fitted without
     an aligned camera that alone turns it by more than
     :data:`mitsuface.xview_bundle.ROBUST_DROP_DEG`: one badly aligned view no longer turns every
-    camera; ``robust_dropped`` in ``bundle.json``); xview_bundle_size: the long side (px) of the
+    camera; ``robust_dropped`` in ``bundle.json``), "icp" (robust, then the cameras moved so that
+    the bundle's triangulated structure lies on the mesh by ICP; drifted on one subject) or
+    "icp_average" (half that ICP map: the preset's since session 21;
+    :func:`mitsuface.xview_bundle.icp_regauge`); xview_bundle_size: the long side (px) of the
     photos whose cross-view flow the bundle adjustments use (0 = ``size``, the refinement's;
     the projected texture scales with it, the reprojection σ too, so only the flow's resolution
     changes; at most the photos' own size; :func:`rebundle_cameras`); xview_bundle_rounds: how
