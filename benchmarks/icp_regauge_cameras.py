@@ -13,8 +13,6 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
-
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "benchmarks"))
@@ -23,10 +21,10 @@ V = ("front", "left45", "right45")
 
 def main():
     from mitsuface.camera import Camera
-    from mitsuface.evaluate import face_crop, head_gauge, icp, load_mesh_file
+    from mitsuface.evaluate import head_gauge
     from mitsuface.project_photons import fitted_head
     from mitsuface.template import load_template
-    from xview_icp_gauge_diag import errors
+    from xview_icp_gauge_diag import errors, truth_icp_gauge
     t = load_template("makehuman")
     mode = sys.argv[1]
     for seed in map(int, sys.argv[2:]):
@@ -37,13 +35,11 @@ def main():
         truth = {v: Camera.from_json(vj[v]["camera"]) for v in V}
         g = head_gauge(al, cap)
         mesh = fitted_head(al, t)
-        tv = load_mesh_file(cap / "mesh.ply").vertices.astype(np.float64)
-        crop = face_crop(tv, tv[np.argmax(tv[:, 2])])
-        Rg, tg = icp(mesh.vertices.astype(np.float64), mesh.faces, tv[crop], g["R"], g["t"], iters=50)
+        gicp = truth_icp_gauge(mesh, cap, g)
         out = {}
         for name, d in (("aligned", al), (mode, alt)):
             cams = {v: Camera.from_json((d / "poses" / f"{v}.json").read_text()) for v in V}
-            e = errors(cams, truth, g, {"R": Rg, "t": tg})
+            e = errors(cams, truth, g, gicp)
             out[name] = e
             print(seed, name, "rotation", [e[v]["rotation_error_deg"] for v in V],
                   "centre", [e[v]["position_error_mm"] for v in V],

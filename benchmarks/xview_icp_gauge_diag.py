@@ -36,26 +36,25 @@ sys.path.insert(0, str(REPO))
 VIEWS = ("front", "left45", "right45")
 
 
-def structure_in(cams_from: dict, cams_to: dict, X: np.ndarray, scale: float) -> np.ndarray:
-    """Points X (P, 3) of the frame of ``cams_from`` in the frame of ``cams_to``, when cams_to is
-    cams_from moved by one similarity of scale ``scale`` (xview_bundle.regauge): through the
-    front camera, R_to Y + t_to = (R_from X + t_from) / scale."""
-    a, b = cams_from["front"], cams_to["front"]
-    xc = (X @ a.R.T + a.t) / scale
-    return (xc - b.t) @ b.R
+def icp_gauge(cams: dict, mesh, Y: np.ndarray) -> tuple:
+    """:func:`mitsuface.xview_bundle.icp_regauge` of ``cams`` with the structure Y (P, 3) seen by
+    them, plus the trimmed (best 90 %) RMS distance of the moved structure to ``mesh``.
+    Returns (cams, rotation deg, shift mm, RMS mm)."""
+    from mitsuface.evaluate import SurfaceIndex
+    from mitsuface.xview_bundle import icp_regauge, structure_moved
+    out, info = icp_regauge(cams, mesh, Y)
+    d = SurfaceIndex(mesh.vertices.astype(np.float64), mesh.faces).closest(structure_moved(cams, out, Y, 1.0))[1]
+    return out, info["rotation_deg"], info["shift_mm"], float(np.sqrt(np.mean(np.sort(d)[:int(len(d) * 0.9)] ** 2)) * 1e3)
 
 
-def icp_gauge(cams: dict, mesh, Y: np.ndarray, iters: int = 50, trim: float = 0.1) -> tuple:
-    """Cameras moved so that the structure Y (P, 3), seen by them, sits on ``mesh`` by rigid ICP
-    (evaluate.icp of the mesh onto Y, inverted). Returns (cams, rotation deg, shift mm, RMS mm)."""
-    from mitsuface.evaluate import SurfaceIndex, gauge_camera, icp
-    R, t = icp(mesh.vertices.astype(np.float64), mesh.faces, Y, iters=iters, trim=trim)
-    Ri, ti = R.T, -R.T @ t        # structure → mesh frame
-    out = {v: gauge_camera(c, Ri, ti) for v, c in cams.items()}
-    Yi = Y @ Ri.T + ti
-    d = SurfaceIndex(mesh.vertices.astype(np.float64), mesh.faces).closest(Yi)[1]
-    ang = float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
-    return out, ang, float(np.linalg.norm(t) * 1e3), float(np.sqrt(np.mean(np.sort(d)[:int(len(d) * 0.9)] ** 2)) * 1e3)
+def truth_icp_gauge(mesh, truth_dir: Path, gauge: dict) -> dict:
+    """The ICP gauge of the fitted head ``mesh`` onto the truth face crop (``truth_dir/mesh.ply``),
+    started from the evaluation's ``gauge`` (evaluate.head_gauge): {"R", "t"}, X_truth ≈ R X + t."""
+    from mitsuface.evaluate import face_crop, icp, load_mesh_file
+    tv = np.asarray(load_mesh_file(truth_dir / "mesh.ply").vertices, np.float64)
+    crop = face_crop(tv, tv[np.argmax(tv[:, 2])])
+    R, t = icp(mesh.vertices.astype(np.float64), mesh.faces, tv[crop], gauge["R"], gauge["t"], iters=50)
+    return {"R": R, "t": t}
 
 
 def errors(cams: dict, truth: dict, gauge, gauge_icp=None) -> dict:
@@ -89,7 +88,7 @@ def bundle_round(mesh, cams0: dict, photos, cfg) -> tuple:
     their frame, bundle info, re-gauge info, reprojection check px, small cams0)."""
     from mitsuface.project_photons import _interp
     from mitsuface.refine_run import _flow_views, _xview_pairs
-    from mitsuface.xview_bundle import SIGMA_PX, bundle_adjust, regauge
+    from mitsuface.xview_bundle import SIGMA_PX, bundle_adjust, regauge, structure_moved
     small, bcfg = _flow_views(VIEWS, cams0, photos, cfg, cfg.xview_bundle_size)
     prs, _ = _xview_pairs(mesh, list(VIEWS), small, bcfg, False, 0)
     scams = {v: c for v, (_, c, _) in small.items()}
@@ -98,14 +97,14 @@ def bundle_round(mesh, cams0: dict, photos, cfg) -> tuple:
     Xs = np.concatenate([_interp(mesh.vertices.astype(np.float64), mesh, p.samples.face, p.samples.bary)
                          for p in prs if len(p.samples.face)])[::4]
     rg_cams, rg = regauge(badj, scams, Xs, robust=True)
-    Y = structure_in(badj, rg_cams, X, rg["scale"])
+    Y = structure_moved(badj, rg_cams, X, rg["scale"])
     chk = max(float(np.max(np.abs(rg_cams[v].project(Y) - badj[v].project(X)))) for v in VIEWS)
     return rg_cams, Y, binfo, rg, chk
 
 
 def one(seed: int, cap: Path, al: Path) -> dict:
     from mitsuface.camera import Camera
-    from mitsuface.evaluate import face_crop, head_gauge, icp, load_mesh_file, gauge_camera
+    from mitsuface.evaluate import gauge_camera, head_gauge
     from mitsuface.pipeline import ALIGN_BUNDLE
     from mitsuface.project_photons import fitted_head
     from mitsuface.evaluate import CROP_RADIUS
@@ -124,11 +123,8 @@ def one(seed: int, cap: Path, al: Path) -> dict:
                        for v in VIEWS}
     # the ICP gauge of the fitted head onto the truth surface (face crop), and a floor: the truth
     # cameras for the fitted head placed so, measured in the evaluation's (Umeyama) gauge
-    tm = load_mesh_file(cap / "truth" / "mesh.ply")
-    tv = np.asarray(tm.vertices, np.float64)
-    crop = face_crop(tv, tv[np.argmax(tv[:, 2])])
-    Rg, tg = icp(mesh.vertices.astype(np.float64), mesh.faces, tv[crop], gauge["R"], gauge["t"], iters=50)
-    gicp = {"R": Rg, "t": tg}
+    gicp = truth_icp_gauge(mesh, cap / "truth", gauge)
+    Rg, tg = gicp["R"], gicp["t"]
     ideal = {v: gauge_camera(truth[v], Rg.T, -Rg.T @ tg) for v in VIEWS}
     dRg = float(np.degrees(np.arccos(np.clip((np.trace(Rg @ gauge["R"].T) - 1) / 2, -1, 1))))
     rg_cams, Y, binfo, rg, chk = bundle_round(mesh, cams0, photos, cfg)
