@@ -152,13 +152,16 @@ def demo(out="runs/demo", size=384, spp=32, template="makehuman", refine=True):
     summary = {"template": template_info(t), "images": files, "size": size, "spp": spp,
                "seconds_renders": round(time.time() - t0, 2)}
     if refine:
-        from mitsuface.refine_run import DEMO_CONFIG, DEMO_SUBJECT, refine_capture, refine_report
+        from mitsuface.refine_run import (DEMO_CONFIG, DEMO_SUBJECT, load_config, refine_capture,
+                                          refine_report)
         from mitsuface.synth import synthesize
         t1 = time.time()
         d = DEMO_SUBJECT
         synthesize(d["seed"], run / "subject", views=d["views"], size=d["size"], spp=d["spp"],
                    stereo=d.get("stereo", False), progress=False)
-        refine_capture(run / "subject", run / "refine", DEMO_CONFIG)
+        # the preset on the demo subject's three views (the preset itself uses all five)
+        refine_capture(run / "subject", run / "refine",
+                       load_config(DEMO_CONFIG, views=tuple(d["views"])))
         numbers = refine_report(run / "refine", run / "subject", run / "report.html",
                                 title=f"mitsuface refine: synthetic subject {d['seed']}")
         summary["refine"] = {"report": "report.html", "subject": d, "errors": numbers["errors"],
@@ -203,7 +206,9 @@ PROFILE_PLAUSIBLE_DEG = 20.0
 #: cameras are the least accurate, and one in the bundle turns every other camera), and the
 #: settings of
 #: that bundle adjustment (:class:`mitsuface.refine_run.RefineConfig` fields): those of the
-#: start bundle of ``scenes/refine_xview.toml``, so a refine run with that preset reuses it.
+#: start bundle of ``scenes/refine_xview.toml``, so a refine run of that preset on these three
+#: views reuses it (the preset's five views since session 22 get their own five-view bundle,
+#: started from these cameras).
 ALIGN_BUNDLE_VIEWS = ("front", "left45", "right45")
 #: :func:`bundle_aligned` runs on photos of at least this long side (px). Measured at 1024 px
 #: (three views, seeds 72–86: README; front + left 45° only, seeds 77 / 80 / 82: their relative

@@ -1189,7 +1189,8 @@ Scan-to-mesh error (mm, face crop, truth points to the mesh; <code>mitsuface eva
 #: `make demo`'s refinement: one synthetic subject (a seed not used in development or in
 #: benchmarks/refine.py) at 512 px with its dual-camera second images (metric scale and per-view
 #: stereo depth, :mod:`mitsuface.metric_scale`), three views, refined with the preset measured
-#: best on held-out subjects, ``scenes/refine_xview.toml`` (README: geometry refinement); about
+#: best on held-out subjects, ``scenes/refine_xview.toml`` (README: geometry refinement), on
+#: those three views (the preset's ``views`` lists all five since session 22); about
 #: 2 minutes on 2 cores. (Before 2026-12-13: 256 px, no stereo, the paper's loss set at 160 px,
 #: 2 × 10 steps, which made this subject worse: 0.6185 → 0.6494 mm.)
 DEMO_SUBJECT = {"seed": 31, "size": 512, "spp": 16, "views": ("front", "left45", "right45"),

@@ -325,7 +325,7 @@ def test_shipped_configs_parse_and_the_default_is_the_builtin():
     assert load_config(scenes / "refine_sem_largesteps.toml").outer == 3
     assert weights_of(ls).largesteps == 100.0 and weights_of(ls).photo == 0.0
     xv = load_config(scenes / "refine_xview.toml")
-    assert xv.sem_edges == "contour" and xv.views == ("front", "left45", "right45")
+    assert xv.sem_edges == "contour" and xv.views == ("front", "left45", "right45", "left90", "right90")
     assert weights_of(xv).xview == 0.01 and xv.outer == 2 and not xv.warp and xv.xview_bundle
     assert xv.xview_rebundle and xv.xview_regauge == "icp_average"
     # the alignment's start bundle is the same computation, so a refine run reuses it
