@@ -114,6 +114,10 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, required=True, help="JSON to write")
     ap.add_argument("--note", default="", help="free text stored with the result")
     a = ap.parse_args(argv)
+    for r in a.runs:
+        if not (r / "stages.json").is_file():
+            print(f"refined_cameras.py: '{r}': not a mitsuface refine run (no stages.json)", file=sys.stderr)
+            return 2
     rows = [run_row(r) for r in a.runs]
     res = {"benchmark": "refined_cameras", "note": a.note, "runs": rows, "median": summarize(rows)}
     a.out.parent.mkdir(parents=True, exist_ok=True)
