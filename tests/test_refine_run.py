@@ -328,7 +328,7 @@ def test_shipped_configs_parse_and_the_default_is_the_builtin():
     assert xv.sem_edges == "contour" and xv.views == ("front", "left45", "right45", "left90", "right90")
     assert weights_of(xv).xview == 0.01 and xv.outer == 2 and not xv.warp and xv.xview_bundle
     assert xv.xview_rebundle and xv.xview_regauge == "icp_average"
-    # the alignment's start bundle is the same computation, so a refine run reuses it
+    # the alignment's start bundle is the same computation (a three-view refine run reuses it)
     from mitsuface.pipeline import ALIGN_BUNDLE
     assert all(getattr(xv, k) == v for k, v in ALIGN_BUNDLE.items())
 
