@@ -13,7 +13,11 @@ bundled them itself, ``RUN/align/poses`` are those and ``align`` is taken from
 the front/±45° bundle of ``RUN/align/poses_three_view`` where profiles joined, the profiles at
 their landmark poses) and, for the alignment
 and the start bundle, the worst relative rotation of two of front / ±45°. The summary
-gives, per view, the median over runs of rotation (deg), camera centre (mm) and translation (mm).
+gives, per view, the median over runs of rotation (deg), camera centre (mm) and translation (mm)
+(raw, ``*_head_aligned`` and ``*_scan_aligned``: relative to the head in the frame its
+scan-to-mesh error is measured in), and for the alignment and the refined cameras the median
+shared turn and per-view residual of the rotation errors (``common_rotation_*``,
+:func:`mitsuface.evaluate.common_rotation`).
 No timing: this reads finished runs.
 """
 import argparse
@@ -29,25 +33,33 @@ sys.path.insert(0, str(REPO))
 KEYS = ("rotation_error_deg", "position_error_mm", "translation_error_mm")
 
 
+def _pose_key(k: str) -> bool:
+    """One of KEYS, raw, ``*_head_aligned`` or ``*_scan_aligned`` (evaluate.pose_record)."""
+    return k.split("_head")[0].split("_scan")[0] in KEYS
+
+
 def run_row(run: Path) -> dict:
     from mitsuface.evaluate import evaluate_run
     cap = Path(json.loads((run / "stages.json").read_text())["capture"])
     r = evaluate_run(run, cap / "truth")
     row = {"run": str(run), "capture": str(cap), "align": {}, "refined": {},
-           "refined_outer": r["refined"]["outer"]}
+           "refined_outer": r["refined"]["outer"],
+           # the rotation errors' shared part (one turn of the head) and per-view residual
+           "common_rotation": {"align": r.get("common_rotation"),
+                               "refined": r["refined"].get("common_rotation")}}
     bb = r.get("before_bundle")      # mitsuface align bundled these cameras itself
     landmark = {**r["views"], **bb["views"]} if bb else r["views"]
     for src, views in (("align", landmark), ("refined", r["refined"]["views"])):
         for v, rec in views.items():
-            row[src][v] = {k: rec[k] for k in rec if k.split("_head")[0] in KEYS}
+            row[src][v] = {k: rec[k] for k in rec if _pose_key(k)}
     truth = json.loads((cap / "truth" / "views.json").read_text())
     if bb:
-        row["start_bundle"] = {v: {k: rec[k] for k in rec if k.split("_head")[0] in KEYS}
+        row["start_bundle"] = {v: {k: rec[k] for k in rec if _pose_key(k)}
                                for v, rec in r["views"].items()}
         # without the profile gate: the front/±45° bundle, the profiles at their landmark poses
         # (the same as start_bundle where no profile joined)
         tv = r.get("three_view_bundle")
-        row["three_view_bundle"] = ({**row["align"], **{v: {k: rec[k] for k in rec if k.split("_head")[0] in KEYS}
+        row["three_view_bundle"] = ({**row["align"], **{v: {k: rec[k] for k in rec if _pose_key(k)}
                                                        for v, rec in tv["views"].items()}}
                                     if tv else dict(row["start_bundle"]))
         tv_folder = "align/poses_three_view" if tv else "align/poses"
@@ -67,7 +79,7 @@ def run_row(run: Path) -> dict:
         for pf in sorted((run / "bundle" / "poses").glob("*.json")):
             rec = pose_record(Camera.from_json(pf.read_text()),
                               Camera.from_json(truth[pf.stem]["camera"]), gauge)
-            row["start_bundle"][pf.stem] = {k: rec[k] for k in rec if k.split("_head")[0] in KEYS}
+            row["start_bundle"][pf.stem] = {k: rec[k] for k in rec if _pose_key(k)}
         row["pair_rotation_deg"] = {src: worst_pair(run / folder, truth) for src, folder in
                                     (("align", "align/poses"), ("start_bundle", "bundle/poses"))}
     return row
@@ -105,6 +117,15 @@ def summarize(rows) -> dict:
             keys = [k for k in recs[0] if all(k in x for x in recs)]
             out[src][v] = {k: round(float(np.median([x[k] for x in recs])), 3) for k in keys}
             out[src][v]["n"] = len(recs)
+    for src in ("align", "refined"):
+        for frame in ("head_aligned", "scan_aligned"):
+            crs = [(r.get("common_rotation") or {}).get(src) or {} for r in rows]
+            crs = [c[frame] for c in crs if c.get(frame)]
+            if crs and src in out:
+                out[src][f"common_rotation_{frame}"] = {
+                    "common_deg": round(float(np.median([c["common_deg"] for c in crs])), 3),
+                    "residual_deg": round(float(np.median([x for c in crs for x in c["residual_deg"].values()])), 3),
+                    "n": len(crs)}
     return out
 
 

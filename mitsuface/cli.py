@@ -109,6 +109,14 @@ def cmd_synth_set(args) -> int:
     return 0
 
 
+def _scan_aligned(r: dict) -> str:
+    """The ``*_scan_aligned`` pose errors of one view (evaluate.pose_record), as a line suffix."""
+    if "rotation_error_deg_scan_aligned" not in r:
+        return ""
+    return (f"; in the scan-to-mesh frame {r['rotation_error_deg_scan_aligned']:.2f} deg, "
+            f"{r['translation_error_mm_scan_aligned']:.1f} mm, {r['position_error_mm_scan_aligned']:.1f} mm")
+
+
 def cmd_evaluate(args) -> int:
     from pathlib import Path
     from mitsuface.evaluate import evaluate_cli
@@ -132,6 +140,7 @@ def cmd_evaluate(args) -> int:
                     line += (f"; relative to the fitted head {r['rotation_error_deg_head_aligned']:.2f} deg, "
                              f"{r['translation_error_mm_head_aligned']:.1f} mm, "
                              f"{r['position_error_mm_head_aligned']:.1f} mm")
+                line += _scan_aligned(r)
                 print(line)
             bb = run.get("before_bundle")
             if bb is not None:
@@ -150,6 +159,7 @@ def cmd_evaluate(args) -> int:
                         line += (f"; relative to the refined head {r['rotation_error_deg_head_aligned']:.2f} deg, "
                                  f"{r['translation_error_mm_head_aligned']:.1f} mm, "
                                  f"{r['position_error_mm_head_aligned']:.1f} mm")
+                    line += _scan_aligned(r)
                     print(line)
             return 0
     res = evaluate_cli(args.pred, truth, pred_albedo=args.pred_albedo,

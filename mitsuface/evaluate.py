@@ -837,7 +837,10 @@ def evaluate_run(run_dir, truth_dir) -> dict:
     With the run's fitted head and a truth mesh of the same topology the same three errors are
     also given ``*_head_aligned``: the estimated camera moved into the truth head frame by
     :func:`head_gauge` (the rigid map of fitted onto truth face, from geometry alone), i.e. the
-    camera relative to the head it was fitted with; ``head_gauge`` reports that map.
+    camera relative to the head it was fitted with; ``head_gauge`` reports that map. The same
+    with that map refined to the scan-to-mesh frame (:func:`mesh_gauge` ``"scan"``) under
+    ``*_scan_aligned``, and under ``"common_rotation"`` (:func:`common_rotation`, both frames)
+    how much of the rotation errors is one turn shared by all views.
 
     A run whose cameras ``mitsuface align`` bundle-adjusted (``RUN/poses_landmarks/``) also gets
     the errors of the landmark poses before the bundle under ``"before_bundle"``, and one whose
@@ -875,12 +878,13 @@ def evaluate_run(run_dir, truth_dir) -> dict:
                 "downscaled", {}).get("factors", {})
         except ValueError:
             shrunk = {}
-    out = {}
+    out, pairs = {}, {}
     for pf in sorted((run_dir / "poses").glob("*.json")):
         view = pf.stem
         if view.endswith(".info") or view not in truth:
             continue
         est, tc = Camera.from_json(pf.read_text()), Camera.from_json(truth[view]["camera"])
+        pairs[view] = (est, tc)
         rec = pose_record(est, tc, gauge)
         rec["head_yaw_truth_deg"] = round(float(truth[view]["head_yaw_deg"]), 3)
         if gauge is not None:
@@ -908,7 +912,8 @@ def evaluate_run(run_dir, truth_dir) -> dict:
         raise InputError(f"{run_dir}: no pose of a truth view")
     keys = ["rotation_error_deg", "position_error_mm", "translation_error_mm"]
     if gauge is not None:
-        keys += [k + "_head_aligned" for k in keys]
+        keys += [k + "_head_aligned" for k in keys] + (
+            [k + "_scan_aligned" for k in keys] if "scan" in gauge else [])
     med = {k: float(np.median([r[k] for r in out.values()])) for k in keys}
     res = {"views": out, "median": med}
     # the landmark poses the bundle adjustment of mitsuface align started from, and its
@@ -922,9 +927,24 @@ def evaluate_run(run_dir, truth_dir) -> dict:
                 res[key] = {"views": before, "median": {
                     k: float(np.median([r[k] for r in before.values()])) for k in keys}}
     if gauge is not None:
-        res["head_gauge"] = {"rotation_deg": gauge["rotation_deg"], "translation_mm": gauge["translation_mm"],
-                             "n_vertices": gauge["n_vertices"]}
+        res["head_gauge"] = _gauge_summary(gauge)
+        res["common_rotation"] = _common_rotations(pairs, gauge)
     return res
+
+
+def _gauge_summary(gauge) -> dict:
+    out = {k: gauge[k] for k in ("rotation_deg", "translation_mm", "n_vertices")}
+    if "scan" in gauge:
+        out["scan"] = {k: gauge["scan"][k] for k in ("rotation_deg", "translation_mm", "from_umeyama_deg")}
+    return out
+
+
+def _common_rotations(pairs, gauge) -> dict:
+    """:func:`common_rotation` in the head-aligned and (where given) the scan-aligned frame."""
+    out = {"head_aligned": common_rotation(pairs, gauge)}
+    if "scan" in gauge:
+        out["scan_aligned"] = common_rotation(pairs, gauge["scan"])
+    return out
 
 
 def pose_errors(est, truth) -> tuple:
@@ -941,7 +961,8 @@ def pose_record(est, truth, gauge=None) -> dict:
     """{rotation_error_deg, position_error_mm, translation_error_mm} of camera ``est`` against
     ``truth`` (:func:`pose_errors`, rounded) and, with a ``gauge`` ({"R", "t"}: :func:`head_gauge`
     or :func:`mesh_gauge`), the same three ``*_head_aligned`` of ``est`` moved by it
-    (:func:`gauge_camera`)."""
+    (:func:`gauge_camera`), and where the gauge has ``"scan"`` (the scan-to-mesh frame) the
+    same three ``*_scan_aligned``."""
     d_deg, d_mm, t_mm = pose_errors(est, truth)
     rec = {"rotation_error_deg": round(d_deg, 4), "position_error_mm": round(d_mm, 3),
            "translation_error_mm": round(t_mm, 3)}
@@ -950,6 +971,12 @@ def pose_record(est, truth, gauge=None) -> dict:
         rec.update({"rotation_error_deg_head_aligned": round(ga_deg, 4),
                     "position_error_mm_head_aligned": round(ga_mm, 3),
                     "translation_error_mm_head_aligned": round(ga_t_mm, 3)})
+        if "scan" in gauge:
+            sc = gauge["scan"]
+            sa_deg, sa_mm, sa_t_mm = pose_errors(gauge_camera(est, sc["R"], sc["t"]), truth)
+            rec.update({"rotation_error_deg_scan_aligned": round(sa_deg, 4),
+                        "position_error_mm_scan_aligned": round(sa_mm, 3),
+                        "translation_error_mm_scan_aligned": round(sa_t_mm, 3)})
     return rec
 
 
@@ -971,8 +998,8 @@ def head_gauge(run_dir, truth_dir, radius: float = CROP_RADIUS) -> dict | None:
     (Umeyama, no scale) of the fitted face-crop vertices (truth vertices within ``radius`` m of
     the truth nose tip, the most +z vertex) onto the truth ones fixes that gauge once per capture,
     from the geometry alone (no camera enters it). Returns ``{"R": (3, 3), "t": (3,) m,
-    "rotation_deg", "translation_mm", "n_vertices"}`` or None (no identity.json / truth mesh, or
-    another topology).
+    "rotation_deg", "translation_mm", "n_vertices", "scan"}`` (``"scan"``: the scan-to-mesh
+    frame, :func:`mesh_gauge`) or None (no identity.json / truth mesh, or another topology).
     """
     run_dir, truth_dir = Path(run_dir), Path(truth_dir)
     mesh_file = truth_dir / "mesh.ply"
@@ -983,26 +1010,66 @@ def head_gauge(run_dir, truth_dir, radius: float = CROP_RADIUS) -> dict | None:
         name = json.loads(summ.read_text()).get("template", "makehuman") if summ.is_file() else "makehuman"
         from mitsuface.project_photons import fitted_head
         from mitsuface.template import load_template
-        fit = np.asarray(fitted_head(run_dir, load_template(name)).vertices, np.float64)
+        head = fitted_head(run_dir, load_template(name))
+        fit = np.asarray(head.vertices, np.float64)
     except (OSError, ValueError, KeyError):
         return None
-    return mesh_gauge(fit, load_mesh_file(mesh_file).vertices, radius)
+    return mesh_gauge(fit, load_mesh_file(mesh_file).vertices, radius, faces=head.faces)
 
 
-def mesh_gauge(vertices, truth_vertices, radius: float = CROP_RADIUS) -> dict | None:
+def mesh_gauge(vertices, truth_vertices, radius: float = CROP_RADIUS, faces=None) -> dict | None:
     """Rigid map X_truth ≈ R X + t (Umeyama, no scale) of a head ``vertices`` (V, 3) m onto the
     truth head ``truth_vertices`` (V, 3) m of the same topology, over the truth face crop
     (vertices within ``radius`` m of the most +z truth vertex). Returns ``{"R", "t" (m),
-    "rotation_deg", "translation_mm", "n_vertices"}``, or None for another topology."""
+    "rotation_deg", "translation_mm", "n_vertices"}``, or None for another topology.
+
+    With the head's ``faces`` (F, 3) also ``"scan"``: the same map refined as the geometry
+    protocol aligns a mesh to the truth (:func:`geometry_errors`: point-to-plane :func:`icp` of
+    the truth face-crop points onto the head's surface, started here from the Umeyama map), i.e.
+    the frame in which the scan-to-mesh error is measured. The two differ where the head's
+    vertices have slid along its surface relative to the truth's (a refined mesh: L_edge and
+    L_laplace hold its shape, not which surface point each vertex sits on), which biases the
+    vertex-to-vertex map but not the surface-to-surface one. ``"scan"`` has ``"R"``, ``"t"``,
+    ``"rotation_deg"`` / ``"translation_mm"`` (its own size) and ``"from_umeyama_deg"``."""
     fit = np.asarray(vertices, np.float64)
     vt = np.asarray(truth_vertices, np.float64)
     if vt.shape != fit.shape:
         return None
     crop = face_crop(vt, vt[np.argmax(vt[:, 2])], radius)
     R, t = align_rigid_landmarks(fit[crop], vt[crop])
-    ang = float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))))
-    return {"R": R, "t": t, "rotation_deg": round(ang, 4),
-            "translation_mm": round(float(np.linalg.norm(t) * 1e3), 3), "n_vertices": int(crop.sum())}
+    out = {"R": R, "t": t, "rotation_deg": round(_angle_deg(R), 4),
+           "translation_mm": round(float(np.linalg.norm(t) * 1e3), 3), "n_vertices": int(crop.sum())}
+    if faces is not None:
+        Rs, ts = icp(fit, np.asarray(faces), vt[crop], R, t)
+        out["scan"] = {"R": Rs, "t": ts, "rotation_deg": round(_angle_deg(Rs), 4),
+                       "translation_mm": round(float(np.linalg.norm(ts) * 1e3), 3),
+                       "from_umeyama_deg": round(_angle_deg(Rs @ R.T), 4)}
+    return out
+
+
+def _angle_deg(R) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))))
+
+
+def common_rotation(pairs, gauge) -> dict | None:
+    """How much of the cameras' rotation error one rotation of the head explains.
+
+    pairs: view → (estimated camera in the head's frame, truth camera); gauge: {"R", "t"}
+    (:func:`mesh_gauge` or its ``"scan"``). Each view's error is the axis-angle vector ω_v of
+    R_trueᵀ R_est (the head frame's rotation that camera sees, degrees); their mean ω̄ is the
+    part all views share (the head turned by ω̄ relative to the truth, as the cameras see it),
+    ``residual_deg`` |ω_v − ω̄| what is left per view (the cameras' disagreement with one
+    another). Returns ``{"common_deg": |ω̄|, "common_axis_deg": ω̄ (3,), "residual_deg": {view: deg}}``
+    or None without views."""
+    from scipy.spatial.transform import Rotation
+    if gauge is None or not pairs:
+        return None
+    w = {v: Rotation.from_matrix(tc.R.T @ gauge_camera(est, gauge["R"], gauge["t"]).R).as_rotvec(degrees=True)
+         for v, (est, tc) in pairs.items()}
+    mean = np.mean(list(w.values()), axis=0)
+    return {"common_deg": round(float(np.linalg.norm(mean)), 4),
+            "common_axis_deg": [round(float(x), 4) for x in mean],
+            "residual_deg": {v: round(float(np.linalg.norm(x - mean)), 4) for v, x in w.items()}}
 
 
 def last_refined(run_dir) -> tuple | None:
@@ -1023,8 +1090,10 @@ def evaluate_refined_cameras(run_dir, truth_dir) -> dict:
     re-solved by the bundle adjustment, and moved jointly when ``camera_lr`` > 0) against
     ``truth_dir/views.json``, raw and relative to the head they were refined with
     (``*_head_aligned``: moved into the truth frame by :func:`mesh_gauge` of ``refine_k/mesh.ply``
-    onto the truth mesh; same topology only). Same keys as :func:`evaluate_run`'s views, plus
-    ``"outer": k`` and ``"head_gauge"``. InputError when the run has no finished refinement."""
+    onto the truth mesh; same topology only; ``*_scan_aligned``: by its ``"scan"`` refinement,
+    the frame the scan-to-mesh error of that mesh is measured in). Same keys as
+    :func:`evaluate_run`'s views, plus ``"outer": k``, ``"head_gauge"`` and ``"common_rotation"``
+    (:func:`common_rotation`: the part of the rotation errors one turn of the head explains). InputError when the run has no finished refinement."""
     from mitsuface.camera import Camera
     run_dir, truth_dir = Path(run_dir), Path(truth_dir)
     last = last_refined(run_dir)
@@ -1036,18 +1105,20 @@ def evaluate_refined_cameras(run_dir, truth_dir) -> dict:
     truth = json.loads((truth_dir / "views.json").read_text())
     gauge = None
     if (folder / "mesh.ply").is_file() and (truth_dir / "mesh.ply").is_file():
-        gauge = mesh_gauge(load_mesh_file(folder / "mesh.ply").vertices,
-                           load_mesh_file(truth_dir / "mesh.ply").vertices)
-    out = {}
+        head = load_mesh_file(folder / "mesh.ply")
+        gauge = mesh_gauge(head.vertices, load_mesh_file(truth_dir / "mesh.ply").vertices, faces=head.faces)
+    out, pairs = {}, {}
     for pf in sorted((folder / "cameras").glob("*.json")):
         if pf.stem not in truth:
             continue
         est, tc = Camera.from_json(pf.read_text()), Camera.from_json(truth[pf.stem]["camera"])
+        pairs[pf.stem] = (est, tc)
         out[pf.stem] = pose_record(est, tc, gauge)
     if not out:
         raise InputError(f"{folder / 'cameras'}: no camera of a truth view")
     med = {key: float(np.median([r[key] for r in out.values()])) for key in next(iter(out.values()))}
     res = {"outer": k, "views": out, "median": med}
     if gauge is not None:
-        res["head_gauge"] = {key: gauge[key] for key in ("rotation_deg", "translation_mm", "n_vertices")}
+        res["head_gauge"] = _gauge_summary(gauge)
+        res["common_rotation"] = _common_rotations(pairs, gauge)
     return res

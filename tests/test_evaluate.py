@@ -418,3 +418,54 @@ def test_refine_run_cameras_are_measured_relative_to_the_refined_head(tmp_path):
         ev.evaluate_run(run, truth)
     with pytest.raises(InputError, match="no finished refine_k stage"):
         ev.evaluate_refined_cameras(run, truth)
+
+
+def test_scan_aligned_camera_frame_is_blind_to_vertices_sliding_along_the_surface(tmp_path):
+    """A refined head with the truth's exact surface (in another frame, rigid G) whose vertices
+    slid along it (turned 1.5° about the vertical axis, then put back on the surface) and exact
+    cameras relative to that surface: the vertex-to-vertex gauge (Umeyama) reads the slide as a
+    turn of the head and charges it to every camera, the scan-to-mesh frame (ICP of the surface)
+    does not; common_rotation puts that error in the shared turn, none in the residuals."""
+    from mitsuface.camera import Camera
+    from mitsuface.synth import write_mesh_files
+    from mitsuface.template import load_template
+    t = load_template("makehuman")
+    v = t.mesh.vertices.astype(np.float64)
+    f = np.asarray(t.mesh.faces)
+    rv = np.radians([0.8, -1.2, 0.3])
+    R0, t0 = ev._rodrigues(rv), np.array([0.004, -0.002, 0.003])
+    truth, run = tmp_path / "truth", tmp_path / "run"
+    truth.mkdir()
+    write_mesh_files(t.mesh.with_vertices((v @ R0.T + t0).astype(np.float32)), truth)
+    c = v.mean(0)
+    turned = (v - c) @ ev._rodrigues(np.radians([0.0, 1.5, 0.0])).T + c
+    slid = ev.SurfaceIndex(v, f).closest(turned)[0]
+    cams = {"front": Camera.orbit(0.0, 2.0, 0.5, target=(0.0, 0.0, 0.03)),
+            "left45": Camera.orbit(-45.0, 3.0, 0.5, target=(0.0, 0.0, 0.03))}
+    (truth / "views.json").write_text(json.dumps({k: {"camera": json.loads(c.to_json()), "head_yaw_deg": 0.0}
+                                                  for k, c in cams.items()}))
+    (run / "align" / "poses").mkdir(parents=True)
+    (run / "refine_0" / "cameras").mkdir(parents=True)
+    write_mesh_files(t.mesh.with_vertices(slid.astype(np.float32)), run / "refine_0")
+    for k, tc in cams.items():
+        (run / "align" / "poses" / f"{k}.json").write_text(tc.to_json())
+        exact = Camera(tc.K, tc.width, tc.height, tc.R @ R0, tc.t + tc.R @ t0)
+        (run / "refine_0" / "cameras" / f"{k}.json").write_text(exact.to_json())
+    (run / "stages.json").write_text(json.dumps({"finished": ["align", "refine_0"]}))
+    ref = ev.evaluate_refined_cameras(run, truth)
+    assert ref["head_gauge"]["scan"]["from_umeyama_deg"] > 0.5
+    for k in cams:
+        rec = ref["views"][k]
+        assert rec["rotation_error_deg_head_aligned"] > 0.5
+        assert rec["rotation_error_deg_scan_aligned"] < 0.1
+        assert rec["position_error_mm_scan_aligned"] < 1.0 < rec["position_error_mm_head_aligned"]
+    cr = ref["common_rotation"]
+    assert cr["head_aligned"]["common_deg"] > 0.5 and cr["scan_aligned"]["common_deg"] < 0.1
+    assert max(cr["head_aligned"]["residual_deg"].values()) < 0.05
+    res = subprocess.run([sys.executable, "-m", "mitsuface", "evaluate", "--run", str(run),
+                          "--truth", str(truth)], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    rec = ref["views"]["front"]
+    assert (f"; in the scan-to-mesh frame {rec['rotation_error_deg_scan_aligned']:.2f} deg, "
+            f"{rec['translation_error_mm_scan_aligned']:.1f} mm, "
+            f"{rec['position_error_mm_scan_aligned']:.1f} mm") in res.stdout
