@@ -16,7 +16,8 @@ and the start bundle, the worst relative rotation of two of front / ±45°. The 
 gives, per view, the median over runs of rotation (deg), camera centre (mm) and translation (mm)
 (raw, ``*_head_aligned`` and ``*_scan_aligned``: relative to the head in the frame its
 scan-to-mesh error is measured in), and for the alignment and the refined cameras the median
-shared turn and per-view residual of the rotation errors (``common_rotation_*``,
+shared turn and per-view residual of the rotation errors (``common_rotation_*``; for the alignment
+over ``RUN/align/poses``, the cameras `mitsuface align` ends with;
 :func:`mitsuface.evaluate.common_rotation`).
 No timing: this reads finished runs.
 """
