@@ -1093,7 +1093,8 @@ def evaluate_refined_cameras(run_dir, truth_dir) -> dict:
     onto the truth mesh; same topology only; ``*_scan_aligned``: by its ``"scan"`` refinement,
     the frame the scan-to-mesh error of that mesh is measured in). Same keys as
     :func:`evaluate_run`'s views, plus ``"outer": k``, ``"head_gauge"`` and ``"common_rotation"``
-    (:func:`common_rotation`: the part of the rotation errors one turn of the head explains). InputError when the run has no finished refinement."""
+    (:func:`common_rotation`: the part of the rotation errors one turn of the head explains).
+    InputError when the run has no finished refinement."""
     from mitsuface.camera import Camera
     run_dir, truth_dir = Path(run_dir), Path(truth_dir)
     last = last_refined(run_dir)
