@@ -1031,24 +1031,21 @@ def mesh_gauge(vertices, truth_vertices, radius: float = CROP_RADIUS, faces=None
     L_laplace hold its shape, not which surface point each vertex sits on), which biases the
     vertex-to-vertex map but not the surface-to-surface one. ``"scan"`` has ``"R"``, ``"t"``,
     ``"rotation_deg"`` / ``"translation_mm"`` (its own size) and ``"from_umeyama_deg"``."""
+    from mitsuface.align_rigid import rotation_angle_deg
     fit = np.asarray(vertices, np.float64)
     vt = np.asarray(truth_vertices, np.float64)
     if vt.shape != fit.shape:
         return None
     crop = face_crop(vt, vt[np.argmax(vt[:, 2])], radius)
     R, t = align_rigid_landmarks(fit[crop], vt[crop])
-    out = {"R": R, "t": t, "rotation_deg": round(_angle_deg(R), 4),
+    out = {"R": R, "t": t, "rotation_deg": round(rotation_angle_deg(R, np.eye(3)), 4),
            "translation_mm": round(float(np.linalg.norm(t) * 1e3), 3), "n_vertices": int(crop.sum())}
     if faces is not None:
         Rs, ts = icp(fit, np.asarray(faces), vt[crop], R, t)
-        out["scan"] = {"R": Rs, "t": ts, "rotation_deg": round(_angle_deg(Rs), 4),
+        out["scan"] = {"R": Rs, "t": ts, "rotation_deg": round(rotation_angle_deg(Rs, np.eye(3)), 4),
                        "translation_mm": round(float(np.linalg.norm(ts) * 1e3), 3),
-                       "from_umeyama_deg": round(_angle_deg(Rs @ R.T), 4)}
+                       "from_umeyama_deg": round(rotation_angle_deg(Rs, R), 4)}
     return out
-
-
-def _angle_deg(R) -> float:
-    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))))
 
 
 def common_rotation(pairs, gauge) -> dict | None:
