@@ -125,7 +125,9 @@ class RefineConfig:
     changes; at most the photos' own size; :func:`rebundle_cameras`); xview_bundle_rounds: how
     many times each of those bundle adjustments is repeated, the cross-view flow recomputed with
     the previous round's cameras (:func:`settle_cameras`; stops early once the cameras settle;
-    1 = once); xview_size: the same for
+    1 = once); xview_rebundle_rounds: the rounds of the re-bundles of the later outer iterations
+    k ≥ 1 (0 = xview_bundle_rounds; their cameras start from the previous iteration's settled
+    ones); xview_size: the same for
     the L_xview terms of every refine_k (0 = ``size``; at most the photos' own size): their flow
     and triangulation run on the photos at this size, every (xview_size / size × 2)-th row and
     column a sample, the px weights converted to the refinement's px (:func:`_with_xview`,
@@ -168,6 +170,7 @@ class RefineConfig:
     xview_regauge: str = "similarity"
     xview_bundle_size: int = 0
     xview_bundle_rounds: int = 1
+    xview_rebundle_rounds: int = 0
     xview_size: int = 0
     xview_relight: bool = False
     xview_flow: str = "medium"
@@ -197,7 +200,7 @@ _TABLES = {
             "stiff_regions": list, "stiff_factor": float,
             "xview_pairs": list, "xview_pnp": bool, "xview_bundle": bool, "xview_rebundle": bool,
             "xview_regauge": str, "xview_bundle_size": int, "xview_bundle_rounds": int,
-            "xview_size": int,
+            "xview_rebundle_rounds": int, "xview_size": int,
             "xview_relight": bool,
             "xview_flow": str, "front_first": bool,
             "resolve_intersections": bool, "regularize_to": str},
@@ -268,7 +271,8 @@ def _check_config(c: RefineConfig, path) -> None:
     where = f"--config '{path}'"
     for name, lo in (("outer", 1), ("iters", 0), ("size", 32), ("spp", 1), ("texture_size", 16),
                      ("render_spp", 1), ("realign_iters", 0), ("sem_band_px", 0),
-                     ("xview_bundle_size", 0), ("xview_size", 0), ("xview_bundle_rounds", 1)):
+                     ("xview_bundle_size", 0), ("xview_size", 0), ("xview_bundle_rounds", 1),
+                     ("xview_rebundle_rounds", 0)):
         if getattr(c, name) < lo:
             raise InputError(f"{where}: {name} must be >= {lo}, got {getattr(c, name)}")
     if max(c.size, c.texture_size, c.xview_bundle_size, c.xview_size) > 8192:
@@ -750,11 +754,8 @@ def realign_view(mesh: Mesh, photo: _Photo, cam: Camera, texture: np.ndarray, it
 
 def render_view(mesh: Mesh, texture: np.ndarray, cam: Camera, spp: int, seed: int = 0) -> np.ndarray:
     """Ψ(v, T, L^a, T_cam): (h, w, 3) float32 linear render of the refine scene (no gradients)."""
-    from mitsuface.backend import mitsuba
-    from mitsuface.scene import build_refine_scene
-    mi = mitsuba()
-    img = mi.render(build_refine_scene(mesh, texture, cam, spp=spp), seed=seed, spp=spp)
-    return np.asarray(img, np.float32)[..., :3]
+    from mitsuface.scene import render_refine
+    return render_refine(mesh, texture, cam, spp, seed)
 
 
 def side_by_side(photo: np.ndarray, before: np.ndarray, after: np.ndarray, out: Path,
@@ -887,7 +888,9 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
             meta = {"views": used, "outer": k, "info": {}, "realign": {}}
             rebundle = k > 0 and cfg.xview_bundle and cfg.xview_rebundle and len(used) > 1
             if rebundle:  # the cameras re-solved on v^k's L_xview correspondences
-                new, meta["bundle"] = settle_cameras(mesh, used, cams, photos, cfg, progress, k)
+                rcfg = (replace(cfg, xview_bundle_rounds=cfg.xview_rebundle_rounds)
+                        if cfg.xview_rebundle_rounds else cfg)
+                new, meta["bundle"] = settle_cameras(mesh, used, cams, photos, rcfg, progress, k)
                 cams.update(new)
             for v in tqdm(used, desc=f"outer {k}: flow + texture", unit="view", leave=False,
                           disable=not progress):

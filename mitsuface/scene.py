@@ -160,10 +160,79 @@ def build_head_scene(mesh: Mesh, albedo: np.ndarray, camera: Camera, lighting="a
                     f"(H, W, 3) array, got {type(lighting).__name__}")
 
 
+def mesh_key(mesh: Mesh) -> tuple:
+    """Content key of ``mesh`` (SHA-1 of vertices, faces, uv, face_uv) and the Mitsuba variant:
+    the scene caches below reuse a loaded scene only for the very same geometry."""
+    import hashlib
+    h = hashlib.sha1()
+    for a in (mesh.vertices, mesh.faces, mesh.uv, mesh.face_uv):
+        a = np.ascontiguousarray(a)
+        h.update(str((a.dtype.str, a.shape)).encode())
+        h.update(a.tobytes())
+    return h.hexdigest(), mitsuba().variant()
+
+
+class _SceneCache:
+    """A few loaded scenes, most recent last, keyed by :func:`mesh_key` (and whatever else the
+    caller adds): loading writes the mesh as a PLY and parses the XML (about 0.1 s for a 30k
+    vertex head, done tens of times per bundle round on one unchanged mesh)."""
+
+    def __init__(self, size: int = 2):
+        self.size, self.items = size, {}
+
+    def get(self, key, build):
+        hit = self.items.pop(key, None)
+        if hit is None:
+            hit = build()
+        self.items[key] = hit
+        while len(self.items) > self.size:
+            self.items.pop(next(iter(self.items)))
+        return hit
+
+    def clear(self):
+        self.items.clear()
+
+
+_GEOMETRY_SCENES = _SceneCache(2)
+_REFINE_RENDER_SCENES = _SceneCache(2)
+
+
 def build_geometry_scene(mesh: Mesh):
-    """Mesh-only scene for ray casting (``scene.ray_intersect``)."""
-    with tempfile.TemporaryDirectory(prefix="mitsuface-geo-") as tmp:
-        return load_scene("geometry", mesh_file=write_mesh_ply(mesh, Path(tmp) / "head.ply"))
+    """Mesh-only scene for ray casting (``scene.ray_intersect``). Read-only use: the scene is
+    shared by every caller with the same mesh (:func:`mesh_key`; the 2 most recent are kept)."""
+    def build():
+        with tempfile.TemporaryDirectory(prefix="mitsuface-geo-") as tmp:
+            return load_scene("geometry", mesh_file=write_mesh_ply(mesh, Path(tmp) / "head.ply"))
+    return _GEOMETRY_SCENES.get(mesh_key(mesh), build)
+
+
+def render_refine(mesh: Mesh, texture: np.ndarray, camera: Camera, spp: int = 8,
+                  seed: int = 0) -> np.ndarray:
+    """(h, w, 3) float32 render of :func:`build_refine_scene` (no gradients), the scene loaded
+    once per mesh and image size and then only given the new texture and camera through its
+    parameters (``head.emitter.radiance.data``, ``sensor.x_fov``,
+    ``sensor.principal_point_offset_{x,y}``, ``sensor.to_world``): the same image as a freshly
+    loaded scene (tests/test_scene.py) without writing and parsing the mesh for every render."""
+    mi = mitsuba()
+    texture = _check_albedo(texture)
+    key = (mesh_key(mesh), camera.width, camera.height)
+    fresh = []
+
+    def build():
+        fresh.append(True)
+        sc = build_refine_scene(mesh, texture, camera, spp=spp)
+        return sc, mi.traverse(sc)
+    scene, params = _REFINE_RENDER_SCENES.get(key, build)
+    if not fresh:
+        ppo_x, ppo_y = camera.mitsuba_principal_point_offset()
+        params["head.emitter.radiance.data"] = mi.TensorXf(texture)
+        params["sensor.x_fov"] = camera.mitsuba_fov_x()
+        params["sensor.principal_point_offset_x"] = ppo_x
+        params["sensor.principal_point_offset_y"] = ppo_y
+        params["sensor.to_world"] = mi.ScalarTransform4f(camera.mitsuba_to_world().tolist())
+        params.update()
+    img = mi.render(scene, seed=seed, spp=spp)
+    return np.asarray(img, np.float32)[..., :3]
 
 
 def build_refine_scene(mesh: Mesh, texture: np.ndarray, camera: Camera, spp: int = 8, workdir=None):

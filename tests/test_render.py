@@ -194,3 +194,39 @@ def test_non_projective_integrator_misses_silhouette_gradients():
     ad, _, _ = _ad_image(mi, scene, params, delta, "prb", spp=128)
     cos = np.sum(ad * fd) / (np.linalg.norm(ad) * np.linalg.norm(fd))
     assert cos < 0.9, cos
+
+
+def test_cached_refine_render_equals_a_freshly_loaded_scene():
+    """scene.render_refine reuses one loaded scene per mesh and image size and only sets the
+    texture and camera: every render equals mi.render of a freshly built refine scene, across
+    new cameras (other yaw, other principal point), a texture of another size, and a moved mesh
+    (not served the old geometry)."""
+    from mitsuface.backend import mitsuba
+    from mitsuface.scene import build_refine_scene, render_refine
+    mi = mitsuba()
+    sphere = uv_sphere(10, 12, 0.1)
+    moved = sphere.with_vertices(sphere.vertices * np.float32(1.2))
+    c0 = Camera.orbit(10, 5, 0.5, width=40, height=32)
+    c1 = Camera.orbit(-35, 0, 0.45, width=40, height=32)
+    c2 = Camera(c1.K + np.array([[0, 0, 3.0], [0, 0, -2.0], [0, 0, 0]]), 40, 32, c1.R, c1.t)
+    cases = [(sphere, checker(32, 4), c0), (sphere, checker(32, 4), c1),
+             (sphere, checker(16, 2), c2), (moved, checker(16, 2), c2),
+             (sphere, checker(32, 8), Camera.orbit(0, 0, 0.5, width=24, height=24))]
+    for mesh, tex, cam in cases:
+        want = np.asarray(mi.render(build_refine_scene(mesh, tex, cam, spp=4), seed=2, spp=4))[..., :3]
+        got = render_refine(mesh, tex, cam, spp=4, seed=2)
+        assert got.shape == want.shape and np.array_equal(got, want)
+    assert not np.array_equal(render_refine(moved, checker(16, 2), c2, 4, 2),
+                              render_refine(sphere, checker(16, 2), c2, 4, 2))
+
+
+def test_cached_geometry_scene_follows_the_mesh():
+    """raycast reuses the geometry scene of an unchanged mesh; a mesh with moved vertices gets
+    its own (its hits lie on the moved surface)."""
+    mesh = uv_sphere(10, 12, 0.1)
+    cam = Camera.orbit(0, 0, 0.5, width=32, height=32)
+    a = raycast(mesh, cam)
+    big = mesh.with_vertices(mesh.vertices * np.float32(1.5))
+    b = raycast(big, cam)
+    assert b["mask"].sum() > 1.5 * a["mask"].sum()
+    assert np.array_equal(raycast(mesh, cam)["mask"], a["mask"])
