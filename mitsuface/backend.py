@@ -32,6 +32,17 @@ FIX_HINT = ("install Debian's libllvm19 ('sudo apt-get install libllvm19', or 'm
             "or set MITSUFACE_LIBLLVM=/path/to/libLLVM.so (LLVM >= %d)" % MIN_LLVM_MAJOR)
 
 
+def limit_blas_threads() -> None:
+    """``OPENBLAS_NUM_THREADS=1`` unless the user set it: numpy's and scipy's OpenBLAS then run
+    single-threaded. Their threads compete with Dr.Jit's own pool for the same cores, and the
+    (N, 3) @ (3, 3) products of every per-pixel camera transform are where it shows: 1M points
+    62–280 ms with the default threads against 10 ms with one, on the 2-core machine while
+    Mitsuba renders; one bundle round of the refinement 66.5 → 43.6 s with the same cameras to
+    the last bit (README "Time"). Must run before numpy is imported (``import mitsuface`` does
+    it first); has no effect on a numpy already loaded."""
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+
 def _major(path: str) -> int:
     m = re.search(r"libLLVM[-.]?(?:so\.)?(\d+)", os.path.basename(path))
     if m:

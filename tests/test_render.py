@@ -1,5 +1,6 @@
 """Render path: determinism, UV orientation, ray-cast AOVs, bad input, fresh-process render,
 and vertex-position gradients against central finite differences (see docs/gradients.md)."""
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -230,3 +231,16 @@ def test_cached_geometry_scene_follows_the_mesh():
     b = raycast(big, cam)
     assert b["mask"].sum() > 1.5 * a["mask"].sum()
     assert np.array_equal(raycast(mesh, cam)["mask"], a["mask"])
+
+
+def test_import_sets_single_threaded_blas_unless_the_user_chose():
+    """import mitsuface before numpy: OPENBLAS_NUM_THREADS=1 (numpy's BLAS threads only compete
+    with Dr.Jit's on a 2-core machine); a value the user set is kept."""
+    code = "import os, mitsuface, numpy; print(os.environ.get('OPENBLAS_NUM_THREADS'))"
+    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
+    got = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         check=True, cwd=REPO).stdout.split()
+    assert got[-1] == "1"
+    got = subprocess.run([sys.executable, "-c", code], env={**env, "OPENBLAS_NUM_THREADS": "2"},
+                         capture_output=True, text=True, check=True, cwd=REPO).stdout.split()
+    assert got[-1] == "2"
