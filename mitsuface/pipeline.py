@@ -700,7 +700,9 @@ def align_capture(capture, out, template="makehuman", iters=0, refine="none", pr
 
     Writes ``out/poses/<view>.json`` (Camera.to_json), ``identity.json``, ``landmarks/<view>.json``,
     ``segmentation/<view>_{photo,render}.png``, ``overlay/<view>.png``, ``lighting.json``,
-    ``summary.json``. An unfinished run (``out/poses/`` but no ``summary.json``) is resumed:
+    ``summary.json`` (``"step_seconds"``: wall seconds of the landmarks, the head and poses, the
+    per-view segmentation, the metric scale, the bundle and the lighting; of this call only
+    when it resumed). An unfinished run (``out/poses/`` but no ``summary.json``) is resumed:
     views whose pose file exists are not recomputed; a finished run, or any other non-empty
     folder, is never overwritten. Every file is written atomically. Returns the summary dict.
     """
@@ -733,6 +735,12 @@ def align_capture(capture, out, template="makehuman", iters=0, refine="none", pr
     seg = _segment_module()
     views, messages, order = {}, [], sorted(imgs, key=lambda p: p.stem != "front")
     front_cam = None
+    steps, t_step = {}, [time.time()]
+
+    def step(name):   # seconds of each step, for summary.json "step_seconds"
+        now = time.time()
+        steps[name] = round(steps.get(name, 0.0) + now - t_step[0], 2)
+        t_step[0] = now
     # 1. Landmarks and per-view PnP start; views whose pose file exists are resumed.
     todo = []
     for path in order:
@@ -766,6 +774,7 @@ def align_capture(capture, out, template="makehuman", iters=0, refine="none", pr
         if deg is not None:
             implausible[path.stem] = deg
             todo[i] = (path, photo, K, None, None)
+    step("landmarks")
     # 2. One head for all views: identity weights + every pose from all landmarks (L_BA).
     ident = json.loads((out / "identity.json").read_text()) if (out / "identity.json").is_file() else None
     fitted = {}
@@ -803,6 +812,7 @@ def align_capture(capture, out, template="makehuman", iters=0, refine="none", pr
         fitted_xv = dict(fitted, **fitted_dense)
     if "front" in fitted_xv:
         front_cam = fitted_xv["front"]
+    step("head_and_poses")
     # 3. Per view: optional sliding refinement on the fitted head, segmentation, overlay.
     for path, photo, K, lm, cam0 in tqdm(todo, desc="align", unit="view", disable=not progress):
         view = path.stem
@@ -858,16 +868,19 @@ def align_capture(capture, out, template="makehuman", iters=0, refine="none", pr
     if not views:
         raise InputError(f"'{capture}': no view could be aligned ({'; '.join(messages)})")
 
+    step("views")
     # 4. Metric scale from the dual camera's second images (§3), when the capture has them.
     if ident is not None:
         ident = _metric_scale(out, capture, t, ident, sorted(views), progress)
         if ident.get("scale"):
             mesh = mesh.with_vertices((float(ident["scale"]) * mesh.vertices).astype(np.float32))
 
+    step("metric_scale")
     # 5. Cross-view bundle adjustment of the front and ±45° cameras on that head.
     bundle = (bundle_aligned(out, capture, t, sorted(views), progress, profile_gate_deg=profile_gate_deg,
                              profile_regauge=profile_regauge)
               if bundle else {"skipped": "off"})
+    step("bundle")
 
     if not (out / "lighting.json").is_file():
         light_views = []
@@ -892,6 +905,7 @@ def align_capture(capture, out, template="makehuman", iters=0, refine="none", pr
                      "sh_rotation(R_y(-head_yaw)) @ sh_world", "sh_world": light.coeffs.tolist(),
             "head_yaw_deg": {v: r["head_yaw_deg"] for v, r in views.items()},
             "method": f"estimate_sh linear, renders /{ALIGN_LIGHT_DOWNSAMPLE}, {ALIGN_LIGHT_SPP} spp"})
+    step("lighting")
     summary = {"capture": str(source), "template": t.name, "views": sorted(views),
                "photos": str(capture), "max_size": max_size,
                "messages": messages, "segmentation": seg is not None,
@@ -902,7 +916,7 @@ def align_capture(capture, out, template="makehuman", iters=0, refine="none", pr
                "bundle": bundle if "skipped" in bundle else {
                    "views": bundle["bundled_views"], "change_from_landmarks": bundle["change_from_landmarks"],
                    "profile_gate": bundle.get("profile_gate")},
-               "seconds": round(time.time() - t0, 2)}
+               "seconds": round(time.time() - t0, 2), "step_seconds": steps}
     _write_json_atomic(out / "summary.json", summary)
     return summary
 

@@ -94,7 +94,12 @@ def test_align_cli_writes_the_run(capture):
     assert (run / "lighting.json").is_file() and (run / "summary.json").is_file()
     ident = json.loads((run / "identity.json").read_text())
     assert len(ident["identity"]) == len(ident["identity_names"]) and ident["views"] == ["front", "left45"]
-    assert json.loads((run / "summary.json").read_text())["views"] == ["front", "left45"]
+    summ = json.loads((run / "summary.json").read_text())
+    assert summ["views"] == ["front", "left45"]
+    # the steps' seconds add up to (at most) the run's
+    assert set(summ["step_seconds"]) == {"landmarks", "head_and_poses", "views", "metric_scale",
+                                         "bundle", "lighting"}
+    assert 0 < sum(summ["step_seconds"].values()) <= summ["seconds"] + 0.05
     # A finished run is never overwritten.
     again = subprocess.run([sys.executable, "-m", "mitsuface", "align", str(subj), "--out", str(run)],
                            capture_output=True, text=True)
