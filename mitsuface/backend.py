@@ -33,14 +33,25 @@ FIX_HINT = ("install Debian's libllvm19 ('sudo apt-get install libllvm19', or 'm
 
 
 def limit_blas_threads() -> None:
-    """``OPENBLAS_NUM_THREADS=1`` unless the user set it: numpy's and scipy's OpenBLAS then run
-    single-threaded. Their threads compete with Dr.Jit's own pool for the same cores, and the
-    (N, 3) @ (3, 3) products of every per-pixel camera transform are where it shows: 1M points
-    62–280 ms with the default threads against 10 ms with one, on the 2-core machine while
-    Mitsuba renders; one bundle round of the refinement 66.5 → 43.6 s with the same cameras to
-    the last bit (README "Time"). Must run before numpy is imported (``import mitsuface`` does
-    it first); has no effect on a numpy already loaded."""
-    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    """Single-threaded BLAS for numpy and scipy unless the user chose (``OPENBLAS_NUM_THREADS``
+    or ``OMP_NUM_THREADS`` set): OpenBLAS's threads compete with Dr.Jit's own pool for the same
+    cores, and the (N, 3) @ (3, 3) products of every per-pixel camera transform are where it
+    shows: 1M points 62–280 ms with the default threads against 10 ms with one, on the 2-core
+    machine while Mitsuba renders; one bundle round of the refinement 66.5 → 43.6 s, the same
+    cameras to the last bit (README "Time"). Sets ``OPENBLAS_NUM_THREADS=1`` (read by every
+    OpenBLAS loaded later: numpy's, scipy's); when numpy is already loaded it also limits the
+    BLAS libraries loaded so far at run time with ``threadpoolctl``."""
+    import sys
+    if "OPENBLAS_NUM_THREADS" in os.environ or "OMP_NUM_THREADS" in os.environ:
+        return
+    os.environ["OPENBLAS_NUM_THREADS"] = "1"   # read by every OpenBLAS loaded from now on
+    if "numpy" not in sys.modules:
+        return
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:   # a dependency; without it numpy keeps its threads
+        return
+    threadpool_limits(limits=1, user_api="blas")
 
 
 def _major(path: str) -> int:

@@ -234,13 +234,17 @@ def test_cached_geometry_scene_follows_the_mesh():
 
 
 def test_import_sets_single_threaded_blas_unless_the_user_chose():
-    """import mitsuface before numpy: OPENBLAS_NUM_THREADS=1 (numpy's BLAS threads only compete
-    with Dr.Jit's on a 2-core machine); a value the user set is kept."""
-    code = "import os, mitsuface, numpy; print(os.environ.get('OPENBLAS_NUM_THREADS'))"
-    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
-    got = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
-                         check=True, cwd=REPO).stdout.split()
-    assert got[-1] == "1"
-    got = subprocess.run([sys.executable, "-c", code], env={**env, "OPENBLAS_NUM_THREADS": "2"},
-                         capture_output=True, text=True, check=True, cwd=REPO).stdout.split()
-    assert got[-1] == "2"
+    """import mitsuface: numpy's and scipy's OpenBLAS run one thread (their threads only compete
+    with Dr.Jit's on a 2-core machine), whether numpy was imported before or after it; a value
+    the user set is kept."""
+    probe = ("import os, scipy.linalg; from threadpoolctl import threadpool_info; "
+             "print(os.environ.get('OPENBLAS_NUM_THREADS'), "
+             "sorted({i['num_threads'] for i in threadpool_info() if i['user_api'] == 'blas'}))")
+    env = {k: v for k, v in os.environ.items() if k not in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")}
+
+    def run(code, **extra):
+        return subprocess.run([sys.executable, "-c", code + "; " + probe], env={**env, **extra},
+                              capture_output=True, text=True, check=True, cwd=REPO).stdout.strip()
+    assert run("import mitsuface, numpy") == "1 [1]"
+    assert run("import numpy, mitsuface") == "1 [1]"
+    assert run("import numpy, mitsuface", OPENBLAS_NUM_THREADS="2").startswith("2 ")  # kept
