@@ -77,6 +77,17 @@ def _obs_jacobians(R, t, K, X, u):
     return r, Jc, P @ R
 
 
+def _scatter_sum(index: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
+    """(n, ...) float64 sums of the rows of ``values`` (N, ...) into bins ``index`` (N,):
+    ``np.add.at(np.zeros(...), index, values)`` by one ``np.bincount`` per component (the same
+    sums, each bin accumulated in input order from 0; many times faster than ``np.add.at``)."""
+    flat = np.asarray(values, np.float64).reshape(len(values), -1)
+    out = np.empty((n, flat.shape[1]))
+    for c in range(flat.shape[1]):
+        out[:, c] = np.bincount(index, weights=flat[:, c], minlength=n)
+    return out.reshape((n,) + np.shape(values)[1:])
+
+
 def _tracks(pairs, cams: dict, views: list, mesh, max_points: int, salt: int, merge: bool) -> tuple:
     """Points and observations of the pairs. Each correspondence is one point with two
     observations (view j at target_j, view k at target_k); with ``merge`` the correspondences of
@@ -192,21 +203,21 @@ def bundle_adjust(cams: dict, pairs, mesh, fixed=(), sigma_px: float = SIGMA_PX,
     for _ in range(iters):
         r, Jc, Jp, rm = res
         w = weights(r)
-        Hpp = wm * N[:, :, None] * N[:, None, :]
-        np.add.at(Hpp, opt, np.einsum("nki,nkj->nij", Jp, Jp) * w[:, None, None])
-        gp = wm * N * rm[:, None]
-        np.add.at(gp, opt, np.einsum("nki,nk->ni", Jp, r) * w[:, None])
+        pts = np.arange(n)   # each point's prior first, then its observations, as np.add.at sums
+        Hpp = _scatter_sum(np.concatenate([pts, opt]), np.concatenate(
+            [wm * N[:, :, None] * N[:, None, :], np.einsum("nki,nkj->nij", Jp, Jp) * w[:, None, None]]), n)
+        gp = _scatter_sum(np.concatenate([pts, opt]), np.concatenate(
+            [wm * N * rm[:, None], np.einsum("nki,nk->ni", Jp, r) * w[:, None]]), n)
         Hpp = Hpp + lam * np.eye(3) * np.trace(Hpp, axis1=1, axis2=2)[:, None, None] / 3
         Hinv = np.linalg.inv(Hpp)
         M = np.einsum("nki,nkj->nij", Jc, Jp) * w[:, None, None]          # (O, 6, 3) H_cp
         MH = M @ Hinv[opt]                                                 # (O, 6, 3)
-        blocks = np.zeros((V * V, 6, 6))
-        np.add.at(blocks, ovw * V + ovw, np.einsum("nki,nkj->nij", Jc, Jc) * w[:, None, None])
-        np.add.at(blocks, blk_index, -np.einsum("nij,nkj->nik", MH[o1], M[o2]))
+        blocks = _scatter_sum(np.concatenate([ovw * V + ovw, blk_index]), np.concatenate(
+            [np.einsum("nki,nkj->nij", Jc, Jc) * w[:, None, None],
+             -np.einsum("nij,nkj->nik", MH[o1], M[o2])]), V * V)
         Hcc = blocks.reshape(V, V, 6, 6).transpose(0, 2, 1, 3).reshape(V * 6, V * 6)
-        gcv = np.zeros((V, 6))
-        np.add.at(gcv, ovw, np.einsum("nki,nk->ni", Jc, r) * w[:, None]
-                  - np.einsum("nij,nj->ni", MH, gp[opt]))
+        gcv = _scatter_sum(ovw, np.einsum("nki,nk->ni", Jc, r) * w[:, None]
+                           - np.einsum("nij,nj->ni", MH, gp[opt]), V)
         gc = gcv.ravel()
         Hcc = Hcc + np.diag(np.tile(prior_w, V))
         gc = gc + (q * prior_w).ravel()
@@ -215,8 +226,8 @@ def bundle_adjust(cams: dict, pairs, mesh, fixed=(), sigma_px: float = SIGMA_PX,
         dc = np.zeros(V * 6)
         dc[keep] = np.linalg.solve(Hcc[np.ix_(keep, keep)], -gc[keep])
         d = dc.reshape(V, 6)
-        back = gp.copy()
-        np.add.at(back, opt, np.einsum("nji,nj->ni", M, d[ovw]))
+        back = _scatter_sum(np.concatenate([pts, opt]),
+                            np.concatenate([gp, np.einsum("nji,nj->ni", M, d[ovw])]), n)
         dX = -np.einsum("nij,nj->ni", Hinv, back)
         dR = _rot(d[:, :3])
         R1 = dR @ R

@@ -301,3 +301,20 @@ def test_bundle_cameras_icp_is_not_held_to_the_aligned_cameras_common_error():
     for v in YAWS:
         assert abs(_rot_err(half[v], truth[v]) - 0.5 * _rot_err(robust[v], truth[v])) < 0.05, v
         assert np.linalg.norm(half[v].center - 0.5 * (robust[v].center + icp[v].center)) < 1e-3, v
+
+
+def test_scatter_sum_is_np_add_at():
+    """_scatter_sum (one bincount per component) gives np.add.at's sums to the last bit, with a
+    prior row per bin first (as bundle_adjust accumulates the point blocks)."""
+    from mitsuface.xview_bundle import _scatter_sum
+    rng = np.random.default_rng(3)
+    for shape in [(4000, 6, 6), (4000, 3), (9,)]:
+        idx, val = rng.integers(0, 30, shape[0]), rng.normal(size=shape)
+        want = np.zeros((30,) + shape[1:])
+        np.add.at(want, idx, val)
+        assert np.array_equal(_scatter_sum(idx, val, 30), want)
+        init = rng.normal(size=(30,) + shape[1:])
+        want = init.copy()
+        np.add.at(want, idx, val)
+        got = _scatter_sum(np.concatenate([np.arange(30), idx]), np.concatenate([init, val]), 30)
+        assert np.array_equal(got, want)
