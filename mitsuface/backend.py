@@ -38,9 +38,10 @@ def limit_blas_threads() -> None:
     cores, and the (N, 3) @ (3, 3) products of every per-pixel camera transform are where it
     shows: 1M points 62–280 ms with the default threads against 10 ms with one, on the 2-core
     machine while Mitsuba renders; one bundle round of the refinement 66.5 → 43.6 s, the same
-    cameras to the last bit (README "Time"). Sets ``OPENBLAS_NUM_THREADS=1`` (read by every
-    OpenBLAS loaded later: numpy's, scipy's); when numpy is already loaded it also limits the
-    BLAS libraries loaded so far at run time with ``threadpoolctl``."""
+    cameras to the last bit (README "Time of the five-view preset, session 24"). Sets
+    ``OPENBLAS_NUM_THREADS=1`` (read by every OpenBLAS loaded later: numpy's, scipy's); when
+    numpy is already loaded it also limits the BLAS libraries loaded so far at run time with
+    ``threadpoolctl``."""
     import sys
     if "OPENBLAS_NUM_THREADS" in os.environ or "OMP_NUM_THREADS" in os.environ:
         return

@@ -328,6 +328,7 @@ def test_shipped_configs_parse_and_the_default_is_the_builtin():
     assert xv.sem_edges == "contour" and xv.views == ("front", "left45", "right45", "left90", "right90")
     assert weights_of(xv).xview == 0.01 and xv.outer == 2 and not xv.warp and xv.xview_bundle
     assert xv.xview_rebundle and xv.xview_regauge == "icp_average"
+    assert xv.xview_bundle_rounds == 4 and xv.xview_rebundle_rounds == 1
     # the alignment's start bundle is the same computation (a three-view refine run reuses it)
     from mitsuface.pipeline import ALIGN_BUNDLE
     assert all(getattr(xv, k) == v for k, v in ALIGN_BUNDLE.items())
@@ -421,6 +422,28 @@ def test_xview_bundle_rounds_reach_the_bundle_stage(run, tmp_path):
         assert len(info["rounds"]) == n and info["rounds"][0]["max_rotation_deg"] >= 0
         poses[n] = cams["left45"]
     assert float(np.abs(poses[1].t - poses[2].t).max()) > 0
+
+
+def test_xview_rebundle_rounds_set_the_later_outer_iterations_rounds(run, tmp_path, monkeypatch):
+    """[run] xview_rebundle_rounds: the start bundle settles with xview_bundle_rounds, the
+    re-bundle of outer iteration 1 with xview_rebundle_rounds (0: xview_bundle_rounds too). The
+    bundle itself is replaced by a recorder that keeps the cameras."""
+    import mitsuface.refine_run as rr
+    subj, out, _ = run
+    seen = []
+
+    def record(mesh, views, cams, photos, cfg, progress, k):
+        seen.append((k, cfg.xview_bundle_rounds))
+        return {v: cams[v] for v in views}, {"points": 0, "rounds": []}
+    monkeypatch.setattr(rr, "settle_cameras", record)
+    for rb, want in ((1, [(0, 3), (1, 1)]), (0, [(0, 3), (1, 3)])):
+        seen.clear()
+        cfg = RefineConfig(**{**TINY, "outer": 2, "front_first": False, "xview_bundle": True,
+                              "xview_bundle_rounds": 3, "xview_rebundle_rounds": rb},
+                           weights={"xview": 0.01})
+        refine_capture(subj, tmp_path / f"rb{rb}", cfg, progress=False, align_run=out / "align",
+                       stop_after="prepare_1")
+        assert seen == want
 
 
 def _bundle_stage(run, r, **overrides):
