@@ -189,9 +189,6 @@ class _SceneCache:
             self.items.pop(next(iter(self.items)))
         return hit
 
-    def clear(self):
-        self.items.clear()
-
 
 _GEOMETRY_SCENES = _SceneCache(2)
 _REFINE_RENDER_SCENES = _SceneCache(2)
@@ -212,7 +209,7 @@ def render_refine(mesh: Mesh, texture: np.ndarray, camera: Camera, spp: int = 8,
     once per mesh and image size and then only given the new texture and camera through its
     parameters (``head.emitter.radiance.data``, ``sensor.x_fov``,
     ``sensor.principal_point_offset_{x,y}``, ``sensor.to_world``): the same image as a freshly
-    loaded scene (tests/test_scene.py) without writing and parsing the mesh for every render."""
+    loaded scene (tests/test_render.py) without writing and parsing the mesh for every render."""
     mi = mitsuba()
     texture = _check_albedo(texture)
     key = (mesh_key(mesh), camera.width, camera.height)
