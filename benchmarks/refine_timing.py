@@ -1,7 +1,7 @@
 """Wall time and peak memory of one whole `mitsuface refine` (its own alignment included).
 
     .venv/bin/python benchmarks/refine_timing.py CAPTURE --config scenes/refine_xview.toml \\
-        --outer 3 --repeats 1 --out benchmarks/results/timing_five_view_outer3_s24.json
+        --outer 3 --repeats 2 --out runs/bench/timing.json
 
 Issue 6's budget: five views at 512 px, 3 outer iterations, ≤ 15 minutes and ≤ 6 GiB on the
 2-core machine. Each repeat runs ``mitsuface refine CAPTURE --out RUN --config C --outer N`` in a
