@@ -47,6 +47,7 @@ from pathlib import Path
 import numpy as np
 
 from mitsuface.camera import Camera
+from mitsuface.scene import RecentCache
 from mitsuface.types import Mesh
 
 #: Texels whose centre lies within this distance (texels) of a UV triangle are rasterized too
@@ -120,8 +121,7 @@ def uv_rasterize(mesh: Mesh, size: int, gutter: float = GUTTER_TEXELS):
 
 
 #: uv_raster_cached(): (uv hash, face_uv hash, size, gutter) → (face, bary), read-only arrays.
-_UV_RASTER_CACHE: dict = {}
-_UV_RASTER_CACHE_SIZE = 2
+_UV_RASTER_CACHE = RecentCache(2)
 
 
 def uv_raster_cached(mesh: Mesh, size: int, gutter: float = GUTTER_TEXELS):
@@ -134,15 +134,13 @@ def uv_raster_cached(mesh: Mesh, size: int, gutter: float = GUTTER_TEXELS):
     key = (hashlib.sha1(np.ascontiguousarray(mesh.uv).tobytes()).hexdigest(),
            hashlib.sha1(np.ascontiguousarray(mesh.face_uv).tobytes()).hexdigest(),
            int(size), float(gutter))
-    hit = _UV_RASTER_CACHE.pop(key, None)
-    if hit is None:
+
+    def build():
         hit = uv_rasterize(mesh, size, gutter)
         for a in hit:
             a.setflags(write=False)
-    _UV_RASTER_CACHE[key] = hit            # most recent last
-    while len(_UV_RASTER_CACHE) > _UV_RASTER_CACHE_SIZE:
-        _UV_RASTER_CACHE.pop(next(iter(_UV_RASTER_CACHE)))
-    return hit
+        return hit
+    return _UV_RASTER_CACHE.get(key, build)
 
 
 def _vertex_normals(mesh: Mesh) -> np.ndarray:

@@ -172,10 +172,12 @@ def mesh_key(mesh: Mesh) -> tuple:
     return h.hexdigest(), mitsuba().variant()
 
 
-class _SceneCache:
-    """A few loaded scenes, most recent last, keyed by :func:`mesh_key` (and whatever else the
-    caller adds): loading writes the mesh as a PLY and parses the XML (about 0.1 s for a 30k
-    vertex head, done tens of times per bundle round on one unchanged mesh)."""
+class RecentCache:
+    """The ``size`` most recently used values of an expensive computation, by key (most recent
+    last): :meth:`get` returns the cached value or builds, stores and returns it. Used for the
+    loaded scenes below (loading writes the mesh as a PLY and parses the XML, about 0.1 s for a
+    30k-vertex head, done tens of times per bundle round on one unchanged mesh) and for
+    :func:`mitsuface.project_photons.uv_raster_cached`."""
 
     def __init__(self, size: int = 2):
         self.size, self.items = size, {}
@@ -190,8 +192,8 @@ class _SceneCache:
         return hit
 
 
-_GEOMETRY_SCENES = _SceneCache(2)
-_REFINE_RENDER_SCENES = _SceneCache(2)
+_GEOMETRY_SCENES = RecentCache(2)
+_REFINE_RENDER_SCENES = RecentCache(2)
 
 
 def build_geometry_scene(mesh: Mesh):

@@ -219,6 +219,12 @@ def test_cached_refine_render_equals_a_freshly_loaded_scene():
         assert got.shape == want.shape and np.array_equal(got, want)
     assert not np.array_equal(render_refine(moved, checker(16, 2), c2, 4, 2),
                               render_refine(sphere, checker(16, 2), c2, 4, 2))
+    # and it is one scene: another camera and texture of the same mesh and size load nothing
+    from mitsuface import scene as sc
+    key = (sc.mesh_key(sphere), 40, 32)
+    loaded = sc._REFINE_RENDER_SCENES.items[key]
+    render_refine(sphere, checker(32, 4), c0, 4, 2)
+    assert sc._REFINE_RENDER_SCENES.items[key] is loaded
 
 
 def test_cached_geometry_scene_follows_the_mesh():
@@ -231,6 +237,9 @@ def test_cached_geometry_scene_follows_the_mesh():
     b = raycast(big, cam)
     assert b["mask"].sum() > 1.5 * a["mask"].sum()
     assert np.array_equal(raycast(mesh, cam)["mask"], a["mask"])
+    from mitsuface.scene import build_geometry_scene
+    assert build_geometry_scene(mesh) is build_geometry_scene(mesh)
+    assert build_geometry_scene(big) is not build_geometry_scene(mesh)
 
 
 def test_import_sets_single_threaded_blas_unless_the_user_chose():
