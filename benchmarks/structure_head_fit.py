@@ -25,6 +25,8 @@ Per seed, on a finished ``mitsuface align`` run (its ``bundle.json`` views and f
    scan-to-mesh error and the structure's own distance to the truth surface (through the
    front camera, and after a rigid ICP).
 
+``--self-check``: the fit on exact points of a known head (:func:`self_check`).
+
 Result (session 25, seeds 95, 100–109; README "Placing the head on the bundle's structure"):
 the cameras do not get reliably closer, and the structure is no better a scan than the fitted
 head (0.37–0.63 mm after ICP): not adopted. No timing.
@@ -142,9 +144,40 @@ def structure_error(Y, align: Path, truth: Path) -> dict:
             "p90_mm_after_icp": round(float(np.quantile(d2, 0.9)) * 1e3, 3)}
 
 
+def self_check() -> dict:
+    """The fit on exact points of a known head: 10 of the 40 targets changed (σ 0.1), the head
+    turned by ~1° and moved by ~4 mm, 60 000 surface samples of its front half. Returns the
+    fit's residual and its rotation, translation and weight errors."""
+    import trimesh
+    from scipy.spatial.transform import Rotation
+    from mitsuface.template import load_template
+    t = load_template("makehuman")
+    B = t.identity_basis.astype(np.float64)
+    sel = np.sort(np.argsort(-np.sqrt((B ** 2).sum(2).mean(1)))[:40])
+    rng = np.random.default_rng(1)
+    w0, wt = np.zeros(len(t.identity_names)), np.zeros(len(t.identity_names))
+    wt[sel[:10]] = rng.normal(0, 0.1, 10)
+    R0 = Rotation.from_rotvec(np.radians([0.8, -0.5, 0.3])).as_matrix()
+    t0 = np.array([0.002, -0.001, 0.003])
+    V = t.shape(identity=wt.astype(np.float32)).astype(np.float64)
+    P, _ = trimesh.sample.sample_surface(trimesh.Trimesh(V, t.mesh.faces, process=False), 60000, seed=0)
+    P = P[P[:, 2] > np.quantile(V[:, 2], 0.5)]
+    w, R, tt, log = fit(t, w0, 1.0, P @ R0.T + t0, 40, 0.02, "total")
+    return {"median_residual_mm": log[-1]["median_residual_mm"],
+            "rotation_error_deg": round(float(np.degrees(np.linalg.norm(Rotation.from_matrix(R @ R0.T).as_rotvec()))), 4),
+            "translation_error_mm": round(float(np.linalg.norm(tt - t0)) * 1e3, 3),
+            "weight_error": round(float(np.linalg.norm(w - wt)), 4), "weight_change_true": round(float(np.linalg.norm(wt)), 4)}
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
+    if "--self-check" in sys.argv[1:]:
+        import mitsuface  # noqa: F401
+        print(json.dumps(self_check()))
+        return
+    ap.add_argument("--self-check", action="store_true",
+                    help="only the fit on exact points of a known head (self_check); prints JSON")
     ap.add_argument("--seeds", required=True, help="e.g. 100-109 or 95,100")
     ap.add_argument("--align", required=True, help="alignment run path pattern with {seed}")
     ap.add_argument("--capture", required=True, help="synthetic capture path pattern with {seed} (capture/ and truth/)")
