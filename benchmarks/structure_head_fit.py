@@ -14,7 +14,7 @@ Per seed, on a finished ``mitsuface align`` run (its ``bundle.json`` views and f
    at the bundle's 1024 px), each pair's triangulated points (cached in ``WORK/seedNNNN/structure.npz``).
 2. The fit: the fitted head's ``--modes`` largest identity targets (metric scale included) plus a
    rigid placement (R, t), point-to-plane Gauss–Newton onto 30 000 of those points, the worst 10 %
-   of the closest-point matches dropped, ``--iters`` steps, residual σ 0.3 mm. ``--prior step``:
+   of the closest-point matches dropped, 12 steps, residual σ 0.3 mm. ``--prior step``:
    each step's weight change is damped by 1/σ_w² (Levenberg-style; the total change is free);
    ``--prior total``: a Gaussian prior of σ_w on the change from the aligned weights.
 3. Two camera sets: ``fitted`` (the cameras relative to the structure-fitted head, with that
@@ -28,8 +28,10 @@ Per seed, on a finished ``mitsuface align`` run (its ``bundle.json`` views and f
 ``--self-check``: the fit on exact points of a known head (:func:`self_check`).
 
 Result (session 25, seeds 95, 100–109; README "Placing the head on the bundle's structure"):
-the cameras do not get reliably closer, and the structure is no better a scan than the fitted
-head (0.37–0.63 mm after ICP): not adopted. No timing.
+the camera-centre medians at the front and left 45° fall, but two of eleven subjects' cameras end
+5.7–8.6 mm further off, and the structure-fitted head is worse than the aligned one on 6 of 11
+although the structure is closer to the truth than the aligned head on 10 of 11: not adopted.
+No timing.
 """
 import argparse
 import json
