@@ -36,7 +36,6 @@ No timing.
 import argparse
 import json
 import shutil
-import subprocess
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -118,11 +117,9 @@ def write_run(src: Path, dst: Path, identity: dict, cams: dict) -> None:
 
 
 def cameras(run: Path, truth: Path) -> dict:
-    p = subprocess.run([sys.executable, "-m", "mitsuface", "evaluate", "--run", str(run), "--truth",
-                        str(truth), "--json"], capture_output=True, text=True, cwd=ROOT)
-    if p.returncode:
-        raise SystemExit(f"structure_head_fit.py: evaluate {run}: {p.stderr.strip()}")
-    a = json.loads(p.stdout)["alignment"]
+    """Camera errors of an alignment run relative to its fitted head (``mitsuface evaluate --run``)."""
+    from mitsuface.evaluate import evaluate_run
+    a = evaluate_run(run, truth)
     keys = ("rotation_error_deg_head_aligned", "position_error_mm_head_aligned",
             "position_error_mm_scan_aligned")
     return {"views": {v: {k: a["views"][v][k] for k in keys} for v in VIEWS if v in a["views"]},
