@@ -76,7 +76,8 @@ class RefineConfig:
     flow: the offset between the photo's and the render's silhouettes along the photo's normal,
     :func:`~mitsuface.refine_geometry.contour_distance_flow`) or "gated" (f, less the samples
     it moves much further than the photo silhouette is,
-    :func:`~mitsuface.refine_geometry.contour_flow_gate`); xview_exclude:
+    :func:`~mitsuface.refine_geometry.contour_flow_gate`); sem_outer: the outer iterations k
+    (0-based) whose refinement has L_sem^k (empty = every one); xview_exclude:
     template region names whose faces L_xview does not sample in the refinement (the bundle
     adjustment still uses them; ``["ears"]`` measured on seeds 37, 43, 44: the ears of seed 43
     1.53 → 1.23 mm, still not below the landmark-fitted start, seed 37's ears and seed 44's
@@ -160,6 +161,7 @@ class RefineConfig:
     sem_exclude: tuple = ()
     sem_edges: str = "all"
     sem_flow: str = "full"
+    sem_outer: tuple = ()
     xview_exclude: tuple = ()
     stiff_regions: tuple = ()
     stiff_factor: float = 10.0
@@ -186,6 +188,7 @@ class RefineConfig:
         d = asdict(self)
         d["views"] = list(self.views)
         d["sem_exclude"] = list(self.sem_exclude)
+        d["sem_outer"] = list(self.sem_outer)
         d["xview_exclude"] = list(self.xview_exclude)
         d["stiff_regions"] = list(self.stiff_regions)
         d["xview_pairs"] = list(self.xview_pairs)
@@ -196,7 +199,7 @@ _TABLES = {
     "run": {"outer": int, "iters": int, "size": int, "spp": int, "texture_size": int,
             "views": list, "front": str, "seed": int, "template": str, "render_spp": int,
             "sem_band_px": float, "sem_exclude": list, "xview_exclude": list, "sem_edges": str,
-            "sem_flow": str,
+            "sem_flow": str, "sem_outer": list,
             "stiff_regions": list, "stiff_factor": float,
             "xview_pairs": list, "xview_pnp": bool, "xview_bundle": bool, "xview_rebundle": bool,
             "xview_regauge": str, "xview_bundle_size": int, "xview_bundle_rounds": int,
@@ -294,6 +297,9 @@ def _check_config(c: RefineConfig, path) -> None:
            or not all(v in c.views for v in x.split("->"))]
     if bad:
         raise InputError(f"{where}: xview_pairs must be \"src->dst\" pairs of views, got {bad}")
+    if not all(type(k) is int and 0 <= k < c.outer for k in c.sem_outer):
+        raise InputError(f"{where}: sem_outer must list outer iterations in 0..{c.outer - 1}, "
+                         f"got {list(c.sem_outer)}")
     if c.front not in c.views:
         raise InputError(f"{where}: front view '{c.front}' is not in views {list(c.views)}")
     from mitsuface.refine_geometry import SEM_EDGES, SEM_FLOWS
@@ -936,6 +942,8 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
                 img, seg = _small(photos[v], cam)
                 flow = np.load(prep / f"{v}_flow.npy") if (prep / f"{v}_flow.npy").is_file() else None
                 seg_r = None
+                if cfg.sem_outer and k not in cfg.sem_outer:  # [run] sem_outer: no L_sem^k here
+                    flow = None
                 if flow is not None:
                     import cv2
                     seg_k = cv2.imread(str(prep / f"{v}_seg_render.png"), cv2.IMREAD_UNCHANGED)
