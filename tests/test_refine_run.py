@@ -166,6 +166,7 @@ def test_stopped_run_resumes_from_the_last_finished_stage(run, tmp_path):
     ("[run]\nxview_size = 2048\nxview_pnp = true\n", ["bad.toml", "xview_size", "xview_pnp"]),
     ("[run]\nstiff_regions = [\"antlers\"]\n", ["stiff_regions", "antlers"]),
     ("[run]\nstiff_factor = 0.0\n", ["bad.toml", "stiff_factor", "> 0"]),
+    ("[run]\nouter = 2\nsem_outer = [2]\n", ["bad.toml", "sem_outer", "0..1"]),
 ])
 def test_bad_config_is_one_line_exit_2(tmp_path, text, words):
     cfg = tmp_path / "bad.toml"
@@ -443,6 +444,25 @@ def test_xview_rebundle_rounds_set_the_later_outer_iterations_rounds(run, tmp_pa
                            weights={"xview": 0.01})
         refine_capture(subj, tmp_path / f"rb{rb}", cfg, progress=False, align_run=out / "align",
                        stop_after="prepare_1")
+        assert seen == want
+
+
+def test_sem_outer_keeps_l_sem_to_the_listed_outer_iterations(run, tmp_path, monkeypatch):
+    """[run] sem_outer = [1]: the refinement of outer iteration 0 gets no flow (no L_sem), that
+    of iteration 1 gets one per view; empty (the default) gives every iteration its flows."""
+    import mitsuface.refine_geometry as rg
+    subj, out, _ = run
+    real, seen = rg.refine_views, []
+
+    def record(mesh, views, *a, **kw):
+        seen.append([v.flow is not None for v in views])
+        return real(mesh, views, *a, **kw)
+    monkeypatch.setattr(rg, "refine_views", record)
+    for so, want in (((1,), [[False, False], [True, True]]), ((), [[True, True], [True, True]])):
+        seen.clear()
+        cfg = RefineConfig(**{**TINY, "front_first": False, "sem_outer": so})
+        refine_capture(subj, tmp_path / f"so{len(so)}", cfg, progress=False,
+                       align_run=out / "align", stop_after="refine_1")
         assert seen == want
 
 
