@@ -190,7 +190,7 @@ def cmd_align(args) -> int:
     s = align_capture(args.capture, args.out, template=args.template, iters=args.iters,
                       refine=args.refine, dense=not args.no_dense, max_size=args.max_size,
                       bundle=not args.no_bundle, profile_gate_deg=args.profile_gate,
-                      profile_regauge=args.profile_regauge == "on")
+                      profile_regauge=args.profile_regauge == "on", head_fit=not args.no_head_fit)
     print(f"aligned {len(s['views'])} view(s) ({', '.join(s['views'])}) into {args.out}")
     b = s.get("bundle") or {}
     if "skipped" in b:
@@ -383,6 +383,9 @@ def build_parser() -> argparse.ArgumentParser:
     al.add_argument("--no-bundle", action="store_true",
                     help="keep the landmark poses: skip the cross-view bundle adjustment of the "
                          "front and +-45 deg cameras at the end (README: alignment)")
+    al.add_argument("--no-head-fit", action="store_true",
+                    help="skip moving the head onto the bundle's triangulated structure after the "
+                         "bundle adjustment (head.ply; README: 'The head fitted to the bundle's structure')")
     from mitsuface.pipeline import PROFILE_GATE_DEG
     al.add_argument("--profile-gate", type=float, default=PROFILE_GATE_DEG, metavar="DEG",
                     help="a profile view joins the bundle adjustment when its camera is within "

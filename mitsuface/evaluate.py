@@ -840,7 +840,9 @@ def evaluate_run(run_dir, truth_dir) -> dict:
     camera relative to the head it was fitted with; ``head_gauge`` reports that map. The same
     with that map refined to the scan-to-mesh frame (:func:`mesh_gauge` ``"scan"``) under
     ``*_scan_aligned``, and under ``"common_rotation"`` (:func:`common_rotation`, both frames)
-    how much of the rotation errors is one turn shared by all views.
+    how much of the rotation errors is one turn shared by all views. The head is ``RUN/head.ply``
+    where the run has one (:func:`head_gauge`); the errors relative to the identity-fitted head
+    are then also given under ``"identity_head"``.
 
     A run whose cameras ``mitsuface align`` bundle-adjusted (``RUN/poses_landmarks/``) also gets
     the errors of the landmark poses before the bundle under ``"before_bundle"``, and one whose
@@ -916,6 +918,13 @@ def evaluate_run(run_dir, truth_dir) -> dict:
             [k + "_scan_aligned" for k in keys] if "scan" in gauge else [])
     med = {k: float(np.median([r[k] for r in out.values()])) for k in keys}
     res = {"views": out, "median": med}
+    if gauge is not None and gauge.get("head") == "head.ply":
+        # the same cameras relative to the identity-fitted head the alignment started from
+        gi = head_gauge(run_dir, truth_dir, head="identity")
+        if gi is not None:
+            iv = {v: pose_record(est, tc, gi) for v, (est, tc) in pairs.items()}
+            res["identity_head"] = {"views": iv, "median": {
+                k: float(np.median([r[k] for r in iv.values()])) for k in keys}}
     # the landmark poses the bundle adjustment of mitsuface align started from, and its
     # front/±45° bundle before the profiles joined (pipeline.bundle_aligned)
     for folder, key in (("poses_landmarks", "before_bundle"), ("poses_three_view", "three_view_bundle")):
@@ -933,7 +942,7 @@ def evaluate_run(run_dir, truth_dir) -> dict:
 
 
 def _gauge_summary(gauge) -> dict:
-    out = {k: gauge[k] for k in ("rotation_deg", "translation_mm", "n_vertices")}
+    out = {k: gauge[k] for k in ("rotation_deg", "translation_mm", "n_vertices", "head") if k in gauge}
     if "scan" in gauge:
         out["scan"] = {k: gauge["scan"][k] for k in ("rotation_deg", "translation_mm", "from_umeyama_deg")}
     return out
@@ -988,18 +997,21 @@ def gauge_camera(camera, R, t):
     return Camera(camera.K, camera.width, camera.height, R2, camera.t - R2 @ np.asarray(t))
 
 
-def head_gauge(run_dir, truth_dir, radius: float = CROP_RADIUS) -> dict | None:
-    """Rigid map (no scale) from the run's fitted head to the truth head, over the face crop.
+def head_gauge(run_dir, truth_dir, radius: float = CROP_RADIUS, head: str = "auto") -> dict | None:
+    """Rigid map (no scale) from the run's head to the truth head, over the face crop.
 
-    A camera pose is only defined relative to a head; the fitted head (template + identity
-    weights of ``RUN/identity.json``) and the truth head are different shapes whose frames need
-    not coincide (the template's origin sits at its own neck/skull, not the subject's). With the
-    same topology (synthetic subjects of the same template) the least-squares rigid transform
-    (Umeyama, no scale) of the fitted face-crop vertices (truth vertices within ``radius`` m of
-    the truth nose tip, the most +z vertex) onto the truth ones fixes that gauge once per capture,
-    from the geometry alone (no camera enters it). Returns ``{"R": (3, 3), "t": (3,) m,
-    "rotation_deg", "translation_mm", "n_vertices", "scan"}`` (``"scan"``: the scan-to-mesh
-    frame, :func:`mesh_gauge`) or None (no identity.json / truth mesh, or another topology).
+    A camera pose is only defined relative to a head; the run's head and the truth head are
+    different shapes whose frames need not coincide (the template's origin sits at its own
+    neck/skull, not the subject's). With the same topology (synthetic subjects of the same
+    template) the least-squares rigid transform (Umeyama, no scale) of the head's face-crop
+    vertices (truth vertices within ``radius`` m of the truth nose tip, the most +z vertex) onto
+    the truth ones fixes that gauge once per capture, from the geometry alone (no camera enters
+    it). The run's head: ``RUN/head.ply`` (the identity-fitted head moved onto the bundle's
+    structure, :mod:`mitsuface.structure_fit`) where the run has one and ``head`` is "auto",
+    else (or with ``head`` = "identity") the template + identity weights of ``RUN/identity.json``.
+    Returns ``{"R": (3, 3), "t": (3,) m, "rotation_deg", "translation_mm", "n_vertices", "scan",
+    "head"}`` (``"scan"``: the scan-to-mesh frame, :func:`mesh_gauge`; ``"head"``: "head.ply" or
+    "identity") or None (no identity.json / truth mesh, or another topology).
     """
     run_dir, truth_dir = Path(run_dir), Path(truth_dir)
     mesh_file = truth_dir / "mesh.ply"
@@ -1010,11 +1022,19 @@ def head_gauge(run_dir, truth_dir, radius: float = CROP_RADIUS) -> dict | None:
         name = json.loads(summ.read_text()).get("template", "makehuman") if summ.is_file() else "makehuman"
         from mitsuface.project_photons import fitted_head
         from mitsuface.template import load_template
-        head = fitted_head(run_dir, load_template(name))
-        fit = np.asarray(head.vertices, np.float64)
+        head_mesh = fitted_head(run_dir, load_template(name))
+        used = "identity"
+        if head == "auto" and (run_dir / "head.ply").is_file():
+            m = load_mesh_file(run_dir / "head.ply")
+            if m.vertices.shape == head_mesh.vertices.shape:
+                head_mesh, used = m, "head.ply"
+        fit = np.asarray(head_mesh.vertices, np.float64)
     except (OSError, ValueError, KeyError):
         return None
-    return mesh_gauge(fit, load_mesh_file(mesh_file).vertices, radius, faces=head.faces)
+    g = mesh_gauge(fit, load_mesh_file(mesh_file).vertices, radius, faces=head_mesh.faces)
+    if g is not None:
+        g["head"] = used
+    return g
 
 
 def mesh_gauge(vertices, truth_vertices, radius: float = CROP_RADIUS, faces=None) -> dict | None:

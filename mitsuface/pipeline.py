@@ -656,7 +656,7 @@ def _align_dense(seg, t, w, views, rounds):
 def align_capture(capture, out, template="makehuman", iters=0, refine="none", progress=True,
                   dense=True, max_size: int | None = MAX_PHOTO_SIZE, bundle: bool = True,
                   profile_gate_deg: float | None = PROFILE_GATE_DEG,
-                  profile_regauge: bool = PROFILE_REGAUGE) -> dict:
+                  profile_regauge: bool = PROFILE_REGAUGE, head_fit: bool = True) -> dict:
     """§4.1 rigid alignment of every photo of a capture, then SH lighting over all views.
 
     Per view: MediaPipe landmarks and :func:`~mitsuface.align_rigid.initial_pose` (PnP on the
@@ -693,7 +693,11 @@ def align_capture(capture, out, template="makehuman", iters=0, refine="none", pr
     (:data:`PROFILE_GATE_DEG`; ``profile_regauge``: keeping the first bundle's front/±45° and
     carrying the profiles onto them, :data:`PROFILE_REGAUGE`; ``poses_landmarks/`` keeps the
     poses before it, ``bundle.json``
-    its log; ``summary.json`` ``"bundle"`` says what it did or why it was skipped). Photos larger than
+    its log; ``summary.json`` ``"bundle"`` says what it did or why it was skipped). After a
+    bundle, with ``head_fit`` (default), :func:`mitsuface.structure_fit.fit_head_to_structure`
+    moves the fitted head onto the bundle's triangulated structure, cameras unchanged
+    (``head.ply`` / ``head.obj``, ``head_fit.json``; the camera errors of ``mitsuface evaluate``
+    are relative to that head; the later stages still start from the identity-fitted head). Photos larger than
     ``max_size`` px (longer side; None or 0: any size) are aligned from the downscaled copy
     :func:`downscale_capture` writes to ``out/capture/``; every later stage (``surrogate``,
     ``refine``) reads the photo named in ``poses/<view>.info.json``, that copy.
@@ -881,6 +885,13 @@ def align_capture(capture, out, template="makehuman", iters=0, refine="none", pr
                              profile_regauge=profile_regauge)
               if bundle else {"skipped": "off"})
     step("bundle")
+    # 6. The head moved onto the bundle's structure (§3 displacements D), the cameras kept.
+    if head_fit and "skipped" not in bundle:
+        from mitsuface.structure_fit import fit_head_to_structure
+        head_info = fit_head_to_structure(out, capture, t, progress)
+    else:
+        head_info = {"skipped": "off" if not head_fit else "no bundle"}
+    step("head_fit")
 
     if not (out / "lighting.json").is_file():
         light_views = []
@@ -916,6 +927,8 @@ def align_capture(capture, out, template="makehuman", iters=0, refine="none", pr
                "bundle": bundle if "skipped" in bundle else {
                    "views": bundle["bundled_views"], "change_from_landmarks": bundle["change_from_landmarks"],
                    "profile_gate": bundle.get("profile_gate")},
+               "head_fit": head_info if "skipped" in head_info else {
+                   "points": head_info["points"], "moved_mm": head_info["moved_mm"]},
                "seconds": round(time.time() - t0, 2), "step_seconds": steps}
     _write_json_atomic(out / "summary.json", summary)
     return summary

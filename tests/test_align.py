@@ -98,7 +98,7 @@ def test_align_cli_writes_the_run(capture):
     assert summ["views"] == ["front", "left45"]
     # the steps' seconds add up to (at most) the run's
     assert set(summ["step_seconds"]) == {"landmarks", "head_and_poses", "views", "metric_scale",
-                                         "bundle", "lighting"}
+                                         "bundle", "head_fit", "lighting"}
     assert 0 < sum(summ["step_seconds"].values()) <= summ["seconds"] + 0.05
     # A finished run is never overwritten.
     again = subprocess.run([sys.executable, "-m", "mitsuface", "align", str(subj), "--out", str(run)],

@@ -1,0 +1,200 @@
+"""The aligned head fitted to the photos' own surface (paper §3: "fit the template … plus
+displacements D"), after the cameras are bundle-adjusted.
+
+`mitsuface align` fits the template's identity N to landmarks and region outlines and then
+bundle-adjusts the cameras on the cross-view flow (:mod:`mitsuface.xview_bundle`). The bundle's
+correspondences, triangulated with its final cameras, are a multi-view reconstruction of the
+visible face (the *structure* Y, (P, 3) m in the head frame); the identity-fitted head is a
+different shape, and a camera pose relative to a head is only as right as that head: on the
+synthetic subjects most of the alignment's camera-centre error is one turn of the identity head
+against the truth that all views share (README "Where the remaining camera error lies").
+
+This stage keeps the cameras and moves the head onto Y: per-vertex displacements D (V, 3) m
+minimise
+
+    E(D) = 1/M Σ_i (n_i · (Σ_j b_ij (X_j + D_j) − y_i))²  +  λ ‖L D‖²  +  λ ε ‖D‖²
+
+(y_i the structure points, M of them after the worst ``trim`` fraction of closest-point matches
+is dropped; b_ij, n_i the barycentrics and face normal of y_i's closest point on the current
+surface X + D; L the uniform graph Laplacian of the mesh, so D is smooth and the far parts of the
+head follow the face), re-matched and solved again ``iters`` times (a sparse linear solve each).
+Parts the photos cannot see (the mouth interior: teeth, tongue; the eyeballs) then take the
+Gaussian-weighted D of the nearby skin (:func:`carry_inner`), so they move with the face
+instead of staying behind. Nothing else changes: the cameras, the identity weights and the
+lighting are those of the alignment; ``RUN/head.ply`` is the displaced head and
+``RUN/head_fit.json`` its log (``head.obj`` with the template's UVs, ``head_displacement.npy`` D) (the evaluation measures the cameras relative to that head when
+the run has one, :func:`mitsuface.evaluate.head_gauge`).
+
+Measured: README "The head fitted to the bundle's structure".
+"""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+#: λ, ε, re-matching iterations, trimmed fraction and the structure points used (a fixed random
+#: subset): chosen on the development seed 95 (λ 1 / 0.01 / 1e-4 / 1e-6: camera centre in the
+#: scan frame front 8.8 / 5.8 / 4.7 / 5.2 mm).
+LAMBDA, EPS, ITERS, TRIM, POINTS = 1e-4, 1e-4, 12, 0.1, 40000
+#: Template regions no photo sees the surface of, and the Gaussian σ (m) over the skin D they take.
+INNER_REGIONS, INNER_SIGMA = ("mouth_interior", "eye_left", "eye_right"), 0.010
+
+
+def uniform_laplacian(faces: np.ndarray, n: int):
+    """(n, n) sparse I − A/deg of the mesh's edge graph (isolated vertices: zero rows)."""
+    import scipy.sparse as sp
+    f = np.asarray(faces, np.int64)
+    e = np.unique(np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), 1), axis=0)
+    a = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), (n, n))
+    a = (a + a.T).tocsr()
+    a.data[:] = 1.0
+    deg = np.asarray(a.sum(1)).ravel()
+    lap = sp.eye(n, format="csr") - sp.diags(1.0 / np.maximum(deg, 1)) @ a
+    return sp.diags((deg > 0).astype(float)) @ lap
+
+
+def barycentrics(p: np.ndarray, tri: np.ndarray) -> np.ndarray:
+    """(N, 3) barycentric coordinates of points p (N, 3) in triangles tri (N, 3, 3)."""
+    a = tri[:, 0]
+    v0, v1, v2 = tri[:, 1] - a, tri[:, 2] - a, p - a
+    d00, d01, d11 = (v0 * v0).sum(1), (v0 * v1).sum(1), (v1 * v1).sum(1)
+    d20, d21 = (v2 * v0).sum(1), (v2 * v1).sum(1)
+    den = d00 * d11 - d01 ** 2
+    den = np.where(np.abs(den) > 1e-30, den, 1e-30)
+    v = (d11 * d20 - d01 * d21) / den
+    w = (d00 * d21 - d01 * d20) / den
+    return np.stack([1.0 - v - w, v, w], 1)
+
+
+def fit_displacements(vertices, faces, points, lam: float = LAMBDA, eps: float = EPS,
+                      iters: int = ITERS, trim: float = TRIM, max_points: int = POINTS,
+                      seed: int = 0) -> tuple:
+    """D (V, 3) m minimising E(D) of the module docstring for the mesh (vertices (V, 3) m, faces
+    (F, 3)) and the structure ``points`` (P, 3) m (non-finite rows dropped; at most
+    ``max_points``, a fixed random subset). Returns ``(D, log)``: log per iteration the median
+    and 90th-percentile point-to-surface distance (mm) before that iteration's solve."""
+    import scipy.sparse as sp
+    from scipy.sparse.linalg import spsolve
+    from mitsuface.evaluate import SurfaceIndex
+    X0 = np.asarray(vertices, np.float64)
+    F = np.asarray(faces, np.int64)
+    Y = np.asarray(points, np.float64)
+    Y = Y[np.all(np.isfinite(Y), 1)]
+    if len(Y) < 100:
+        raise ValueError(f"fit_displacements(): {len(Y)} finite structure points (need >= 100)")
+    if len(Y) > max_points:
+        Y = Y[np.random.default_rng(seed).choice(len(Y), max_points, replace=False)]
+    n = len(X0)
+    L3 = sp.kron(uniform_laplacian(F, n), sp.eye(3)).tocsr()
+    reg = (L3.T @ L3) * lam + sp.eye(3 * n) * (eps * lam)
+    D = np.zeros_like(X0)
+    log = []
+    for _ in range(int(iters)):
+        X = X0 + D
+        index = SurfaceIndex(X, F)
+        p, d, fi = index.closest(Y)
+        log.append({"median_mm": round(float(np.median(d)) * 1e3, 4),
+                    "p90_mm": round(float(np.quantile(d, 0.9)) * 1e3, 4)})
+        keep = d <= np.quantile(d, 1.0 - trim) if trim > 0 else np.ones(len(d), bool)
+        y, p, fk = Y[keep], p[keep], fi[keep]
+        nrm, b = index.face_normals[fk], barycentrics(p, X[F[fk]])
+        m = len(y)
+        cols = (3 * F[fk][:, :, None] + np.arange(3)).reshape(m, 9)
+        vals = (b[:, :, None] * nrm[:, None, :]).reshape(m, 9)
+        A = sp.csr_matrix((vals.ravel(), (np.repeat(np.arange(m), 9), cols.ravel())), (m, 3 * n))
+        rhs = (nrm * (y - np.einsum("mk,mkj->mj", b, X0[F[fk]]))).sum(1)
+        D = spsolve(((A.T @ A) / m + reg).tocsc(), (A.T @ rhs) / m).reshape(n, 3)
+    return D, log
+
+
+def carry_inner(vertices, D, inner: np.ndarray, sigma: float = INNER_SIGMA, k: int = 64) -> np.ndarray:
+    """D with the rows of the ``inner`` (V,) bool vertices replaced by the Gaussian-weighted
+    (σ ``sigma`` m, ``k`` nearest) mean D of the other vertices, by rest position."""
+    from scipy.spatial import cKDTree
+    X = np.asarray(vertices, np.float64)
+    inner = np.asarray(inner, bool)
+    out = np.array(D, np.float64)
+    if not inner.any() or inner.all():
+        return out
+    outer = np.nonzero(~inner)[0]
+    dist, idx = cKDTree(X[outer]).query(X[inner], min(k, len(outer)))
+    dist, idx = dist.reshape(inner.sum(), -1), idx.reshape(inner.sum(), -1)
+    w = np.exp(-0.5 * (dist / sigma) ** 2)
+    w = np.where(w.sum(1, keepdims=True) > 1e-300, w, (dist == dist[:, :1]).astype(float))
+    w /= w.sum(1, keepdims=True)
+    out[inner] = np.einsum("nk,nkj->nj", w, out[outer][idx])
+    return out
+
+
+def inner_vertices(t, faces=None) -> np.ndarray:
+    """(V,) bool: vertices of the template's :data:`INNER_REGIONS` faces."""
+    F = np.asarray(t.mesh.faces if faces is None else faces)
+    ids = [t.region_names.index(r) for r in INNER_REGIONS if r in t.region_names]
+    mask = np.zeros(len(t.mesh.vertices), bool)
+    mask[F[np.isin(np.asarray(t.region), ids)].ravel()] = True
+    return mask
+
+
+def bundle_structure(run: Path, capture: Path, t, mesh) -> np.ndarray:
+    """Y (P, 3) m: the L_xview pairs of the alignment bundle's views, with its final cameras, on
+    ``mesh`` (the fitted head), triangulated (:func:`mitsuface.refine_run._xview_pairs` at the
+    bundle's size, :data:`mitsuface.pipeline.ALIGN_BUNDLE`)."""
+    from dataclasses import replace
+    from mitsuface.camera import Camera
+    from mitsuface.pipeline import ALIGN_BUNDLE
+    from mitsuface.refine_run import RefineConfig, _flow_views, _load_photos, _xview_pairs
+    run = Path(run)
+    views = json.loads((run / "bundle.json").read_text())["bundled_views"]
+    cams = {v: Camera.from_json((run / "poses" / f"{v}.json").read_text()) for v in views}
+    photos = _load_photos(run, Path(capture), views)
+    cfg = replace(RefineConfig(), views=list(views), front=views[0] if "front" not in views
+                  else "front", **ALIGN_BUNDLE)
+    small, bcfg = _flow_views(views, cams, photos, cfg, cfg.xview_bundle_size)
+    pairs, _ = _xview_pairs(mesh, views, small, bcfg, False, 0)
+    return np.concatenate([p.points for p in pairs]) if pairs else np.zeros((0, 3))
+
+
+def fit_head_to_structure(run, capture, t, progress: bool = False) -> dict:
+    """``RUN/head.ply`` (the fitted head + D, :func:`fit_displacements`, inner parts carried) and
+    ``RUN/head_fit.json``, for a bundled alignment run (``bundle.json`` with ``bundled_views``);
+    kept when ``head_fit.json`` exists (resumable). Returns the log (``{"skipped": why}`` when the
+    run has no bundle)."""
+    from mitsuface.pipeline import _write_json_atomic
+    from mitsuface.project_photons import fitted_head
+    import os
+    import tempfile
+    from mitsuface.synth import write_mesh_files
+    run = Path(run)
+    logf = run / "head_fit.json"
+    if logf.is_file():
+        return json.loads(logf.read_text())
+    b = run / "bundle.json"
+    if not b.is_file() or "bundled_views" not in json.loads(b.read_text()):
+        return {"skipped": "no bundle"}
+    t0 = time.time()
+    head = fitted_head(run, t)
+    Y = bundle_structure(run, capture, t, head)
+    if np.isfinite(Y).all(1).sum() < 100:
+        return {"skipped": f"{len(Y)} structure points"}
+    t1 = time.time()
+    D, log = fit_displacements(head.vertices, head.faces, Y)
+    D = carry_inner(head.vertices, D, inner_vertices(t, head.faces))
+    moved = np.linalg.norm(D, axis=1) * 1e3
+    with tempfile.TemporaryDirectory(dir=run) as tmp:   # head.ply / head.obj, atomically
+        write_mesh_files(head.with_vertices((head.vertices + D).astype(np.float32)), Path(tmp), "head")
+        np.save(Path(tmp) / "head_displacement.npy", D.astype(np.float32))
+        for name in ("head.ply", "head.obj", "head_displacement.npy"):
+            os.replace(Path(tmp) / name, run / name)
+    info = {"points": int(np.isfinite(Y).all(1).sum()), "iterations": log,
+            "settings": {"lambda": LAMBDA, "eps": EPS, "iters": ITERS, "trim": TRIM,
+                         "max_points": POINTS, "inner_regions": list(INNER_REGIONS),
+                         "inner_sigma_m": INNER_SIGMA},
+            "moved_mm": {"median": round(float(np.median(moved)), 3),
+                         "p95": round(float(np.quantile(moved, 0.95)), 3),
+                         "max": round(float(moved.max()), 3)},
+            "seconds": {"structure": round(t1 - t0, 1), "fit": round(time.time() - t1, 1)}}
+    _write_json_atomic(logf, info)
+    return info
