@@ -136,13 +136,16 @@ def run_variant(capture: Path, run: Path, cfg: Path, align_run: Path | None) -> 
     rec = {"process_wall_s": round(wall, 1), "seconds_total": log["seconds_total"],
            "stage_seconds": log["stage_seconds"], "s_per_iter_median": log["s_per_iter_median"],
            "peak_rss_mib": log["peak_rss_mib"], "validity": log["validity"],
-           "before": geometry(run / "start" / "mesh.ply", truth),
+           # the landmark-fitted template (start/landmark_fitted.ply where [run] start moved v⁰)
+           "before": geometry(run / "start" / ("landmark_fitted.ply" if (run / "start" / "landmark_fitted.ply").is_file() else "mesh.ply"), truth),
            "outer": [{"views": o["views"], "L_photo_first_last": [o["losses"]["L_photo"][0],
                                                                   o["losses"]["L_photo"][-1]]
                       if o["losses"].get("L_photo") else None,
                       "s_per_iter_median": o["s_per_iter_median"], "validity": o["validity"],
                       "geometry": geometry(run / o["mesh"], truth)} for o in log["outer"]]}
     rec["after"] = rec["outer"][-1]["geometry"]
+    if (run / "start" / "landmark_fitted.ply").is_file():
+        rec["start_mesh"] = geometry(run / "start" / "mesh.ply", truth)   # v⁰ itself
     rec["reduction"] = round(1 - rec["after"]["median_mm"] / rec["before"]["median_mm"], 4)
     lf = landmark_fitted_start(align_run if align_run is not None else run / "align", run, truth)
     if lf is not None:

@@ -86,6 +86,10 @@ class RefineConfig:
     L_laplace (a stiffer displacement there: it may still move and turn, not bend;
     :func:`stiff_weight`; ``["ears"]`` × 10 measured on seeds 62 / 65: ears 1.01 → 1.06, 0.81 →
     0.88 mm, ``benchmarks/results/refine_stiff_ears.json``; off in every shipped config);
+    start: v⁰, "identity" (the template with the alignment's identity weights, the landmark-fitted
+    head) or "structure" (the alignment's ``head.ply``, that head moved onto its bundle's
+    triangulated structure, :mod:`mitsuface.structure_fit`; ``start/landmark_fitted.ply`` keeps
+    the identity head);
     front_first: outer iteration 0 with the front view only (§4.4; False = all views from the
     start); resolve_intersections: after every refine_k, move the internal parts (eyeballs,
     teeth, tongue, mouth bag) rigidly with the skin around them until v^{k+1} has no
@@ -179,6 +183,7 @@ class RefineConfig:
     front_first: bool = True
     resolve_intersections: bool = True
     regularize_to: str = "outer"
+    start: str = "identity"
     weights: dict = field(default_factory=dict)
     warp: bool = True
     sem: bool = True
@@ -206,7 +211,7 @@ _TABLES = {
             "xview_rebundle_rounds": int, "xview_size": int,
             "xview_relight": bool,
             "xview_flow": str, "front_first": bool,
-            "resolve_intersections": bool, "regularize_to": str},
+            "resolve_intersections": bool, "regularize_to": str, "start": str},
     "align": {"realign_iters": int, "dense_align": bool},
     "ablation": {"warp": bool, "sem": bool, "front_only": bool},
 }
@@ -318,6 +323,8 @@ def _check_config(c: RefineConfig, path) -> None:
     if c.xview_flow not in FLOW_SETTINGS:
         raise InputError(f"{where}: xview_flow must be one of {', '.join(FLOW_SETTINGS)}, "
                          f"got {c.xview_flow!r}")
+    if c.start not in ("identity", "structure"):
+        raise InputError(f"{where}: start must be \"identity\" or \"structure\", got {c.start!r}")
     if c.regularize_to not in ("outer", "start"):
         raise InputError(f"{where}: regularize_to must be \"outer\" or \"start\", got {c.regularize_to!r}")
 
@@ -849,6 +856,18 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
         part = run.partial("start")
         from mitsuface.project_photons import fitted_head
         mesh0 = fitted_head(align_dir, t)
+        if cfg.start == "structure":  # [run] start: the alignment's head.ply (structure_fit)
+            from mitsuface.evaluate import load_mesh_file
+            hp = align_dir / "head.ply"
+            if not hp.is_file():
+                raise InputError(f"'{hp}': [run] start = \"structure\" needs the head.ply that "
+                                 f"mitsuface align writes after its bundle (photos of >= 1024 px)")
+            hv = load_mesh_file(hp).vertices
+            if hv.shape != mesh0.vertices.shape:
+                raise InputError(f"'{hp}': {hv.shape[0]} vertices, the template has {mesh0.vertices.shape[0]}")
+            from mitsuface.synth import write_mesh_files
+            write_mesh_files(mesh0, part, "landmark_fitted")
+            mesh0 = mesh0.with_vertices(np.asarray(hv, np.float32))
         _mesh_files(mesh0, part)
         np.save(part / "self_intersecting_pairs.npy", self_intersecting_pairs(mesh0))
         run.finish("start", time.perf_counter() - t0)

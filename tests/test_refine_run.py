@@ -167,6 +167,7 @@ def test_stopped_run_resumes_from_the_last_finished_stage(run, tmp_path):
     ("[run]\nstiff_regions = [\"antlers\"]\n", ["stiff_regions", "antlers"]),
     ("[run]\nstiff_factor = 0.0\n", ["bad.toml", "stiff_factor", "> 0"]),
     ("[run]\nouter = 2\nsem_outer = [2]\n", ["bad.toml", "sem_outer", "0..1"]),
+    ("[run]\nstart = \"scan\"\n", ["bad.toml", "start", "structure"]),
 ])
 def test_bad_config_is_one_line_exit_2(tmp_path, text, words):
     cfg = tmp_path / "bad.toml"
@@ -464,6 +465,30 @@ def test_sem_outer_keeps_l_sem_to_the_listed_outer_iterations(run, tmp_path, mon
         refine_capture(subj, tmp_path / f"so{len(so)}", cfg, progress=False,
                        align_run=out / "align", stop_after="refine_1")
         assert seen == want
+
+
+def test_start_structure_begins_from_the_alignments_head_ply(run, tmp_path):
+    """[run] start = "structure": v⁰ is the alignment's head.ply (here the identity head moved
+    1 mm), start/landmark_fitted.ply the identity head; without head.ply a one-line InputError."""
+    import shutil
+    from mitsuface.errors import InputError
+    from mitsuface.evaluate import load_mesh_file
+    from mitsuface.project_photons import fitted_head
+    from mitsuface.synth import write_mesh_files
+    from mitsuface.template import load_template
+    subj, out, _ = run
+    al = tmp_path / "align"
+    shutil.copytree(out / "align", al)
+    ident = fitted_head(al, load_template("makehuman"))
+    moved = ident.vertices + np.float32([0.0, 0.0, 0.001])
+    cfg = RefineConfig(**{**TINY, "start": "structure"})
+    with pytest.raises(InputError, match="head.ply"):
+        refine_capture(subj, tmp_path / "r0", cfg, progress=False, align_run=al, stop_after="start")
+    write_mesh_files(ident.with_vertices(moved), al, "head")
+    refine_capture(subj, tmp_path / "r1", cfg, progress=False, align_run=al, stop_after="start")
+    assert np.allclose(np.load(tmp_path / "r1" / "start" / "vertices.npy"), moved, atol=1e-7)
+    assert np.allclose(load_mesh_file(tmp_path / "r1" / "start" / "landmark_fitted.ply").vertices,
+                       ident.vertices, atol=1e-7)
 
 
 def _bundle_stage(run, r, **overrides):
