@@ -71,13 +71,14 @@ def barycentrics(p: np.ndarray, tri: np.ndarray) -> np.ndarray:
 
 def fit_displacements(vertices, faces, points, lam: float = LAMBDA, eps: float = EPS,
                       iters: int = ITERS, trim: float = TRIM, max_points: int = POINTS,
-                      seed: int = 0) -> tuple:
+                      seed: int = 0, progress: bool = False) -> tuple:
     """D (V, 3) m minimising E(D) of the module docstring for the mesh (vertices (V, 3) m, faces
     (F, 3)) and the structure ``points`` (P, 3) m (non-finite rows dropped; at most
-    ``max_points``, a fixed random subset). Returns ``(D, log)``: log per iteration the median
+    ``max_points``, a fixed random subset; ``progress``: a bar over the iterations). Returns ``(D, log)``: log per iteration the median
     and 90th-percentile point-to-surface distance (mm) before that iteration's solve."""
     import scipy.sparse as sp
     from scipy.sparse.linalg import spsolve
+    from tqdm import tqdm
     from mitsuface.evaluate import SurfaceIndex
     X0 = np.asarray(vertices, np.float64)
     F = np.asarray(faces, np.int64)
@@ -92,7 +93,8 @@ def fit_displacements(vertices, faces, points, lam: float = LAMBDA, eps: float =
     reg = (L3.T @ L3) * lam + sp.eye(3 * n) * (eps * lam)
     D = np.zeros_like(X0)
     log = []
-    for _ in range(int(iters)):
+    for _ in tqdm(range(int(iters)), desc="head onto structure", unit="iter", leave=False,
+                  disable=not progress):
         X = X0 + D
         index = SurfaceIndex(X, F)
         p, d, fi = index.closest(Y)
@@ -138,7 +140,7 @@ def inner_vertices(t, faces=None) -> np.ndarray:
     return mask
 
 
-def bundle_structure(run: Path, capture: Path, t, mesh) -> np.ndarray:
+def bundle_structure(run: Path, capture: Path, t, mesh, progress: bool = False) -> np.ndarray:
     """Y (P, 3) m: the L_xview pairs of the alignment bundle's views, with its final cameras, on
     ``mesh`` (the fitted head), triangulated (:func:`mitsuface.refine_run._xview_pairs` at the
     bundle's size, :data:`mitsuface.pipeline.ALIGN_BUNDLE`)."""
@@ -153,7 +155,7 @@ def bundle_structure(run: Path, capture: Path, t, mesh) -> np.ndarray:
     cfg = replace(RefineConfig(), views=list(views), front=views[0] if "front" not in views
                   else "front", **ALIGN_BUNDLE)
     small, bcfg = _flow_views(views, cams, photos, cfg, cfg.xview_bundle_size)
-    pairs, _ = _xview_pairs(mesh, views, small, bcfg, False, 0)
+    pairs, _ = _xview_pairs(mesh, views, small, bcfg, progress, 0)
     return np.concatenate([p.points for p in pairs]) if pairs else np.zeros((0, 3))
 
 
@@ -176,11 +178,11 @@ def fit_head_to_structure(run, capture, t, progress: bool = False) -> dict:
         return {"skipped": "no bundle"}
     t0 = time.time()
     head = fitted_head(run, t)
-    Y = bundle_structure(run, capture, t, head)
+    Y = bundle_structure(run, capture, t, head, progress)
     if np.isfinite(Y).all(1).sum() < 100:
         return {"skipped": f"{len(Y)} structure points"}
     t1 = time.time()
-    D, log = fit_displacements(head.vertices, head.faces, Y)
+    D, log = fit_displacements(head.vertices, head.faces, Y, progress=progress)
     D = carry_inner(head.vertices, D, inner_vertices(t, head.faces))
     moved = np.linalg.norm(D, axis=1) * 1e3
     with tempfile.TemporaryDirectory(dir=run) as tmp:   # head.ply / head.obj, atomically
