@@ -836,7 +836,7 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
             shutil.copytree(src, part)
         else:
             align_capture(capture, part, template=cfg.template, progress=progress,
-                          dense=cfg.dense_align)
+                          dense=cfg.dense_align, head_fit=cfg.start == "structure")
         run.finish("align", time.perf_counter() - t0)
     bar.update()
     if stopped("align"):
