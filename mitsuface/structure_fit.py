@@ -20,7 +20,9 @@ surface X + D; L the uniform graph Laplacian of the mesh, so D is smooth and the
 head follow the face), re-matched and solved again ``iters`` times (a sparse linear solve each).
 Parts the photos cannot see (the mouth interior: teeth, tongue; the eyeballs) then take the
 Gaussian-weighted D of the nearby skin (:func:`carry_inner`), so they move with the face
-instead of staying behind. Nothing else changes: the cameras, the identity weights and the
+instead of staying behind, and the refinement's repair
+(:func:`mitsuface.resolve_intersections.resolve_intersections`, against the identity head)
+moves them rigidly with the skin and undoes flipped triangles and new self-intersections. Nothing else changes: the cameras, the identity weights and the
 lighting are those of the alignment; ``RUN/head.ply`` is the displaced head and
 ``RUN/head_fit.json`` its log (``head.obj`` with the template's UVs, ``head_displacement.npy`` D) (the evaluation measures the cameras relative to that head when
 the run has one, :func:`mitsuface.evaluate.head_gauge`).
@@ -160,15 +162,11 @@ def bundle_structure(run: Path, capture: Path, t, mesh, progress: bool = False) 
 
 
 def fit_head_to_structure(run, capture, t, progress: bool = False) -> dict:
-    """``RUN/head.ply`` (the fitted head + D, :func:`fit_displacements`, inner parts carried) and
-    ``RUN/head_fit.json``, for a bundled alignment run (``bundle.json`` with ``bundled_views``);
-    kept when ``head_fit.json`` exists (resumable). Returns the log (``{"skipped": why}`` when the
-    run has no bundle)."""
-    from mitsuface.pipeline import _write_json_atomic
+    """``RUN/head.ply`` (the fitted head + D, :func:`fit_displacements`, made by
+    :func:`finish_head`) and ``RUN/head_fit.json``, for a bundled alignment run (``bundle.json``
+    with ``bundled_views``); kept when ``head_fit.json`` exists (resumable). Returns the log
+    (``{"skipped": why}`` when the run has no bundle)."""
     from mitsuface.project_photons import fitted_head
-    import os
-    import tempfile
-    from mitsuface.synth import write_mesh_files
     run = Path(run)
     logf = run / "head_fit.json"
     if logf.is_file():
@@ -183,20 +181,45 @@ def fit_head_to_structure(run, capture, t, progress: bool = False) -> dict:
         return {"skipped": f"{len(Y)} structure points"}
     t1 = time.time()
     D, log = fit_displacements(head.vertices, head.faces, Y, progress=progress)
+    info = {"points": int(np.isfinite(Y).all(1).sum()), "iterations": log,
+            "seconds": {"structure": round(t1 - t0, 1), "fit": round(time.time() - t1, 1)}}
+    return finish_head(run, t, head, D, info)
+
+
+def finish_head(run, t, head, D, info: dict) -> dict:
+    """The fitted D (V, 3) m of ``head`` (the identity-fitted head) made into ``RUN/head.ply``:
+    the inner parts carried (:func:`carry_inner`), then
+    :func:`mitsuface.resolve_intersections.resolve_intersections` against ``head`` (teeth,
+    tongue and eyeballs moved rigidly with the skin around them, flipped triangles and new
+    self-intersections repaired or blended back to ``head``), written atomically with
+    ``head.obj``, ``head_displacement.npy`` (the final D) and ``head_fit.json`` (``info`` plus
+    settings, the repair's counts and how far the head moved). Returns that log."""
+    import os
+    import tempfile
+    from mitsuface.mesh_validity import self_intersecting_pairs
+    from mitsuface.pipeline import _write_json_atomic
+    from mitsuface.resolve_intersections import resolve_intersections
+    from mitsuface.synth import write_mesh_files
+    run = Path(run)
+    t2 = time.time()
     D = carry_inner(head.vertices, D, inner_vertices(t, head.faces))
-    moved = np.linalg.norm(D, axis=1) * 1e3
+    moved = head.with_vertices((head.vertices + D).astype(np.float32))
+    fixed, repair = resolve_intersections(moved, head, t, self_intersecting_pairs(head))
+    D = np.asarray(fixed.vertices, np.float64) - np.asarray(head.vertices, np.float64)
+    dist = np.linalg.norm(D, axis=1) * 1e3
     with tempfile.TemporaryDirectory(dir=run) as tmp:   # head.ply / head.obj, atomically
-        write_mesh_files(head.with_vertices((head.vertices + D).astype(np.float32)), Path(tmp), "head")
+        write_mesh_files(fixed, Path(tmp), "head")
         np.save(Path(tmp) / "head_displacement.npy", D.astype(np.float32))
         for name in ("head.ply", "head.obj", "head_displacement.npy"):
             os.replace(Path(tmp) / name, run / name)
-    info = {"points": int(np.isfinite(Y).all(1).sum()), "iterations": log,
+    info = {**info,
             "settings": {"lambda": LAMBDA, "eps": EPS, "iters": ITERS, "trim": TRIM,
                          "max_points": POINTS, "inner_regions": list(INNER_REGIONS),
                          "inner_sigma_m": INNER_SIGMA},
-            "moved_mm": {"median": round(float(np.median(moved)), 3),
-                         "p95": round(float(np.quantile(moved, 0.95)), 3),
-                         "max": round(float(moved.max()), 3)},
-            "seconds": {"structure": round(t1 - t0, 1), "fit": round(time.time() - t1, 1)}}
-    _write_json_atomic(logf, info)
+            "repair": {k: v for k, v in repair.items() if isinstance(v, (int, float, str, bool))},
+            "moved_mm": {"median": round(float(np.median(dist)), 3),
+                         "p95": round(float(np.quantile(dist, 0.95)), 3),
+                         "max": round(float(dist.max()), 3)}}
+    info["seconds"] = {**info.get("seconds", {}), "repair": round(time.time() - t2, 1)}
+    _write_json_atomic(run / "head_fit.json", info)
     return info
