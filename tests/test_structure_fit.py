@@ -80,3 +80,31 @@ def test_run_errors_are_relative_to_head_ply_when_the_run_has_one(tmp_path):
     (run / "head.ply").unlink()                                # no head.ply: the identity head
     r2 = ev.evaluate_run(run, truth)
     assert r2["head_gauge"]["head"] == "identity" and "identity_head" not in r2
+
+
+def test_finish_head_leaves_no_flipped_triangle_or_new_intersection(tmp_path):
+    """A displacement that pushes the most frontal skin vertex 10 mm in, through its
+    neighbours (its fan flips): head.ply (finish_head) has no flipped triangle and no
+    self-intersecting pair the identity head did not have, and head_fit.json says so."""
+    from mitsuface.evaluate import load_mesh_file
+    from mitsuface.mesh_validity import validity_report
+    from mitsuface.structure_fit import finish_head
+    from mitsuface.template import load_template
+    t = load_template("makehuman")
+    head = t.mesh
+    X = head.vertices.astype(np.float64)
+    D = np.zeros_like(X)
+    reg = np.full(len(X), -1)
+    for f, r in zip(head.faces, t.region):
+        reg[f] = r
+    skin = np.nonzero(reg == t.region_names.index("skin"))[0]
+    v = skin[np.argmax(X[skin, 2])]                      # the most frontal skin vertex
+    D[v] = -0.01 * np.array([0.0, 0.0, 1.0])             # pushed 10 mm in: its fan flips
+    before = validity_report(head.with_vertices((X + D).astype(np.float32)), head)
+    assert before["flipped_triangles"] > 0
+    info = finish_head(tmp_path, t, head, D, {"points": 0, "iterations": [], "seconds": {}})
+    out = load_mesh_file(tmp_path / "head.ply")
+    after = validity_report(head.with_vertices(out.vertices.astype(np.float32)), head)
+    assert after["flipped_triangles"] == 0 and after["new_self_intersecting_pairs"] == 0
+    assert info["repair"]["flipped_after"] == 0 and info["repair"]["new_pairs_after"] == 0
+    assert np.allclose(np.load(tmp_path / "head_displacement.npy"), out.vertices - X, atol=1e-6)
