@@ -22,10 +22,11 @@ Parts the photos cannot see (the mouth interior: teeth, tongue; the eyeballs) th
 Gaussian-weighted D of the nearby skin (:func:`carry_inner`), so they move with the face
 instead of staying behind, and the refinement's repair
 (:func:`mitsuface.resolve_intersections.resolve_intersections`, against the identity head)
-moves them rigidly with the skin and undoes flipped triangles and new self-intersections. Nothing else changes: the cameras, the identity weights and the
-lighting are those of the alignment; ``RUN/head.ply`` is the displaced head and
-``RUN/head_fit.json`` its log (``head.obj`` with the template's UVs, ``head_displacement.npy`` D) (the evaluation measures the cameras relative to that head when
-the run has one, :func:`mitsuface.evaluate.head_gauge`).
+moves them rigidly with the skin and undoes flipped triangles and new self-intersections
+(:func:`finish_head`). Nothing else changes: the cameras, the identity weights and the lighting
+are those of the alignment. ``RUN/head.ply`` is the displaced head (``head.obj`` with the
+template's UVs, ``head_displacement.npy`` its D, ``head_fit.json`` the log); the evaluation
+measures the cameras relative to it when the run has one (:func:`mitsuface.evaluate.head_gauge`).
 
 Measured: README "The head fitted to the bundle's structure".
 """
@@ -38,8 +39,9 @@ from pathlib import Path
 import numpy as np
 
 #: λ, ε, re-matching iterations, trimmed fraction and the structure points used (a fixed random
-#: subset): chosen on the development seed 95 (λ 1 / 0.01 / 1e-4 / 1e-6: camera centre in the
-#: scan frame front 8.8 / 5.8 / 4.7 / 5.2 mm).
+#: subset): chosen on the development seed 95 alone, before the inner parts were carried and
+#: repaired (front camera centre in the scan frame: λ 1 / 0.01 / 1e-4 with 6 re-matches 8.8 / 5.8
+#: / 4.8 mm; λ 1e-4 / 1e-6 with 12: 4.7 / 5.2 mm).
 LAMBDA, EPS, ITERS, TRIM, POINTS = 1e-4, 1e-4, 12, 0.1, 40000
 #: Template regions no photo sees the surface of, and the Gaussian σ (m) over the skin D they take.
 INNER_REGIONS, INNER_SIGMA = ("mouth_interior", "eye_left", "eye_right"), 0.010
@@ -76,8 +78,9 @@ def fit_displacements(vertices, faces, points, lam: float = LAMBDA, eps: float =
                       seed: int = 0, progress: bool = False) -> tuple:
     """D (V, 3) m minimising E(D) of the module docstring for the mesh (vertices (V, 3) m, faces
     (F, 3)) and the structure ``points`` (P, 3) m (non-finite rows dropped; at most
-    ``max_points``, a fixed random subset; ``progress``: a bar over the iterations). Returns ``(D, log)``: log per iteration the median
-    and 90th-percentile point-to-surface distance (mm) before that iteration's solve."""
+    ``max_points``, a fixed random subset; ``progress``: a bar over the iterations). Returns
+    ``(D, log)``: log per iteration the median and 90th-percentile point-to-surface distance
+    (mm) before that iteration's solve."""
     import scipy.sparse as sp
     from scipy.sparse.linalg import spsolve
     from tqdm import tqdm
