@@ -133,11 +133,13 @@ def cmd_evaluate(args) -> int:
             if args.json:
                 print(json.dumps({"alignment": run}, indent=2))
                 return 0
+            head = ("head.ply" if (run.get("head_gauge") or {}).get("head") == "head.ply"
+                    else "the fitted head")
             for v, r in run["views"].items():
                 line = (f"{v}: rotation {r['rotation_error_deg']:.2f} deg, translation "
                         f"{r['translation_error_mm']:.1f} mm, camera centre {r['position_error_mm']:.1f} mm")
                 if "translation_error_mm_head_aligned" in r:
-                    line += (f"; relative to the fitted head {r['rotation_error_deg_head_aligned']:.2f} deg, "
+                    line += (f"; relative to {head} {r['rotation_error_deg_head_aligned']:.2f} deg, "
                              f"{r['translation_error_mm_head_aligned']:.1f} mm, "
                              f"{r['position_error_mm_head_aligned']:.1f} mm")
                 line += _scan_aligned(r)
