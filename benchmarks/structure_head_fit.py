@@ -37,7 +37,6 @@ import argparse
 import json
 import shutil
 import sys
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -49,21 +48,13 @@ VIEWS = ("front", "left45", "right45", "left90", "right90")
 
 
 def structure(align: Path, capture: Path, cache: Path, t) -> np.ndarray:
-    """Step 1 (module docstring); cached."""
+    """Step 1 (module docstring): :func:`mitsuface.structure_fit.bundle_structure` on the fitted
+    head; cached."""
     if cache.is_file():
         return np.load(cache)["Y"]
-    from mitsuface.camera import Camera
-    from mitsuface.pipeline import ALIGN_BUNDLE
     from mitsuface.project_photons import fitted_head
-    from mitsuface.refine_run import RefineConfig, _flow_views, _load_photos, _xview_pairs
-    views = json.loads((align / "bundle.json").read_text())["bundled_views"]
-    cams = {v: Camera.from_json((align / "poses" / f"{v}.json").read_text()) for v in views}
-    mesh = fitted_head(align, t)
-    photos = _load_photos(align, capture, views)
-    cfg = replace(RefineConfig(), views=list(views), front="front", **ALIGN_BUNDLE)
-    small, bcfg = _flow_views(views, cams, photos, cfg, cfg.xview_bundle_size)
-    prs, _ = _xview_pairs(mesh, views, small, bcfg, False, 0)
-    Y = np.concatenate([p.points for p in prs])
+    from mitsuface.structure_fit import bundle_structure
+    Y = bundle_structure(align, capture, t, fitted_head(align, t))
     cache.parent.mkdir(parents=True, exist_ok=True)
     np.savez(cache, Y=Y)
     return Y

@@ -48,16 +48,14 @@ INNER_REGIONS, INNER_SIGMA = ("mouth_interior", "eye_left", "eye_right"), 0.010
 
 
 def uniform_laplacian(faces: np.ndarray, n: int):
-    """(n, n) sparse I − A/deg of the mesh's edge graph (isolated vertices: zero rows)."""
+    """(n, n) sparse I − A/deg of the mesh's edge graph (the refinement's uniform one-ring,
+    :func:`mitsuface.refine_geometry.one_ring`, in float64; isolated vertices: zero rows)."""
     import scipy.sparse as sp
-    f = np.asarray(faces, np.int64)
-    e = np.unique(np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), 1), axis=0)
-    a = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), (n, n))
-    a = (a + a.T).tocsr()
-    a.data[:] = 1.0
-    deg = np.asarray(a.sum(1)).ravel()
-    lap = sp.eye(n, format="csr") - sp.diags(1.0 / np.maximum(deg, 1)) @ a
-    return sp.diags((deg > 0).astype(float)) @ lap
+    from mitsuface.refine_geometry import one_ring
+    ring = one_ring(faces, n)
+    deg = np.bincount(ring.rows, minlength=n).astype(np.float64)
+    w = sp.csr_matrix((1.0 / deg[ring.rows], (ring.rows, ring.cols)), (n, n))
+    return sp.diags((deg > 0).astype(float)) @ (sp.eye(n, format="csr") - w)
 
 
 def barycentrics(p: np.ndarray, tri: np.ndarray) -> np.ndarray:
@@ -180,11 +178,12 @@ def fit_head_to_structure(run, capture, t, progress: bool = False) -> dict:
     t0 = time.time()
     head = fitted_head(run, t)
     Y = bundle_structure(run, capture, t, head, progress)
-    if np.isfinite(Y).all(1).sum() < 100:
-        return {"skipped": f"{len(Y)} structure points"}
+    finite = int(np.isfinite(Y).all(1).sum())
+    if finite < 100:
+        return {"skipped": f"{finite} finite structure points"}
     t1 = time.time()
     D, log = fit_displacements(head.vertices, head.faces, Y, progress=progress)
-    info = {"points": int(np.isfinite(Y).all(1).sum()), "iterations": log,
+    info = {"points": finite, "iterations": log,
             "seconds": {"structure": round(t1 - t0, 1), "fit": round(time.time() - t1, 1)}}
     return finish_head(run, t, head, D, info)
 
