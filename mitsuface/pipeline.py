@@ -287,11 +287,8 @@ def bundle_aligned(out: Path, capture: Path, t, views, progress: bool = True,
     from dataclasses import replace
     from mitsuface.align_rigid import pose_change
     from mitsuface.camera import Camera
-    from mitsuface.imageio import save_png_srgb8
     from mitsuface.project_photons import fitted_head
     from mitsuface.refine_run import RefineConfig, _load_photos, settle_cameras
-    from mitsuface.render import raycast
-    from mitsuface.synth import label_map
     if (out / "bundle.json").is_file():
         return json.loads((out / "bundle.json").read_text())
     bviews = [v for v in bundle_views if v in views
@@ -344,21 +341,30 @@ def bundle_aligned(out: Path, capture: Path, t, views, progress: bool = True,
                     new, bviews, info = three, three_views, three_info
                 else:
                     new = moved
-    seg = _segment_module()
-    for v in bviews:
-        cam = new[v]
-        if seg is not None:
-            _write_png_atomic(out / "segmentation" / f"{v}_render.png",
-                              seg.truth_to_seg(label_map(t, mesh, cam), t.region_names))
-        save_png_srgb8(out / "overlay" / f"{v}.png",
-                       _overlay(photos[v].rgb8, photos[v].landmarks, raycast(mesh, cam)["mask"]))
-        _write_json_atomic(out / "poses" / f"{v}.json", json.loads(cam.to_json()))
+    write_bundled_poses(out, t, mesh, {v: new[v] for v in bviews}, photos)
     change = {v: dict(zip(("rotation_deg", "centre_mm"), (round(x, 4) for x in pose_change(new[v], cams[v]))))
               for v in bviews}
     info = {**info, "bundled_views": bviews, "settings": dict(ALIGN_BUNDLE), "change_from_landmarks": change,
             "profile_gate": gate}
     _write_json_atomic(out / "bundle.json", info)
     return json.loads((out / "bundle.json").read_text())
+
+
+def write_bundled_poses(out: Path, t, mesh, cams: dict, photos: dict) -> None:
+    """``out/poses/<view>.json`` for each view → :class:`~mitsuface.camera.Camera` of ``cams``,
+    with the render segmentation (``segmentation/<view>_render.png``, of ``mesh``) and the overlay
+    (``overlay/<view>.png``, on the ``photos``' images) re-made for the new pose, each atomically."""
+    from mitsuface.imageio import save_png_srgb8
+    from mitsuface.render import raycast
+    from mitsuface.synth import label_map
+    seg = _segment_module()
+    for v, cam in cams.items():
+        if seg is not None:
+            _write_png_atomic(out / "segmentation" / f"{v}_render.png",
+                              seg.truth_to_seg(label_map(t, mesh, cam), t.region_names))
+        save_png_srgb8(out / "overlay" / f"{v}.png",
+                       _overlay(photos[v].rgb8, photos[v].landmarks, raycast(mesh, cam)["mask"]))
+        _write_json_atomic(out / "poses" / f"{v}.json", json.loads(cam.to_json()))
 
 
 def regauge_profiles(five: dict, three: dict, profiles, max_deg: float = PROFILE_REGAUGE_MAX_DEG):

@@ -24,7 +24,17 @@ instead of staying behind, and the refinement's repair
 (:func:`mitsuface.resolve_intersections.resolve_intersections`, against the identity head)
 moves them rigidly with the skin and undoes flipped triangles and new self-intersections
 (:func:`finish_head`). Nothing else changes: the cameras, the identity weights and the lighting
-are those of the alignment. ``RUN/head.ply`` is the displaced head (``head.obj`` with the
+are those of the alignment (with one pass, :data:`PASSES`).
+
+The cross-view flow the bundle rests on is computed through the head it is given: photo j
+projected onto that head and rendered from camera k, then matched to photo k. Where the head's
+relief is wrong the match is biased with it, and the bundle turns the cameras to fit (on seed
+107 with the truth cameras as the start, one bundle round on the identity head moved the
+front–left45 relative rotation by 0.51°, on the truth mesh by 0.05°, on this stage's head by
+0.14°; without the bundle's mesh prior the same 0.51°: the bias is in the correspondences, not
+the prior). So a further pass (``passes`` > 1) solves the bundle again on the head of the pass
+before (:func:`rebundle_on_head`), triangulates the structure with those cameras on that head
+and fits D again from the identity head. ``RUN/head.ply`` is the displaced head (``head.obj`` with the
 template's UVs, ``head_displacement.npy`` its D, ``head_fit.json`` the log); the evaluation
 measures the cameras relative to it when the run has one (:func:`mitsuface.evaluate.head_gauge`).
 
@@ -43,6 +53,10 @@ import numpy as np
 #: repaired (front camera centre in the scan frame: λ 1 / 0.01 / 1e-4 with 6 re-matches 8.8 / 5.8
 #: / 4.8 mm; λ 1e-4 / 1e-6 with 12: 4.7 / 5.2 mm).
 LAMBDA, EPS, ITERS, TRIM, POINTS = 1e-4, 1e-4, 12, 0.1, 40000
+#: Passes of bundle → structure → fit (the first on the alignment's own bundle; every further
+#: one re-bundles the cameras on the previous pass's head, :func:`rebundle_on_head`, one round).
+#: Measured: README "The head fitted to the bundle's structure".
+PASSES, REBUNDLE_ROUNDS = 1, 1
 #: Template regions no photo sees the surface of, and the Gaussian σ (m) over the skin D they take.
 INNER_REGIONS, INNER_SIGMA = ("mouth_interior", "eye_left", "eye_right"), 0.010
 
@@ -162,19 +176,67 @@ def bundle_structure(run: Path, capture: Path, t, mesh, progress: bool = False) 
     return np.concatenate([p.points for p in pairs]) if pairs else np.zeros((0, 3))
 
 
-def fit_head_to_structure(run, capture, t, progress: bool = False) -> dict:
+def _bundled(run: Path) -> list | None:
+    b = run / "bundle.json"
+    return json.loads(b.read_text()).get("bundled_views") if b.is_file() else None
+
+
+def rebundle_on_head(run: Path, capture: Path, t, head, progress: bool = False) -> dict:
+    """The alignment's bundle solved again (:func:`mitsuface.refine_run.settle_cameras`,
+    :data:`mitsuface.pipeline.ALIGN_BUNDLE` with :data:`REBUNDLE_ROUNDS` rounds) from the
+    bundled poses of ``RUN/poses`` on ``head`` (the head moved onto the first bundle's structure,
+    closer to the subject than the identity head whose wrong relief biases the cross-view flow
+    and so the cameras; module docstring), the new poses written with their render segmentations
+    and overlays (:func:`mitsuface.pipeline.write_bundled_poses`, of the identity head as the
+    first bundle's). Returns the bundle's log (rounds, re-gauge)."""
+    from dataclasses import replace
+    from mitsuface.camera import Camera
+    from mitsuface.pipeline import ALIGN_BUNDLE, write_bundled_poses
+    from mitsuface.project_photons import fitted_head
+    from mitsuface.refine_run import RefineConfig, _load_photos, settle_cameras
+    views = _bundled(run)
+    cams = {v: Camera.from_json((run / "poses" / f"{v}.json").read_text()) for v in views}
+    photos = _load_photos(run, Path(capture), views)
+    cfg = replace(RefineConfig(), views=list(views), front=views[0] if "front" not in views
+                  else "front", **{**ALIGN_BUNDLE, "xview_bundle_rounds": REBUNDLE_ROUNDS})
+    new, info = settle_cameras(head, views, cams, photos, cfg, progress, 1)
+    write_bundled_poses(run, t, fitted_head(run, t), new, photos)
+    return {"rounds": info.get("rounds"),
+            "regauge": {k: v for k, v in (info.get("regauge") or {}).items()
+                        if isinstance(v, (int, float, str, bool))}}
+
+
+def fit_head_to_structure(run, capture, t, progress: bool = False, passes: int | None = None) -> dict:
     """``RUN/head.ply`` (the fitted head + D, :func:`fit_displacements`, made by
     :func:`finish_head`) and ``RUN/head_fit.json``, for a bundled alignment run (``bundle.json``
-    with ``bundled_views``); kept when ``head_fit.json`` exists (resumable). Returns the log
+    with ``bundled_views``); kept when ``head_fit.json`` exists (resumable). With ``passes`` > 1
+    (default :data:`PASSES`) each further pass re-bundles the cameras on the head of the pass
+    before (:func:`rebundle_on_head`; the first bundle's poses are kept in ``RUN/poses_bundle/``,
+    and an unfinished earlier try starts again from them), triangulates the structure with the
+    new cameras on that head and fits D again from the identity head. Returns the log
     (``{"skipped": why}`` when the run has no bundle)."""
+    import os
+    import shutil
     from mitsuface.project_photons import fitted_head
     run = Path(run)
+    passes = PASSES if passes is None else int(passes)
     logf = run / "head_fit.json"
     if logf.is_file():
         return json.loads(logf.read_text())
-    b = run / "bundle.json"
-    if not b.is_file() or "bundled_views" not in json.loads(b.read_text()):
+    views = _bundled(run)
+    if views is None:
         return {"skipped": "no bundle"}
+    kept = run / "poses_bundle"
+    if passes > 1:
+        kept.mkdir(exist_ok=True)
+        for v in views:
+            src, dst = (kept / f"{v}.json", run / "poses" / f"{v}.json")
+            if src.is_file():   # an earlier try re-bundled the poses: start again from the bundle's
+                shutil.copyfile(src, dst.with_suffix(".tmp"))
+                os.replace(dst.with_suffix(".tmp"), dst)
+            else:
+                shutil.copyfile(dst, src.with_suffix(".tmp"))
+                os.replace(src.with_suffix(".tmp"), src)
     t0 = time.time()
     head = fitted_head(run, t)
     Y = bundle_structure(run, capture, t, head, progress)
@@ -185,29 +247,47 @@ def fit_head_to_structure(run, capture, t, progress: bool = False) -> dict:
     D, log = fit_displacements(head.vertices, head.faces, Y, progress=progress)
     info = {"points": finite, "iterations": log,
             "seconds": {"structure": round(t1 - t0, 1), "fit": round(time.time() - t1, 1)}}
+    for p in range(1, passes):
+        t2 = time.time()
+        fixed, _, _ = finished_head(t, head, D)
+        rb = rebundle_on_head(run, capture, t, fixed, progress)
+        t3 = time.time()
+        Y = bundle_structure(run, capture, t, fixed, progress)
+        t4 = time.time()
+        D, log = fit_displacements(head.vertices, head.faces, Y, progress=progress)
+        info.setdefault("passes", []).append({
+            **rb, "points": int(np.isfinite(Y).all(1).sum()), "iterations": log,
+            "seconds": {"bundle": round(t3 - t2, 1), "structure": round(t4 - t3, 1),
+                        "fit": round(time.time() - t4, 1)}})
     return finish_head(run, t, head, D, info)
 
 
-def finish_head(run, t, head, D, info: dict) -> dict:
-    """The fitted D (V, 3) m of ``head`` (the identity-fitted head) made into ``RUN/head.ply``:
-    the inner parts carried (:func:`carry_inner`), then
+def finished_head(t, head, D) -> tuple:
+    """``(mesh, D, repair info)``: ``head`` (the identity-fitted head) + D (V, 3) m with the inner
+    parts carried (:func:`carry_inner`) and then
     :func:`mitsuface.resolve_intersections.resolve_intersections` against ``head`` (teeth,
     tongue and eyeballs moved rigidly with the skin around them, flipped triangles and new
-    self-intersections repaired or blended back to ``head``), written atomically with
-    ``head.obj``, ``head_displacement.npy`` (the final D) and ``head_fit.json`` (``info`` plus
-    settings, the repair's counts and how far the head moved). Returns that log."""
-    import os
-    import tempfile
+    self-intersections repaired or blended back to ``head``); D the final displacement."""
     from mitsuface.mesh_validity import self_intersecting_pairs
-    from mitsuface.pipeline import _write_json_atomic
     from mitsuface.resolve_intersections import resolve_intersections
-    from mitsuface.synth import write_mesh_files
-    run = Path(run)
-    t2 = time.time()
     D = carry_inner(head.vertices, D, inner_vertices(t, head.faces))
     moved = head.with_vertices((head.vertices + D).astype(np.float32))
     fixed, repair = resolve_intersections(moved, head, t, self_intersecting_pairs(head))
-    D = np.asarray(fixed.vertices, np.float64) - np.asarray(head.vertices, np.float64)
+    return fixed, np.asarray(fixed.vertices, np.float64) - np.asarray(head.vertices, np.float64), repair
+
+
+def finish_head(run, t, head, D, info: dict) -> dict:
+    """The fitted D (V, 3) m of ``head`` (the identity-fitted head) made into ``RUN/head.ply``
+    (:func:`finished_head`), written atomically with ``head.obj``, ``head_displacement.npy`` (the
+    final D) and ``head_fit.json`` (``info`` plus settings, the repair's counts and how far the
+    head moved). Returns that log."""
+    import os
+    import tempfile
+    from mitsuface.pipeline import _write_json_atomic
+    from mitsuface.synth import write_mesh_files
+    run = Path(run)
+    t2 = time.time()
+    fixed, D, repair = finished_head(t, head, D)
     dist = np.linalg.norm(D, axis=1) * 1e3
     with tempfile.TemporaryDirectory(dir=run) as tmp:   # head.ply / head.obj, atomically
         write_mesh_files(fixed, Path(tmp), "head")
@@ -216,6 +296,7 @@ def finish_head(run, t, head, D, info: dict) -> dict:
             os.replace(Path(tmp) / name, run / name)
     info = {**info,
             "settings": {"lambda": LAMBDA, "eps": EPS, "iters": ITERS, "trim": TRIM,
+                         "passes": len(info.get("passes", ())) + 1, "rebundle_rounds": REBUNDLE_ROUNDS,
                          "max_points": POINTS, "inner_regions": list(INNER_REGIONS),
                          "inner_sigma_m": INNER_SIGMA},
             "repair": {k: v for k, v in repair.items() if isinstance(v, (int, float, str, bool))},

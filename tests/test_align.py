@@ -147,6 +147,44 @@ def test_bundle_adjustment_step_keeps_the_landmark_poses_and_resumes(capture, te
     assert f"left45 before the bundle adjustment: rotation {r['rotation_error_deg']:.2f} deg" in res.stdout
 
 
+def test_a_second_head_fit_pass_rebundles_on_the_fitted_head_and_resumes(capture, template,
+                                                                          tmp_path, monkeypatch):
+    """structure_fit passes = 2 on a bundled copy of the run (320 px, bundle forced): the first
+    bundle's poses go to poses_bundle/, poses/ gets the cameras re-bundled on the pass-1 head
+    (moved, logged in head_fit.json "passes"), head.ply is written; a finished run is kept, and
+    an unfinished one (head_fit.json gone, poses/ already re-bundled) starts again from
+    poses_bundle/ and ends with the same poses (to float noise). (Fits cut to 2 re-matches to keep the test short;
+    accuracy at 1024 px: benchmarks/align_head_fit.py, README.)"""
+    import shutil
+    from mitsuface import structure_fit
+    from mitsuface.pipeline import bundle_aligned
+    subj, run, _ = capture
+    work = tmp_path / "run"
+    shutil.copytree(run, work)
+    views = ["front", "left45"]
+    bundle_aligned(work, subj / "capture", template, views, progress=False, min_px=0)
+    bundled = {v: (work / "poses" / f"{v}.json").read_text() for v in views}
+    fit = structure_fit.fit_displacements
+    monkeypatch.setattr(structure_fit, "fit_displacements", lambda *a, **k: fit(*a, **{**k, "iters": 2}))
+    info = structure_fit.fit_head_to_structure(work, subj / "capture", template, passes=2)
+    assert "skipped" not in info, info
+    assert len(info["passes"]) == 1 and info["settings"]["passes"] == 2
+    assert {v: (work / "poses_bundle" / f"{v}.json").read_text() for v in views} == bundled
+    after = {v: (work / "poses" / f"{v}.json").read_text() for v in views}
+    moved = max(pose_change(Camera.from_json(after[v]), Camera.from_json(bundled[v]))[0] for v in views)
+    assert moved > 1e-4
+    assert moved == pytest.approx(info["passes"][0]["rounds"][0]["max_rotation_deg"], abs=1e-3)
+    assert (work / "head.ply").is_file() and json.loads((work / "head_fit.json").read_text()) == info
+    assert structure_fit.fit_head_to_structure(work, subj / "capture", template, passes=2) == info
+    (work / "head_fit.json").unlink()                     # killed after the re-bundle
+    again = structure_fit.fit_head_to_structure(work, subj / "capture", template, passes=2)
+    for v in views:   # the same poses (to float noise, far below what the re-bundle moved)
+        assert pose_change(Camera.from_json((work / "poses" / f"{v}.json").read_text()),
+                           Camera.from_json(after[v]))[0] < 0.01 * moved
+    assert again["passes"][0]["rounds"][0]["max_rotation_deg"] == pytest.approx(
+        info["passes"][0]["rounds"][0]["max_rotation_deg"], abs=1e-3)
+
+
 def test_a_refine_run_reuses_the_bundle_only_with_its_settings(tmp_path):
     from dataclasses import replace
     from mitsuface.pipeline import ALIGN_BUNDLE
