@@ -51,7 +51,7 @@ def crop_median(mesh_file: Path, truth: Path) -> float:
     return round(float(evaluate_cli(mesh_file, truth)["geometry"]["median_mm"]), 4)
 
 
-def one(seed: int, align: Path, capture: Path, work: Path, t) -> dict:
+def one(seed: int, align: Path, capture: Path, work: Path, t, passes: int | None = None) -> dict:
     from mitsuface.evaluate import evaluate_run
     from mitsuface.project_photons import fitted_head
     from mitsuface.structure_fit import fit_head_to_structure
@@ -61,7 +61,7 @@ def one(seed: int, align: Path, capture: Path, work: Path, t) -> dict:
         shutil.copytree(align, dst, ignore=shutil.ignore_patterns("head.ply", "head.obj",
                                                                  "head_fit.json", "head_displacement.npy"))
     t0 = time.time()
-    info = fit_head_to_structure(dst, capture, t)
+    info = fit_head_to_structure(dst, capture, t, passes=passes)
     wall = time.time() - t0
     truth = capture / "truth"
     ev = evaluate_run(dst, truth)
@@ -93,6 +93,8 @@ def main():
     ap.add_argument("--capture", required=True, help="synthetic capture per seed, {seed} formatted")
     ap.add_argument("--work", required=True, help="folder for the copied runs")
     ap.add_argument("--out", required=True, help="JSON result")
+    ap.add_argument("--passes", type=int, default=None,
+                    help="head-fit passes (default structure_fit.PASSES; session 26's results: 1)")
     a = ap.parse_args()
     from mitsuface.template import load_template
     t = load_template("makehuman")
@@ -102,7 +104,7 @@ def main():
     for s in _seeds(a.seeds):
         if s in done:
             continue
-        r = one(s, Path(a.align.format(seed=s)), Path(a.capture.format(seed=s)), Path(a.work), t)
+        r = one(s, Path(a.align.format(seed=s)), Path(a.capture.format(seed=s)), Path(a.work), t, a.passes)
         res["runs"].append(r)
         f = {h: [r[h][v]["position_error_mm_scan_aligned"] for v in VIEWS[:3]] for h in ("identity_head", "head_ply")}
         print(f"seed {s}: crop {r['crop_median_mm']['identity_head']} -> {r['crop_median_mm']['head_ply']} mm, "

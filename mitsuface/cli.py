@@ -387,7 +387,8 @@ def build_parser() -> argparse.ArgumentParser:
                          "front and +-45 deg cameras at the end (README: alignment)")
     al.add_argument("--no-head-fit", action="store_true",
                     help="skip moving the head onto the bundle's triangulated structure after the "
-                         "bundle adjustment (head.ply; README: 'The head fitted to the bundle's structure')")
+                         "bundle adjustment, and the second bundle on that head (head.ply; README: "
+                         "'The head fitted to the bundle's structure')")
     from mitsuface.pipeline import PROFILE_GATE_DEG
     al.add_argument("--profile-gate", type=float, default=PROFILE_GATE_DEG, metavar="DEG",
                     help="a profile view joins the bundle adjustment when its camera is within "

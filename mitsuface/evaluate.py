@@ -847,7 +847,9 @@ def evaluate_run(run_dir, truth_dir) -> dict:
     A run whose cameras ``mitsuface align`` bundle-adjusted (``RUN/poses_landmarks/``) also gets
     the errors of the landmark poses before the bundle under ``"before_bundle"``, and one whose
     profiles joined the bundle (``RUN/poses_three_view/``) those of the front/±45° bundle before
-    they did under ``"three_view_bundle"``.
+    they did under ``"three_view_bundle"``, and one whose head fit re-bundled the cameras
+    (``RUN/poses_bundle/``, :mod:`mitsuface.structure_fit`) those of the first bundle under
+    ``"first_bundle"`` (all relative to the same head).
 
     A ``mitsuface refine`` run (``RUN/align/poses`` and a finished ``refine_k`` in
     ``RUN/stages.json``) is evaluated through its ``align`` folder, and its final cameras are added
@@ -926,8 +928,10 @@ def evaluate_run(run_dir, truth_dir) -> dict:
             res["identity_head"] = {"views": iv, "median": {
                 k: float(np.median([r[k] for r in iv.values()])) for k in keys}}
     # the landmark poses the bundle adjustment of mitsuface align started from, and its
-    # front/±45° bundle before the profiles joined (pipeline.bundle_aligned)
-    for folder, key in (("poses_landmarks", "before_bundle"), ("poses_three_view", "three_view_bundle")):
+    # front/±45° bundle before the profiles joined (pipeline.bundle_aligned), and the first
+    # bundle before the head fit's second pass re-bundled it (structure_fit)
+    for folder, key in (("poses_landmarks", "before_bundle"), ("poses_three_view", "three_view_bundle"),
+                        ("poses_bundle", "first_bundle")):
         if (run_dir / folder).is_dir():
             before = {pf.stem: pose_record(Camera.from_json(pf.read_text()),
                                            Camera.from_json(truth[pf.stem]["camera"]), gauge)

@@ -701,8 +701,10 @@ def align_capture(capture, out, template="makehuman", iters=0, refine="none", pr
     poses before it, ``bundle.json``
     its log; ``summary.json`` ``"bundle"`` says what it did or why it was skipped). After a
     bundle, with ``head_fit`` (default), :func:`mitsuface.structure_fit.fit_head_to_structure`
-    moves the fitted head onto the bundle's triangulated structure, cameras unchanged
-    (``head.ply`` / ``head.obj``, ``head_fit.json``; the camera errors of ``mitsuface evaluate``
+    moves the fitted head onto the bundle's triangulated structure, then (second pass,
+    :data:`mitsuface.structure_fit.PASSES`) re-bundles the cameras on that head and fits it
+    again to the structure they give (``head.ply`` / ``head.obj``, ``head_fit.json``;
+    ``poses_bundle/`` keeps the first bundle's poses; the camera errors of ``mitsuface evaluate``
     are relative to that head; the later stages still start from the identity-fitted head). Photos larger than
     ``max_size`` px (longer side; None or 0: any size) are aligned from the downscaled copy
     :func:`downscale_capture` writes to ``out/capture/``; every later stage (``surrogate``,

@@ -24,7 +24,7 @@ instead of staying behind, and the refinement's repair
 (:func:`mitsuface.resolve_intersections.resolve_intersections`, against the identity head)
 moves them rigidly with the skin and undoes flipped triangles and new self-intersections
 (:func:`finish_head`). Nothing else changes: the cameras, the identity weights and the lighting
-are those of the alignment (with one pass, :data:`PASSES`).
+are those of the alignment after the first pass.
 
 The cross-view flow the bundle rests on is computed through the head it is given: photo j
 projected onto that head and rendered from camera k, then matched to photo k. Where the head's
@@ -55,8 +55,11 @@ import numpy as np
 LAMBDA, EPS, ITERS, TRIM, POINTS = 1e-4, 1e-4, 12, 0.1, 40000
 #: Passes of bundle → structure → fit (the first on the alignment's own bundle; every further
 #: one re-bundles the cameras on the previous pass's head, :func:`rebundle_on_head`, one round).
-#: Measured: README "The head fitted to the bundle's structure".
-PASSES, REBUNDLE_ROUNDS = 1, 1
+#: Two since session 27: face-crop median of head.ply on 95 + 100–109 0.335 → 0.300 mm (lower on
+#: 11 of 11), camera centre in the scan frame front / L45 / R45 3.3 / 3.1 / 3.1 → 2.7 / 2.7 /
+#: 2.8 mm; fresh 110–113 0.388 → 0.346 mm (3 of 4), 4.6 / 3.8 / 4.9 → 3.3 / 3.0 / 4.0 mm; the
+#: vertex-matched frame mixed (README "A second pass: the cameras re-bundled on head.ply").
+PASSES, REBUNDLE_ROUNDS = 2, 1
 #: Template regions no photo sees the surface of, and the Gaussian σ (m) over the skin D they take.
 INNER_REGIONS, INNER_SIGMA = ("mouth_interior", "eye_left", "eye_right"), 0.010
 
@@ -212,8 +215,9 @@ def fit_head_to_structure(run, capture, t, progress: bool = False, passes: int |
     with ``bundled_views``); kept when ``head_fit.json`` exists (resumable). With ``passes`` > 1
     (default :data:`PASSES`) each further pass re-bundles the cameras on the head of the pass
     before (:func:`rebundle_on_head`; the first bundle's poses are kept in ``RUN/poses_bundle/``,
-    and an unfinished earlier try starts again from them), triangulates the structure with the
-    new cameras on that head and fits D again from the identity head. Returns the log
+    and every later try, unfinished or with other passes, starts again from them), triangulates
+    the structure with the new cameras on that head and fits D again from the identity head
+    (:func:`further_pass`). Returns the log
     (``{"skipped": why}`` when the run has no bundle)."""
     import os
     import shutil
@@ -227,7 +231,7 @@ def fit_head_to_structure(run, capture, t, progress: bool = False, passes: int |
     if views is None:
         return {"skipped": "no bundle"}
     kept = run / "poses_bundle"
-    if passes > 1:
+    if passes > 1 or kept.is_dir():
         kept.mkdir(exist_ok=True)
         for v in views:
             src, dst = (kept / f"{v}.json", run / "poses" / f"{v}.json")
@@ -247,19 +251,26 @@ def fit_head_to_structure(run, capture, t, progress: bool = False, passes: int |
     D, log = fit_displacements(head.vertices, head.faces, Y, progress=progress)
     info = {"points": finite, "iterations": log,
             "seconds": {"structure": round(t1 - t0, 1), "fit": round(time.time() - t1, 1)}}
-    for p in range(1, passes):
-        t2 = time.time()
-        fixed, _, _ = finished_head(t, head, D)
-        rb = rebundle_on_head(run, capture, t, fixed, progress)
-        t3 = time.time()
-        Y = bundle_structure(run, capture, t, fixed, progress)
-        t4 = time.time()
-        D, log = fit_displacements(head.vertices, head.faces, Y, progress=progress)
-        info.setdefault("passes", []).append({
-            **rb, "points": int(np.isfinite(Y).all(1).sum()), "iterations": log,
-            "seconds": {"bundle": round(t3 - t2, 1), "structure": round(t4 - t3, 1),
-                        "fit": round(time.time() - t4, 1)}})
+    for _ in range(1, passes):
+        D, rec = further_pass(run, capture, t, head, finished_head(t, head, D)[0], progress)
+        info.setdefault("passes", []).append(rec)
     return finish_head(run, t, head, D, info)
+
+
+def further_pass(run, capture, t, head, moved, progress: bool = False) -> tuple:
+    """One further pass: the cameras re-bundled on ``moved`` (the previous pass's finished head,
+    :func:`rebundle_on_head`, poses written), the structure triangulated with them on ``moved``
+    and D (V, 3) m fitted again from ``head`` (the identity head). Returns ``(D, log)``."""
+    run = Path(run)
+    t0 = time.time()
+    rb = rebundle_on_head(run, capture, t, moved, progress)
+    t1 = time.time()
+    Y = bundle_structure(run, capture, t, moved, progress)
+    t2 = time.time()
+    D, log = fit_displacements(head.vertices, head.faces, Y, progress=progress)
+    return D, {**rb, "points": int(np.isfinite(Y).all(1).sum()), "iterations": log,
+               "seconds": {"bundle": round(t1 - t0, 1), "structure": round(t2 - t1, 1),
+                           "fit": round(time.time() - t2, 1)}}
 
 
 def finished_head(t, head, D) -> tuple:

@@ -175,6 +175,10 @@ def test_a_second_head_fit_pass_rebundles_on_the_fitted_head_and_resumes(capture
     assert moved > 1e-4
     assert moved == pytest.approx(info["passes"][0]["rounds"][0]["max_rotation_deg"], abs=1e-3)
     assert (work / "head.ply").is_file() and json.loads((work / "head_fit.json").read_text()) == info
+    from mitsuface.evaluate import evaluate_run
+    ev = evaluate_run(work, subj / "truth")                # the first bundle's cameras are reported too
+    assert set(ev["first_bundle"]["views"]) == set(views)
+    assert ev["first_bundle"]["views"]["front"] != ev["views"]["front"]
     assert structure_fit.fit_head_to_structure(work, subj / "capture", template, passes=2) == info
     (work / "head_fit.json").unlink()                     # killed after the re-bundle
     again = structure_fit.fit_head_to_structure(work, subj / "capture", template, passes=2)
