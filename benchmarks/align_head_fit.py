@@ -98,22 +98,33 @@ def main():
     a = ap.parse_args()
     from mitsuface.template import load_template
     t = load_template("makehuman")
-    out = Path(a.out)
+    def report(r):
+        f = {h: [r[h][v]["position_error_mm_scan_aligned"] for v in VIEWS[:3]] for h in ("identity_head", "head_ply")}
+        print(f"seed {r['seed']}: crop {r['crop_median_mm']['identity_head']} -> {r['crop_median_mm']['head_ply']} "
+              f"mm, camera centre (scan frame) front/L45/R45 {f['identity_head']} -> {f['head_ply']} mm", flush=True)
+    run_seeds(_seeds(a.seeds), Path(a.out), report, lambda s: one(
+        s, Path(a.align.format(seed=s)), Path(a.capture.format(seed=s)), Path(a.work), t, a.passes))
+
+
+def run_seeds(seeds, out: Path, report, make_row, medians_of=(("", lambda r: r),)) -> None:
+    """``make_row(seed)`` for every seed not yet in ``out`` (JSON ``{"runs": [...]}``, rewritten
+    atomically after each with the seeds sorted, ``report(row)`` printed); per ``(prefix, pick)``
+    of ``medians_of`` the :func:`medians` of ``pick(row)`` over all seeds (``<prefix>median_all``)
+    and without :data:`DEV_SEEDS` (``<prefix>median_without_dev``)."""
     res = json.loads(out.read_text()) if out.is_file() else {"runs": []}
     done = {r["seed"] for r in res["runs"]}
-    for s in _seeds(a.seeds):
+    for s in seeds:
         if s in done:
             continue
-        r = one(s, Path(a.align.format(seed=s)), Path(a.capture.format(seed=s)), Path(a.work), t, a.passes)
+        r = make_row(s)
         res["runs"].append(r)
-        f = {h: [r[h][v]["position_error_mm_scan_aligned"] for v in VIEWS[:3]] for h in ("identity_head", "head_ply")}
-        print(f"seed {s}: crop {r['crop_median_mm']['identity_head']} -> {r['crop_median_mm']['head_ply']} mm, "
-              f"camera centre (scan frame) front/L45/R45 {f['identity_head']} -> {f['head_ply']} mm", flush=True)
+        report(r)
         res["runs"].sort(key=lambda x: x["seed"])
-        res["median_all"] = medians(res["runs"])
         rest = [x for x in res["runs"] if x["seed"] not in DEV_SEEDS]
-        if rest:
-            res["median_without_dev"] = medians(rest)
+        for prefix, pick in medians_of:
+            res[f"{prefix}median_all"] = medians([pick(x) for x in res["runs"]])
+            if rest:
+                res[f"{prefix}median_without_dev"] = medians([pick(x) for x in rest])
         res["dev_seeds"] = list(DEV_SEEDS)
         tmp = out.with_suffix(".tmp")
         tmp.write_text(json.dumps(res, indent=1))

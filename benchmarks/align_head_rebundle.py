@@ -30,7 +30,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "benchmarks"))
 
-from align_head_fit import DEV_SEEDS, KEYS, VIEWS, _seeds, crop_median, medians  # noqa: E402
+from align_head_fit import KEYS, VIEWS, _seeds, crop_median, run_seeds  # noqa: E402
 
 
 def evaluated(run: Path, truth: Path, t) -> dict:
@@ -81,29 +81,14 @@ def main():
     a = ap.parse_args()
     from mitsuface.template import load_template
     t = load_template("makehuman")
-    out = Path(a.out)
-    res = json.loads(out.read_text()) if out.is_file() else {"runs": []}
-    done = {r["seed"] for r in res["runs"]}
-    for s in _seeds(a.seeds):
-        if s in done:
-            continue
-        r = one(s, Path(a.first.format(seed=s)), Path(a.capture.format(seed=s)), Path(a.work), t)
-        res["runs"].append(r)
+    def report(r):
         f = [[x["head_ply"][v]["position_error_mm_scan_aligned"] for v in VIEWS[:3]] for x in (r["first_pass"], r)]
-        print(f"seed {s}: crop {r['first_pass']['crop_median_mm']['head_ply']} -> "
+        print(f"seed {r['seed']}: crop {r['first_pass']['crop_median_mm']['head_ply']} -> "
               f"{r['crop_median_mm']['head_ply']} mm, camera centre (scan frame) front/L45/R45 "
               f"{f[0]} -> {f[1]} mm", flush=True)
-        res["runs"].sort(key=lambda x: x["seed"])
-        res["median_all"] = medians(res["runs"])
-        res["first_pass_median_all"] = medians([x["first_pass"] for x in res["runs"]])
-        rest = [x for x in res["runs"] if x["seed"] not in DEV_SEEDS]
-        if rest:
-            res["median_without_dev"] = medians(rest)
-            res["first_pass_median_without_dev"] = medians([x["first_pass"] for x in rest])
-        res["dev_seeds"] = list(DEV_SEEDS)
-        tmp = out.with_suffix(".tmp")
-        tmp.write_text(json.dumps(res, indent=1))
-        tmp.replace(out)
+    run_seeds(_seeds(a.seeds), Path(a.out), report,
+              lambda s: one(s, Path(a.first.format(seed=s)), Path(a.capture.format(seed=s)), Path(a.work), t),
+              (("", lambda r: r), ("first_pass_", lambda r: r["first_pass"])))
 
 
 if __name__ == "__main__":
