@@ -153,6 +153,16 @@ def cmd_evaluate(args) -> int:
                         line += (f"; relative to the fitted head {r['rotation_error_deg_head_aligned']:.2f} deg, "
                                  f"{r['translation_error_mm_head_aligned']:.1f} mm")
                     print(line)
+            fb = run.get("first_bundle")
+            if fb is not None:   # the bundle before the head fit's second pass re-bundled it
+                for v, r in fb["views"].items():
+                    line = (f"{v} first bundle (before the head fit's second pass): rotation "
+                            f"{r['rotation_error_deg']:.2f} deg, camera centre {r['position_error_mm']:.1f} mm")
+                    if "position_error_mm_head_aligned" in r:
+                        line += (f"; relative to {head} {r['rotation_error_deg_head_aligned']:.2f} deg, "
+                                 f"{r['position_error_mm_head_aligned']:.1f} mm")
+                    line += _scan_aligned(r)
+                    print(line)
             ref = run.get("refined")
             if ref is not None:
                 for v, r in ref["views"].items():

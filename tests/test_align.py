@@ -179,6 +179,11 @@ def test_a_second_head_fit_pass_rebundles_on_the_fitted_head_and_resumes(capture
     ev = evaluate_run(work, subj / "truth")                # the first bundle's cameras are reported too
     assert set(ev["first_bundle"]["views"]) == set(views)
     assert ev["first_bundle"]["views"]["front"] != ev["views"]["front"]
+    res = subprocess.run([sys.executable, "-m", "mitsuface", "evaluate", "--run", str(work),
+                          "--truth", str(subj)], capture_output=True, text=True)
+    r = ev["first_bundle"]["views"]["left45"]
+    assert (f"left45 first bundle (before the head fit's second pass): rotation "
+            f"{r['rotation_error_deg']:.2f} deg") in res.stdout, res.stdout + res.stderr
     assert structure_fit.fit_head_to_structure(work, subj / "capture", template, passes=2) == info
     (work / "head_fit.json").unlink()                     # killed after the re-bundle
     again = structure_fit.fit_head_to_structure(work, subj / "capture", template, passes=2)
