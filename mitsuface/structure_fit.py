@@ -23,8 +23,8 @@ Gaussian-weighted D of the nearby skin (:func:`carry_inner`), so they move with 
 instead of staying behind, and the refinement's repair
 (:func:`mitsuface.resolve_intersections.resolve_intersections`, against the identity head)
 moves them rigidly with the skin and undoes flipped triangles and new self-intersections
-(:func:`finish_head`). Nothing else changes: the cameras, the identity weights and the lighting
-are those of the alignment after the first pass.
+(:func:`finish_head`). In this first pass nothing else changes: the cameras, the identity
+weights and the lighting are those of the alignment.
 
 The cross-view flow the bundle rests on is computed through the head it is given: photo j
 projected onto that head and rendered from camera k, then matched to photo k. Where the head's
