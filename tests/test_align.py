@@ -106,7 +106,22 @@ def test_align_cli_writes_the_run(capture):
     assert again.returncode == 2 and "never overwritten" in again.stderr
 
 
-def test_bundle_adjustment_step_keeps_the_landmark_poses_and_resumes(capture, template, tmp_path):
+@pytest.fixture(scope="module")
+def bundled(capture, template, tmp_path_factory):
+    """A copy of the fixture's run with its bundle adjustment forced (min_px=0): (folder, info,
+    the poses before it)."""
+    import shutil
+    from mitsuface.pipeline import bundle_aligned
+    subj, run, _ = capture
+    work = tmp_path_factory.mktemp("bundled") / "run"
+    shutil.copytree(run, work)
+    views = ["front", "left45"]
+    before = {v: (run / "poses" / f"{v}.json").read_text() for v in views}
+    info = bundle_aligned(work, subj / "capture", template, views, progress=False, min_px=0)
+    return work, info, before
+
+
+def test_bundle_adjustment_step_keeps_the_landmark_poses_and_resumes(capture, template, bundled):
     """mitsuface align skips its cross-view bundle adjustment on these 320-px photos (under
     ALIGN_BUNDLE_MIN_PX: there it made the two cameras' relative pose worse, 2.0 → 2.9°); run
     on a copy of the run regardless, it keeps the landmark poses in poses_landmarks/, writes the
@@ -117,11 +132,8 @@ def test_bundle_adjustment_step_keeps_the_landmark_poses_and_resumes(capture, te
     subj, run, _ = capture
     assert "under 1024 px" in json.loads((run / "summary.json").read_text())["bundle"]["skipped"]
     assert not (run / "poses_landmarks").exists()
-    work = tmp_path / "run"
-    shutil.copytree(run, work)
+    work, info, before = bundled
     views = ["front", "left45"]
-    before = {v: (run / "poses" / f"{v}.json").read_text() for v in views}
-    info = bundle_aligned(work, subj / "capture", template, views, progress=False, min_px=0)
     assert info["bundled_views"] == views and len(info["rounds"]) >= 2
     for v in views:
         assert (work / "poses_landmarks" / f"{v}.json").read_text() == before[v]
@@ -147,7 +159,7 @@ def test_bundle_adjustment_step_keeps_the_landmark_poses_and_resumes(capture, te
     assert f"left45 before the bundle adjustment: rotation {r['rotation_error_deg']:.2f} deg" in res.stdout
 
 
-def test_a_second_head_fit_pass_rebundles_on_the_fitted_head_and_resumes(capture, template,
+def test_a_second_head_fit_pass_rebundles_on_the_fitted_head_and_resumes(capture, template, bundled,
                                                                           tmp_path, monkeypatch):
     """structure_fit passes = 2 on a bundled copy of the run (320 px, bundle forced): the first
     bundle's poses go to poses_bundle/, poses/ gets the cameras re-bundled on the pass-1 head
@@ -157,12 +169,11 @@ def test_a_second_head_fit_pass_rebundles_on_the_fitted_head_and_resumes(capture
     accuracy at 1024 px: benchmarks/align_head_fit.py, README.)"""
     import shutil
     from mitsuface import structure_fit
-    from mitsuface.pipeline import bundle_aligned
-    subj, run, _ = capture
+    subj, _, _ = capture
     work = tmp_path / "run"
-    shutil.copytree(run, work)
+    shutil.copytree(bundled[0], work)
+    shutil.rmtree(work / "poses_three_view", ignore_errors=True)
     views = ["front", "left45"]
-    bundle_aligned(work, subj / "capture", template, views, progress=False, min_px=0)
     bundled = {v: (work / "poses" / f"{v}.json").read_text() for v in views}
     fit = structure_fit.fit_displacements
     monkeypatch.setattr(structure_fit, "fit_displacements", lambda *a, **k: fit(*a, **{**k, "iters": 2}))
