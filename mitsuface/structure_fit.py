@@ -184,18 +184,17 @@ def _bundled(run: Path) -> list | None:
     return json.loads(b.read_text()).get("bundled_views") if b.is_file() else None
 
 
-def rebundle_on_head(run: Path, capture: Path, t, head, progress: bool = False) -> dict:
+def rebundle_on_head(run: Path, capture: Path, t, head, identity, progress: bool = False) -> dict:
     """The alignment's bundle solved again (:func:`mitsuface.refine_run.settle_cameras`,
     :data:`mitsuface.pipeline.ALIGN_BUNDLE` with :data:`REBUNDLE_ROUNDS` rounds) from the
     bundled poses of ``RUN/poses`` on ``head`` (the head moved onto the first bundle's structure,
     closer to the subject than the identity head whose wrong relief biases the cross-view flow
     and so the cameras; module docstring), the new poses written with their render segmentations
-    and overlays (:func:`mitsuface.pipeline.write_bundled_poses`, of the identity head as the
-    first bundle's). Returns the bundle's log (rounds, re-gauge)."""
+    and overlays (:func:`mitsuface.pipeline.write_bundled_poses`, of ``identity``, the identity
+    head, as the first bundle's). Returns the bundle's log (rounds, re-gauge)."""
     from dataclasses import replace
     from mitsuface.camera import Camera
     from mitsuface.pipeline import ALIGN_BUNDLE, write_bundled_poses
-    from mitsuface.project_photons import fitted_head
     from mitsuface.refine_run import RefineConfig, _load_photos, settle_cameras
     views = _bundled(run)
     cams = {v: Camera.from_json((run / "poses" / f"{v}.json").read_text()) for v in views}
@@ -203,7 +202,7 @@ def rebundle_on_head(run: Path, capture: Path, t, head, progress: bool = False) 
     cfg = replace(RefineConfig(), views=list(views), front=views[0] if "front" not in views
                   else "front", **{**ALIGN_BUNDLE, "xview_bundle_rounds": REBUNDLE_ROUNDS})
     new, info = settle_cameras(head, views, cams, photos, cfg, progress, 1)
-    write_bundled_poses(run, t, fitted_head(run, t), new, photos)
+    write_bundled_poses(run, t, identity, new, photos)
     return {"rounds": info.get("rounds"),
             "regauge": {k: v for k, v in (info.get("regauge") or {}).items()
                         if isinstance(v, (int, float, str, bool))}}
@@ -263,7 +262,7 @@ def further_pass(run, capture, t, head, moved, progress: bool = False) -> tuple:
     and D (V, 3) m fitted again from ``head`` (the identity head). Returns ``(D, log)``."""
     run = Path(run)
     t0 = time.time()
-    rb = rebundle_on_head(run, capture, t, moved, progress)
+    rb = rebundle_on_head(run, capture, t, moved, head, progress)
     t1 = time.time()
     Y = bundle_structure(run, capture, t, moved, progress)
     t2 = time.time()
