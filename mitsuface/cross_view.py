@@ -137,7 +137,18 @@ def local_contrast(img: np.ndarray, mask: np.ndarray, sigma: float) -> np.ndarra
 #: change with median errors 0.197 / 0.182 / 0.262 / 0.242 mm against 0.209 / 0.182 / 0.283 /
 #: 0.286 mm ("medium"), from fewer samples (its forward–backward check passes fewer); in the
 #: refinement with aligned cameras it is no better (README), so "medium" stays the default.
-FLOW_SETTINGS = ("medium", "fine")
+#: "medium_warp" / "fine_warp" (session 28): those settings, then :data:`WARP_PASSES` times image
+#: b warped back by the flow so far and DIS run again on the residual, composed (iterative
+#: warping). DIS shrinks a spatially varying shift: on a 1024-px photo moved by a smooth 2-px
+#: field varying over 15 / 40 px, the least-squares gain of the found flow on the true one is
+#: 0.888 / 0.971 ("medium"), 0.957 / 0.995 ("medium_warp"), 0.976 / 0.993 ("fine"), 0.993 /
+#: 0.999 ("fine_warp"; end-point error median 0.37 / 0.22 / 0.11 / 0.08 px at 15 px), at 0.2 /
+#: 0.5 / 1.4 / 3.7 s per forward + backward pair (test_cross_view). A shrunk flow pulls the
+#: correspondences towards the mesh it was rendered through, and so the bundle's cameras
+#: (README "The cross-view flow's shrinkage").
+FLOW_SETTINGS = ("medium", "fine", "medium_warp", "fine_warp")
+#: Residual passes of the "…_warp" settings.
+WARP_PASSES = 2
 
 
 def texture_flow(a: np.ndarray, b: np.ndarray, settings: str = "medium") -> tuple:
@@ -150,16 +161,28 @@ def texture_flow(a: np.ndarray, b: np.ndarray, settings: str = "medium") -> tupl
     to8 = lambda x: np.clip(x * 40.0 + 128.0, 0, 255).astype(np.uint8)  # noqa: E731
     A, B = to8(a), to8(b)
     dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
-    if settings == "fine":
+    if settings.startswith("fine"):
         dis.setFinestScale(0)
         dis.setPatchSize(8)
         dis.setPatchStride(2)
         dis.setGradientDescentIterations(50)
         dis.setVariationalRefinementIterations(10)
-    fw = dis.calc(A, B, None)
-    bw = dis.calc(B, A, None)
     h, w = a.shape
     xs, ys = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+
+    def flow(x, y, X, Y):
+        f = dis.calc(X, Y, None)
+        for _ in range(WARP_PASSES if settings.endswith("_warp") else 0):
+            # y warped back by f: y(p + f(p)) ≈ x(p); its residual flow r composes with f
+            yw = to8(cv2.remap(y, xs + f[..., 0], ys + f[..., 1], cv2.INTER_LINEAR,
+                               borderMode=cv2.BORDER_REPLICATE))
+            r = dis.calc(X, yw, None)
+            f = r + cv2.remap(f, xs + r[..., 0], ys + r[..., 1], cv2.INTER_LINEAR,
+                              borderMode=cv2.BORDER_REPLICATE)
+        return f
+
+    fw = flow(a, b, A, B)
+    bw = flow(b, a, B, A)
     back = cv2.remap(bw, xs + fw[..., 0], ys + fw[..., 1], cv2.INTER_LINEAR,
                      borderMode=cv2.BORDER_CONSTANT, borderValue=(1e3, 1e3))
     ok = np.linalg.norm(fw + back, axis=-1) <= FB_MAX_PX

@@ -39,7 +39,8 @@ def _triangulate(cj: Camera, uj: np.ndarray, ck: Camera, uk: np.ndarray) -> np.n
     return 0.5 * ((oj + s[:, None] * dj) + (ok + t[:, None] * dk))
 
 
-@pytest.mark.parametrize("dz,flow", [(0.004, "medium"), (-0.003, "medium"), (0.004, "fine")])
+@pytest.mark.parametrize("dz,flow", [(0.004, "medium"), (-0.003, "medium"), (0.004, "fine"),
+                                     (0.004, "fine_warp")])
 def test_pair_terms_triangulate_the_true_depth(dz, flow):
     """Photos of a speckled plane at Z = dz; the start mesh is the plane at Z = 0. The two
     targets of each sample (photo k's flow, photo j's source pixel) triangulate to Z ≈ dz."""
@@ -65,6 +66,38 @@ def test_pair_terms_triangulate_the_true_depth(dz, flow):
     for c in range(3):
         P += pr.samples.bary[:, c:c + 1] * start.vertices[start.faces[pr.samples.face, c]]
     assert np.abs(cams[-20].project(P) - pr.target_j).max() < 1e-3
+
+
+def test_warped_flow_recovers_a_varying_shift_the_plain_flow_shrinks():
+    """A speckle image moved by a known smooth field (2 px rms, varying over ~15 px): OpenCV DIS
+    with the medium preset recovers only part of the field (its gain, the least-squares slope of
+    the found flow on the true one, is well under 1); the "fine_warp" settings (finest scale,
+    then DIS again on the residual after warping, :data:`mitsuface.cross_view.WARP_PASSES`)
+    recover it with a gain within 2 % of 1 and a smaller end-point error."""
+    import cv2
+    from mitsuface.cross_view import texture_flow
+    a = speckle(384, seed=5).mean(-1)
+    a = (a - a.mean()) / a.std()
+    h, w = a.shape
+    xs, ys = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    n = np.random.default_rng(1).standard_normal((h, w, 2)).astype(np.float32)
+    d = np.stack([cv2.GaussianBlur(n[..., i], (0, 0), 15.0) for i in range(2)], -1)
+    d *= 2.0 / d.std()
+    b = cv2.remap(a, xs - d[..., 0], ys - d[..., 1], cv2.INTER_CUBIC)   # b(q) = a(q − d)
+    g = d.copy()   # the true flow: b(p + g(p)) = a(p), g(p) = d(p + g(p))
+    for _ in range(30):
+        g = cv2.remap(d, xs + g[..., 0], ys + g[..., 1], cv2.INTER_LINEAR)
+    inner = np.zeros((h, w), bool)
+    inner[40:-40, 40:-40] = True
+    out = {}
+    for st in ("medium", "fine_warp"):
+        f, ok = texture_flow(a, b, st)
+        sel = inner & ok
+        gain = float((f[sel] * g[sel]).sum() / (g[sel] ** 2).sum())
+        out[st] = (gain, float(np.median(np.linalg.norm(f[sel] - g[sel], axis=1))))
+    assert out["medium"][0] < 0.97, out
+    assert abs(out["fine_warp"][0] - 1) < 0.02, out
+    assert out["fine_warp"][1] < 0.6 * out["medium"][1], out
 
 
 def test_local_contrast_removes_smooth_shading():
