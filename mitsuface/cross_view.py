@@ -56,6 +56,12 @@ PAIRS = {"front": ("left45", "right45"), "left45": ("front", "left90"),
          "right45": ("front", "right90"), "left90": ("left45",), "right90": ("right45",)}
 #: Gaussian σ (px at 512) of the local mean / contrast of :func:`local_contrast`.
 CONTRAST_SIGMA_PX = 3.0
+#: Masks of the local contrast in :func:`pair_terms`: "own" (the render's hit mask and photo k's
+#: face segmentation) or "both" (their intersection, for both images: the edge of a mask is a
+#: strong feature of its contrast image, and where the render's silhouette and photo k's
+#: segmentation disagree the flow matches those edges instead of the skin; session 28, README
+#: "The cross-view flow's mask edges").
+CONTRAST_MASKS = ("own", "both")
 #: Forward–backward disagreement (px) above which a flow vector is dropped.
 FB_MAX_PX = 1.0
 #: Sample points need −n·r ≥ this in both views (grazing surface: least reliable parallax).
@@ -213,7 +219,8 @@ def relight_ratio(mesh: Mesh, rc: dict, sh_from: np.ndarray, sh_to: np.ndarray) 
 def pair_terms(mesh: Mesh, photo_j: np.ndarray, cam_j: Camera, photo_k: np.ndarray,
                cam_k: Camera, face_k: np.ndarray, texture_size: int, stride: int = 2,
                spp: int = 16, texture_j: np.ndarray | None = None,
-               src: str = "j", dst: str = "k", relight=None, flow: str = "medium") -> XViewPair:
+               src: str = "j", dst: str = "k", relight=None, flow: str = "medium",
+               contrast_mask: str = "own") -> XViewPair:
     """The L_xview samples and targets of the pair (j → k) on v^k = ``mesh`` (module docstring).
 
     photo_j, photo_k: (h, w, 3) float32 linear RGB at the cameras' size; cam_j, cam_k: the
@@ -222,7 +229,7 @@ def pair_terms(mesh: Mesh, photo_j: np.ndarray, cam_j: Camera, photo_k: np.ndarr
     sample; texture_j: T'_j if already projected (it only depends on photo j, v^k and cam_j);
     relight: None or (sh_j, sh_k) head-frame SH (9, 3) of the two views: the render of T'_j is
     re-lit from j's lighting to k's (:func:`relight_ratio`) before the flow; flow: the
-    :func:`texture_flow` settings.
+    :func:`texture_flow` settings; contrast_mask: :data:`CONTRAST_MASKS`.
     """
     import cv2
     from mitsuface.project_photons import project_photons
@@ -238,7 +245,10 @@ def pair_terms(mesh: Mesh, photo_j: np.ndarray, cam_j: Camera, photo_k: np.ndarr
     s = CONTRAST_SIGMA_PX * cam_k.width / 512.0
     ma = rc["mask"]
     mb = np.asarray(face_k, bool)
-    g, ok = texture_flow(local_contrast(img, ma, s), local_contrast(photo_k, mb, s), flow)
+    if contrast_mask not in CONTRAST_MASKS:
+        raise ValueError(f"pair_terms(): contrast_mask {contrast_mask!r} not in {CONTRAST_MASKS}")
+    ma_c, mb_c = (ma & mb, ma & mb) if contrast_mask == "both" else (ma, mb)
+    g, ok = texture_flow(local_contrast(img, ma_c, s), local_contrast(photo_k, mb_c, s), flow)
     grid = np.zeros_like(ma)
     grid[::stride, ::stride] = True
     inner = cv2.erode((ma & mb).astype(np.uint8), np.ones((7, 7), np.uint8)).astype(bool)

@@ -140,7 +140,8 @@ class RefineConfig:
     against −24.8 % at 512, README); xview_relight: re-light each projected photo
     from its view's SH lighting (``align/lighting.json``) to the destination view's before the
     L_xview flow (:func:`mitsuface.cross_view.relight_ratio`); xview_flow: the DIS settings of
-    that flow (:data:`mitsuface.cross_view.FLOW_SETTINGS`); regularize_to: the mesh L_edge and L_laplace
+    that flow (:data:`mitsuface.cross_view.FLOW_SETTINGS`); xview_mask: the masks of its local
+    contrast images (:data:`mitsuface.cross_view.CONTRAST_MASKS`); regularize_to: the mesh L_edge and L_laplace
     compare v with in outer iteration k — "outer" = v^k, the mesh that iteration starts from (each outer
     iteration may deform the head as far again), "start" = v⁰, the landmark-fitted start (the
     regularizers bound the total deformation); weights: {Weights field: value} (from the paper names L_photo, L_sem, L_edge,
@@ -180,6 +181,7 @@ class RefineConfig:
     xview_size: int = 0
     xview_relight: bool = False
     xview_flow: str = "medium"
+    xview_mask: str = "own"
     front_first: bool = True
     resolve_intersections: bool = True
     regularize_to: str = "outer"
@@ -210,7 +212,7 @@ _TABLES = {
             "xview_regauge": str, "xview_bundle_size": int, "xview_bundle_rounds": int,
             "xview_rebundle_rounds": int, "xview_size": int,
             "xview_relight": bool,
-            "xview_flow": str, "front_first": bool,
+            "xview_flow": str, "xview_mask": str, "front_first": bool,
             "resolve_intersections": bool, "regularize_to": str, "start": str},
     "align": {"realign_iters": int, "dense_align": bool},
     "ablation": {"warp": bool, "sem": bool, "front_only": bool},
@@ -315,7 +317,7 @@ def _check_config(c: RefineConfig, path) -> None:
     if c.sem_flow in ("normal", "distance", "gated") and c.sem_edges != "contour":
         raise InputError(f"{where}: sem_flow = \"{c.sem_flow}\" needs sem_edges = \"contour\" (it "
                          f"is the occluding contour's), got sem_edges = {c.sem_edges!r}")
-    from mitsuface.cross_view import FLOW_SETTINGS
+    from mitsuface.cross_view import CONTRAST_MASKS, FLOW_SETTINGS
     from mitsuface.xview_bundle import REGAUGE_MODES
     if c.xview_regauge not in REGAUGE_MODES:
         raise InputError(f"{where}: xview_regauge must be one of {', '.join(REGAUGE_MODES)}, "
@@ -323,6 +325,9 @@ def _check_config(c: RefineConfig, path) -> None:
     if c.xview_flow not in FLOW_SETTINGS:
         raise InputError(f"{where}: xview_flow must be one of {', '.join(FLOW_SETTINGS)}, "
                          f"got {c.xview_flow!r}")
+    if c.xview_mask not in CONTRAST_MASKS:
+        raise InputError(f"{where}: xview_mask must be one of {', '.join(CONTRAST_MASKS)}, "
+                         f"got {c.xview_mask!r}")
     if c.start not in ("identity", "structure"):
         raise InputError(f"{where}: start must be \"identity\" or \"structure\", got {c.start!r}")
     if c.regularize_to not in ("outer", "start"):
@@ -602,7 +607,7 @@ def _xview_pairs(mesh: Mesh, used, small, cfg, progress: bool, k: int, light=Non
         pr = pair_terms(mesh, img_j, cam_j, img_d, cam_d, face_d, cfg.texture_size,
                         stride=stride, texture_j=tex[j], src=j, dst=d,
                         relight=None if light is None else (light[j], light[d]),
-                        flow=cfg.xview_flow)
+                        flow=cfg.xview_flow, contrast_mask=cfg.xview_mask)
         out.append(pr)
         info[f"{j}->{d}"] = {**pr.info, "seconds": round(time.perf_counter() - t0, 2)}
     return out, info
@@ -717,7 +722,8 @@ def aligned_bundle(align_dir: Path, views, cfg) -> dict | None:
     base = RefineConfig()
     same = (solved == list(views)
             and all(getattr(cfg, k) == v for k, v in info.get("settings", {}).items())
-            and cfg.xview_pairs == base.xview_pairs and cfg.xview_flow == base.xview_flow)
+            and cfg.xview_pairs == base.xview_pairs and cfg.xview_flow == base.xview_flow
+            and cfg.xview_mask == base.xview_mask)
     return info if same else None
 
 

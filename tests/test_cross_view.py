@@ -68,6 +68,36 @@ def test_pair_terms_triangulate_the_true_depth(dz, flow):
     assert np.abs(cams[-20].project(P) - pr.target_j).max() < 1e-3
 
 
+def test_one_contrast_mask_for_both_images_keeps_the_flow_off_a_segmentation_edge():
+    """The start mesh is the truth (a speckled plane), but photo k's face segmentation misses a
+    band that the render covers (as a photo segmentation leaves out hair the head mesh has). With
+    each image's own mask the two contrast images have edges in different places, and near photo
+    k's edge the triangulated points leave the plane; with their intersection for both
+    (``contrast_mask="both"``) the 90th percentile of that error near the edge is under 0.7 × as
+    large (measured 0.10 against 0.18 mm)."""
+    from mitsuface.cross_view import pair_terms
+    from mitsuface.refine_run import render_view
+    tex = speckle()
+    plane = grid_plane(z=0.0)
+    cams = {y: Camera.look_at((0.5 * np.sin(np.radians(y)), 0.0, 0.5 * np.cos(np.radians(y))),
+                              (0, 0, 0), fov_deg=22.0, width=192, height=192) for y in (-20, 20)}
+    photos = {y: render_view(plane, tex, c, spp=16) for y, c in cams.items()}
+    face = render_view(plane, np.ones_like(tex), cams[20], spp=4).mean(-1) > 0.5
+    cols = np.nonzero(face.any(0))[0]
+    edge = cols[0] + int(0.35 * (cols[-1] - cols[0]))
+    face[:, :edge] = False
+    err = {}
+    for cm in ("own", "both"):
+        pr = pair_terms(plane, photos[-20], cams[-20], photos[20], cams[20], face, 512, stride=2,
+                        contrast_mask=cm)
+        near = pr.samples.pixel[:, 0] < edge + 12
+        assert near.sum() > 200
+        err[cm] = float(np.percentile(np.abs(pr.points[near, 2]), 90))
+    assert err["both"] < 0.7 * err["own"], err
+    with pytest.raises(ValueError, match="contrast_mask"):
+        pair_terms(plane, photos[-20], cams[-20], photos[20], cams[20], face, 512, contrast_mask="x")
+
+
 def test_warped_flow_recovers_a_varying_shift_the_plain_flow_shrinks():
     """A speckle image moved by a known smooth field (2 px rms, varying over ~15 px): OpenCV DIS
     with the medium preset recovers only part of the field (its gain, the least-squares slope of

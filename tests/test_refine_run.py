@@ -156,6 +156,7 @@ def test_stopped_run_resumes_from_the_last_finished_stage(run, tmp_path):
     ("[run]\nsem_edges = 1\n", ["bad.toml", "run.sem_edges"]),
     ("[run]\nsem_edges = \"nose\"\n", ["bad.toml", "sem_edges", "contour"]),
     ("[run]\nxview_flow = \"coarse\"\n", ["bad.toml", "xview_flow", "fine"]),
+    ("[run]\nxview_mask = \"photo\"\n", ["bad.toml", "xview_mask", "both"]),
     ("[run]\nsem_flow = \"tangent\"\n", ["bad.toml", "sem_flow", "normal"]),
     ("[run]\nsem_flow = \"normal\"\nsem_edges = \"all\"\n", ["bad.toml", "sem_flow", "sem_edges"]),
     ("[run]\nsem_flow = \"distance\"\nsem_edges = \"no_label\"\n", ["bad.toml", "sem_flow", "sem_edges"]),
