@@ -147,11 +147,13 @@ def local_contrast(img: np.ndarray, mask: np.ndarray, sigma: float) -> np.ndarra
 #: b warped back by the flow so far and DIS run again on the residual, composed (iterative
 #: warping). DIS shrinks a spatially varying shift: on a 1024-px photo moved by a smooth 2-px
 #: field varying over 15 / 40 px, the least-squares gain of the found flow on the true one is
-#: 0.888 / 0.971 ("medium"), 0.957 / 0.995 ("medium_warp"), 0.976 / 0.993 ("fine"), 0.993 /
-#: 0.999 ("fine_warp"; end-point error median 0.37 / 0.22 / 0.11 / 0.08 px at 15 px), at 0.2 /
-#: 0.5 / 1.4 / 3.7 s per forward + backward pair (test_cross_view). A shrunk flow pulls the
-#: correspondences towards the mesh it was rendered through, and so the bundle's cameras
-#: (README "The cross-view flow's shrinkage").
+#: 0.886 / 0.973 ("medium"), 0.957 / 0.996 ("medium_warp"), 0.976 / 0.994 ("fine"), 0.993 /
+#: 0.999 ("fine_warp"; end-point error median at 15 px 0.37 / 0.22 / 0.11 / 0.08 px), at 0.34 /
+#: 1.38 / 2.71 / 7.94 s per forward + backward pair with two other processes on the 2 cores
+#: (``benchmarks/flow_shrinkage.py`` → ``benchmarks/results/flow_shrinkage_s28.json``). In the
+#: pipeline "fine_warp" raised the alignment's head error on both seeds tried and lowered the
+#: refinement's on 2 of 4 (README "The cross-view flow's shrinkage and its mask edges"), so
+#: "medium" stays the default.
 FLOW_SETTINGS = ("medium", "fine", "medium_warp", "fine_warp")
 #: Residual passes of the "…_warp" settings.
 WARP_PASSES = 2
