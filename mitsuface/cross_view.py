@@ -59,8 +59,10 @@ CONTRAST_SIGMA_PX = 3.0
 #: Masks of the local contrast in :func:`pair_terms`: "own" (the render's hit mask and photo k's
 #: face segmentation) or "both" (their intersection, for both images: the edge of a mask is a
 #: strong feature of its contrast image, and where the render's silhouette and photo k's
-#: segmentation disagree the flow matches those edges instead of the skin; session 28, README
-#: "The cross-view flow's mask edges").
+#: segmentation disagree the flow matches those edges instead of the skin). Session 28: "both"
+#: took seed 107's one-round bundle drift from the truth cameras from 0.51° to 0.11°, but the
+#: refinement with it was lower on 2 of 4 seeds and the alignment's head worse (README "The
+#: cross-view flow's shrinkage and its mask edges"), so "own" stays the default.
 CONTRAST_MASKS = ("own", "both")
 #: Forward–backward disagreement (px) above which a flow vector is dropped.
 FB_MAX_PX = 1.0

@@ -32,7 +32,9 @@ relief is wrong the match is biased with it, and the bundle turns the cameras to
 107 with the truth cameras as the start, one bundle round on the identity head moved the
 front–left45 relative rotation by 0.51°, on the truth mesh by 0.05°, on this stage's head by
 0.14°; without the bundle's mesh prior the same 0.51°: the bias is in the correspondences, not
-the prior). So a further pass (``passes`` > 1) solves the bundle again on the head of the pass
+the prior; session 28: an iterated or one-mask flow, :data:`mitsuface.cross_view.FLOW_SETTINGS`,
+:data:`mitsuface.cross_view.CONTRAST_MASKS`, takes that round to 0.16 / 0.11°, yet gave no better
+head here, README). So a further pass (``passes`` > 1) solves the bundle again on the head of the pass
 before (:func:`rebundle_on_head`), triangulates the structure with those cameras on that head
 and fits D again from the identity head. ``RUN/head.ply`` is the displaced head (``head.obj`` with the
 template's UVs, ``head_displacement.npy`` its D, ``head_fit.json`` the log); the evaluation
