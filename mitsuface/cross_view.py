@@ -180,10 +180,10 @@ def texture_flow(a: np.ndarray, b: np.ndarray, settings: str = "medium") -> tupl
     h, w = a.shape
     xs, ys = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
 
-    def flow(x, y, X, Y):
+    def flow(y, X, Y):
         f = dis.calc(X, Y, None)
         for _ in range(WARP_PASSES if settings.endswith("_warp") else 0):
-            # y warped back by f: y(p + f(p)) ≈ x(p); its residual flow r composes with f
+            # y warped back by f: y(p + f(p)) ≈ the first image at p; its residual r composes with f
             yw = to8(cv2.remap(y, xs + f[..., 0], ys + f[..., 1], cv2.INTER_LINEAR,
                                borderMode=cv2.BORDER_REPLICATE))
             r = dis.calc(X, yw, None)
@@ -191,8 +191,8 @@ def texture_flow(a: np.ndarray, b: np.ndarray, settings: str = "medium") -> tupl
                               borderMode=cv2.BORDER_REPLICATE)
         return f
 
-    fw = flow(a, b, A, B)
-    bw = flow(b, a, B, A)
+    fw = flow(b, A, B)
+    bw = flow(a, B, A)
     back = cv2.remap(bw, xs + fw[..., 0], ys + fw[..., 1], cv2.INTER_LINEAR,
                      borderMode=cv2.BORDER_CONSTANT, borderValue=(1e3, 1e3))
     ok = np.linalg.norm(fw + back, axis=-1) <= FB_MAX_PX
