@@ -110,13 +110,22 @@ def make_capture(seed: int, size: int, spp: int, stereo: bool = False) -> Path:
     return folder
 
 
-def geometry(mesh_file: Path, truth: Path) -> dict:
-    from mitsuface.evaluate import evaluate_cli
-    g = evaluate_cli(mesh_file, truth)["geometry"]
+def _geometry_summary(g: dict) -> dict:
     return {"median_mm": round(g["median_mm"], 4), "mean_mm": round(g["mean_mm"], 4),
             "p95_mm": round(g["p95_mm"], 4),
             "regions_median_mm": {k: round(v["median_mm"], 4) for k, v in g["regions"].items()
                                   if v.get("n")}}
+
+
+def geometry(mesh_file: Path, truth: Path) -> dict:
+    """``evaluate_cli`` face-crop / region medians (mm) of ``mesh_file``; with the truth cameras
+    also ``"visible"``: the same under the visible-surface protocol (``geometry_visible``)."""
+    from mitsuface.evaluate import evaluate_cli
+    res = evaluate_cli(mesh_file, truth)
+    out = _geometry_summary(res["geometry"])
+    if "geometry_visible" in res:
+        out["visible"] = _geometry_summary(res["geometry_visible"])
+    return out
 
 
 def run_variant(capture: Path, run: Path, cfg: Path, align_run: Path | None) -> dict:
@@ -151,6 +160,9 @@ def run_variant(capture: Path, run: Path, cfg: Path, align_run: Path | None) -> 
     if lf is not None:
         rec["landmark_fitted_start"] = lf
         rec["reduction_from_landmark_fitted"] = round(1 - rec["after"]["median_mm"] / lf["median_mm"], 4)
+        if "visible" in lf and "visible" in rec["after"]:
+            rec["reduction_from_landmark_fitted_visible"] = round(
+                1 - rec["after"]["visible"]["median_mm"] / lf["visible"]["median_mm"], 4)
     cams = camera_pose_errors(run, align_run if align_run is not None else run / "align", truth)
     if cams is not None:
         rec["cameras"] = cams
@@ -205,6 +217,26 @@ def landmark_fitted_start(align_run: Path, run: Path, truth: Path) -> dict | Non
     return geometry(run / "landmark_fitted_start.ply", truth)
 
 
+def _visible_summary(rs: list) -> dict:
+    """The visible-surface protocol's counterparts of :func:`summarize`'s reductions (subjects
+    whose records have them): median and smallest reduction from the landmark-fitted start, and
+    the regions whose visible median did not fall below it."""
+    vs = [r for r in rs if "reduction_from_landmark_fitted_visible" in r]
+    if not vs or len(vs) != len(rs):
+        return {}
+    red = [r["reduction_from_landmark_fitted_visible"] for r in vs]
+    worse = sorted({f"{k} (seed {r['seed']})" for r in vs
+                    for k, a in r["after"]["visible"]["regions_median_mm"].items()
+                    if a >= r["landmark_fitted_start"]["visible"]["regions_median_mm"].get(k, -np.inf)})
+    return {"visible": {
+        "landmark_fitted_median_mm": round(float(np.median(
+            [r["landmark_fitted_start"]["visible"]["median_mm"] for r in vs])), 4),
+        "after_median_mm": round(float(np.median([r["after"]["visible"]["median_mm"] for r in vs])), 4),
+        "reduction_from_landmark_fitted_median": round(float(np.median(red)), 4),
+        "reduction_from_landmark_fitted_min": round(float(min(red)), 4),
+        "regions_not_below_landmark_fitted": worse}}
+
+
 def summarize(runs: list) -> dict:
     """Per variant: median over subjects of before/after medians and reduction, regions that
     did not fall, flipped / new self-intersecting counts, s/iteration, peak memory."""
@@ -230,6 +262,7 @@ def summarize(runs: list) -> dict:
                         if all("reduction_from_landmark_fitted" in r for r in rs) else {}),
                      "regions_not_improved_in_some_subject": worse,
                      **({"regions_not_below_landmark_fitted": worse_lf} if lf else {}),
+                     **_visible_summary(rs),
                      "flipped_triangles_max": max(r["validity"]["flipped_triangles"] for r in rs),
                      "new_self_intersecting_pairs_max": max(r["validity"]["new_self_intersecting_pairs"] for r in rs),
                      **({"self_intersecting_pairs_within_parts_max": max(

@@ -187,6 +187,14 @@ def cmd_evaluate(args) -> int:
     for name, r in (g.get("regions") or {}).items():
         if r.get("n"):
             print(f"  {name:13s} median {r['median_mm']:.3f} mm  mean {r['mean_mm']:.3f} mm")
+    gv = res.get("geometry_visible")
+    if gv is not None:
+        print(f"visible surface only ({100 * gv['visible_fraction_of_crop']:.0f} % of the face crop "
+              f"seen by a truth camera): median {gv['median_mm']:.3f} mm, mean {gv['mean_mm']:.3f} mm, "
+              f"p95 {gv['p95_mm']:.3f} mm")
+        for name, r in (gv.get("regions") or {}).items():
+            if r.get("n"):
+                print(f"  {name:13s} median {r['median_mm']:.3f} mm  mean {r['mean_mm']:.3f} mm")
     if "texture" in res:
         tx = res["texture"]
         print(f"albedo: CIEDE2000 mean {tx['delta_e2000_mean']:.2f}, PSNR {tx['psnr_db']:.2f} dB")

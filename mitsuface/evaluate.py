@@ -14,6 +14,14 @@ Geometry protocol (NoW-style, Sanyal et al. 2019, §"NoW benchmark"):
    triangles, :func:`scan_to_mesh`), summarised as median / mean / std / p95 in millimetres,
    also per evaluation region (:func:`evaluation_regions`).
 
+A NoW scan holds only the surface its scanner saw; the synthetic truth mesh also holds what no
+camera sees (teeth, tongue and mouth bag, the eyelids' inner sides, the eyeballs behind the
+lids, under the chin): 47 % of seed 107's face-crop vertices. The *visible-surface* variant
+(``visible=`` of :func:`geometry_errors`; ``"geometry_visible"`` of :func:`evaluate_cli` when
+the truth folder has its cameras, ``views.json``) runs steps 2–3 on the truth vertices that at
+least one of the capture's own cameras sees (:func:`visible_vertices`): the scan those photos
+amount to. Both are reported; ``"geometry"`` stays the all-vertex protocol.
+
 The transform always maps the *prediction* into the truth frame:
 ``aligned_pred = s · pred @ R.T + t``.
 
@@ -40,6 +48,11 @@ from mitsuface.types import REGION_NAMES, Mesh
 
 #: NoW face-crop radius around the nose tip, metres.
 CROP_RADIUS = 0.095
+#: A truth vertex is seen by a camera if that camera's ray through its projection hits nothing
+#: nearer to the camera than the vertex less this (metres; :func:`visible_vertices`).
+VISIBLE_TOL_M = 5e-4
+#: Sub-pixel offset of the extra occlusion rays of :func:`visible_vertices` (px).
+_JITTER_PX = 0.02
 #: Evaluation regions reported by :func:`evaluate_geometry` (see :func:`evaluation_regions`).
 EVAL_REGIONS = ("central_face", "nose", "mouth", "cheeks_side", "jaw_profile", "ears")
 #: PSNR reported when the masked texels are identical (MSE = 0), dB.
@@ -426,9 +439,47 @@ def _stats_mm(e_m) -> dict:
             "std_mm": float(e.std()), "p95_mm": float(np.percentile(e, 95))}
 
 
+def visible_vertices(truth_mesh, cameras, tol: float = VISIBLE_TOL_M) -> np.ndarray:
+    """(V,) bool: truth vertices that at least one of ``cameras`` sees (the visible-surface
+    protocol, module docstring).
+
+    truth_mesh: :class:`Mesh` (or anything with ``vertices`` (V, 3) m / ``faces`` (F, 3));
+    cameras: iterable of :class:`~mitsuface.camera.Camera` in the mesh's frame. A vertex is seen
+    by a camera when it projects inside the image, in front of the camera, and the camera's ray
+    through that projection (Mitsuba ray cast, :func:`mitsuface.render.raycast_pixels`) hits
+    nothing nearer to the camera than the vertex less ``tol`` metres.
+    """
+    from mitsuface.render import raycast_pixels
+    v, f = _mesh_arrays(truth_mesh, "visible_vertices(): truth_mesh")
+    mesh = Mesh(v.astype(np.float32), f.astype(np.int32), np.zeros((1, 2), np.float32),
+                np.zeros(f.shape, np.int32))
+    seen = np.zeros(len(v), bool)
+    for cam in cameras:
+        z = cam.to_camera(v)[:, 2]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            uv = cam.project(v)
+        ok = (z > 0) & np.all(np.isfinite(uv), 1)
+        ok &= (uv[:, 0] >= -0.5) & (uv[:, 1] >= -0.5) & (uv[:, 0] < cam.width - 0.5) \
+            & (uv[:, 1] < cam.height - 0.5)
+        if not ok.any():
+            continue
+        # nothing in front of the vertex: no first hit nearer to the camera than the vertex
+        # less tol. The ray cast is not watertight (a ray through an edge or a vertex can slip
+        # between its triangles), so the nearest of three rays, the second and third moved by
+        # JITTER_PX, decides: a crack loses one of them, not the occluder.
+        c = cam.center
+        d_hit = np.full(int(ok.sum()), np.inf)
+        for off in ((0.0, 0.0), (_JITTER_PX, 0.0), (0.0, _JITTER_PX)):
+            hit = raycast_pixels(mesh, cam, uv[ok] + off)
+            dh = np.linalg.norm(np.nan_to_num(hit["position"], nan=np.inf) - c, axis=1)
+            d_hit = np.minimum(d_hit, np.where(hit["mask"], dh, np.inf))
+        seen[np.flatnonzero(ok)[d_hit >= np.linalg.norm(v[ok] - c, axis=1) - tol]] = True
+    return seen
+
+
 def geometry_errors(pred_mesh, truth_mesh, truth_landmarks_3d=None, pred_landmarks_3d=None,
                     truth_regions=None, nose_tip=None, crop_radius: float = CROP_RADIUS,
-                    scale: bool = False, icp_iters: int = 30) -> GeometryErrors:
+                    scale: bool = False, icp_iters: int = 30, visible=None) -> GeometryErrors:
     """Run the geometry protocol (module docstring) and return per-vertex errors.
 
     pred_mesh, truth_mesh: :class:`Mesh` (or anything with ``vertices``/``faces``), metres.
@@ -438,21 +489,29 @@ def geometry_errors(pred_mesh, truth_mesh, truth_landmarks_3d=None, pred_landmar
     nose_tip: (3,) metres, crop centre; default: the frontmost (largest z) truth vertex.
     scale: fit a similarity (Umeyama scale) on the landmarks instead of a rigid transform.
     icp_iters: 0 disables ICP (with no landmarks the prediction is then used as is).
+    visible: (N,) bool or None: the visible-surface protocol (:func:`visible_vertices`): the
+        crop and every region keep only these truth vertices (ICP and the statistics alike).
     """
     pv, pf = _mesh_arrays(pred_mesh, "evaluate_geometry(): pred_mesh")
     tv, _ = _mesh_arrays(truth_mesh, "evaluate_geometry(): truth_mesh")
+    keep = np.ones(len(tv), bool)
+    if visible is not None:
+        keep = np.asarray(visible, bool).reshape(-1)
+        if keep.shape[0] != tv.shape[0]:
+            raise InputError(f"evaluate_geometry(): visible mask has {keep.shape[0]} entries "
+                             f"for {tv.shape[0]} truth vertices")
     regions = {}
     for name, m in (truth_regions or {}).items():
         m = np.asarray(m, bool).reshape(-1)
         if m.shape[0] != tv.shape[0]:
             raise InputError(f"evaluate_geometry(): region '{name}' mask has {m.shape[0]} "
                              f"entries for {tv.shape[0]} truth vertices")
-        regions[name] = m
+        regions[name] = m & keep
     c = tv[np.argmax(tv[:, 2])] if nose_tip is None else np.asarray(nose_tip, np.float64).reshape(3)
-    crop = face_crop(tv, c, crop_radius)
+    crop = face_crop(tv, c, crop_radius) & keep
     if not crop.any():
-        raise InputError(f"evaluate_geometry(): no truth vertex within {crop_radius} m of the "
-                         f"nose tip {c.tolist()}")
+        raise InputError(f"evaluate_geometry(): no {'visible ' if visible is not None else ''}"
+                         f"truth vertex within {crop_radius} m of the nose tip {c.tolist()}")
 
     R, t, s, lm_rmse = np.eye(3), np.zeros(3), 1.0, None
     if truth_landmarks_3d is not None and pred_landmarks_3d is not None:
@@ -750,6 +809,31 @@ def _same_topology_landmarks(pred: Mesh, truth: Mesh, landmarks_json: Path):
     return pred.vertices[ids].astype(np.float64)
 
 
+_VISIBLE_CACHE: dict = {}
+
+
+def truth_visible(truth_dir, truth_mesh=None) -> np.ndarray | None:
+    """(V,) bool :func:`visible_vertices` of ``truth_dir/mesh.ply`` from every camera of
+    ``truth_dir/views.json`` (the capture's cameras, second images included), or None without
+    that file. Cached per process by the two files' paths and modification times."""
+    from mitsuface.camera import Camera
+    truth_dir = Path(truth_dir)
+    vj, mf = truth_dir / "views.json", truth_dir / "mesh.ply"
+    if not vj.is_file() or not mf.is_file():
+        return None
+    key = (str(vj.resolve()), vj.stat().st_mtime_ns, mf.stat().st_mtime_ns)
+    if key not in _VISIBLE_CACHE:
+        try:
+            views = json.loads(vj.read_text())
+            cams = [Camera.from_json(r["camera"]) for r in views.values()]
+        except (ValueError, KeyError, TypeError) as exc:
+            raise InputError(f"{vj}: cannot read the truth cameras ({type(exc).__name__}: {exc})") from None
+        mesh = truth_mesh if truth_mesh is not None else load_mesh_file(mf)
+        _VISIBLE_CACHE.clear()
+        _VISIBLE_CACHE[key] = visible_vertices(mesh, cams)
+    return _VISIBLE_CACHE[key]
+
+
 def evaluate_cli(pred_path, truth_dir, pred_albedo=None, pred_landmarks=None,
                  heatmap_png=None) -> dict:
     """Evaluate a prediction file against a truth folder; returns a JSON-ready dict.
@@ -765,6 +849,10 @@ def evaluate_cli(pred_path, truth_dir, pred_albedo=None, pred_landmarks=None,
         truth's). Without it, a prediction with the truth's topology uses the truth landmark
         vertex ids (``landmarks.json``); otherwise the alignment is ICP from the identity.
     heatmap_png: optional path for :func:`error_heatmap` of the truth mesh.
+
+    With the truth cameras (``views.json``) the result also has ``"geometry_visible"``: the
+    same summary under the visible-surface protocol (:func:`truth_visible`, module docstring)
+    and ``"visible_fraction_of_crop"``.
     """
     truth_dir = Path(truth_dir)
     if not truth_dir.is_dir():
@@ -798,6 +886,11 @@ def evaluate_cli(pred_path, truth_dir, pred_albedo=None, pred_landmarks=None,
 
     ge = geometry_errors(pred, truth, truth_lm, pred_lm, regions)
     result = {"pred": str(pred_path), "truth": str(truth_dir), "geometry": summarize_geometry(ge)}
+    vis = truth_visible(truth_dir, truth)
+    if vis is not None:
+        gv = summarize_geometry(geometry_errors(pred, truth, truth_lm, pred_lm, regions, visible=vis))
+        gv["visible_fraction_of_crop"] = round(float(vis[ge.crop].mean()), 4)
+        result["geometry_visible"] = gv
     if heatmap_png is not None:
         result["heatmap_png"] = str(error_heatmap(truth, ge.errors_m * 1000.0, heatmap_png))
     if pred_albedo is not None:

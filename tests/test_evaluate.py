@@ -469,3 +469,78 @@ def test_scan_aligned_camera_frame_is_blind_to_vertices_sliding_along_the_surfac
     assert (f"; in the scan-to-mesh frame {rec['rotation_error_deg_scan_aligned']:.2f} deg, "
             f"{rec['translation_error_mm_scan_aligned']:.1f} mm, "
             f"{rec['position_error_mm_scan_aligned']:.1f} mm") in res.stdout
+
+
+# ----------------------------------------------------------------------------- visible surface
+def _head_with_hidden_part(head):
+    """``head`` plus a dense closed sphere inside it (a stand-in for the teeth and tongue that
+    the truth mesh holds and no photo sees), centred 40 mm behind the nose tip."""
+    inner = trimesh.creation.icosphere(subdivisions=5, radius=0.015)
+    nose = head.vertices[np.argmax(head.vertices[:, 2])].astype(np.float64)
+    iv = inner.vertices + nose - [0.0, 0.0, 0.04]
+    v = np.concatenate([head.vertices.astype(np.float64), iv])
+    f = np.concatenate([head.faces, inner.faces + head.n_vertices])
+    return _mesh(v, f), np.arange(head.n_vertices, len(v))
+
+
+def test_visible_vertices_sees_neither_the_inside_nor_the_back(head):
+    from mitsuface.camera import Camera
+    truth, inner = _head_with_hidden_part(head)
+    v = truth.vertices.astype(np.float64)
+    front = Camera.orbit(0, 0, 0.6, fov_deg=30, width=256, height=256)
+    seen = ev.visible_vertices(truth, [front])
+    assert not seen[inner].any()                              # inside the head: never seen
+    outer = np.arange(head.n_vertices)
+    facing = outer[v[outer, 2] > 0.05]                        # the face, turned to the camera
+    back = outer[v[outer, 2] < -0.02]
+    assert seen[facing].mean() > 0.98 and not seen[back].any()
+    # a camera behind the head sees the back, still not the inside
+    both = ev.visible_vertices(truth, [front, Camera.orbit(180, 0, 0.6, fov_deg=30, width=256,
+                                                           height=256)])
+    assert both[back].mean() > 0.98 and not both[inner].any()
+
+
+def test_visible_protocol_measures_only_what_a_camera_sees(tmp_path, head):
+    """A prediction wrong only inside the head (the hidden part 3 mm off) is wrong under the
+    all-vertex protocol and exact under the visible one; one 1 mm too far out on the whole face
+    shows in both. evaluate_cli reports the visible one when the truth has its cameras."""
+    from mitsuface.camera import Camera
+    truth, inner = _head_with_hidden_part(head)
+    cams = [Camera.orbit(y, 0, 0.6, fov_deg=30, width=256, height=256) for y in (-90, -45, 0, 45, 90)]
+    seen = ev.visible_vertices(truth, cams)
+    v = truth.vertices.astype(np.float64)
+    crop = ev.face_crop(v, v[np.argmax(v[:, 2])], ev.CROP_RADIUS)
+    frac_inner = np.isin(np.flatnonzero(crop), inner).mean()
+    assert frac_inner > 0.5                                   # the hidden part dominates the crop
+    moved = v.copy()
+    moved[inner] += [0.0, 0.0, 0.003]
+    pred_inner = _mesh(moved, truth.faces)
+    a = ev.evaluate_geometry(pred_inner, truth, icp_iters=0)
+    b = ev.evaluate_geometry(pred_inner, truth, icp_iters=0, visible=seen)
+    assert a["median_mm"] > 1.0 and b["median_mm"] < 1e-3
+    outer = np.arange(head.n_vertices)
+    n = trimesh.Trimesh(v, truth.faces, process=False).vertex_normals
+    out = v.copy()
+    out[outer] += 0.001 * n[outer]
+    c = ev.evaluate_geometry(_mesh(out, truth.faces), truth, icp_iters=0, visible=seen)
+    assert abs(c["median_mm"] - 1.0) < 0.05
+    # through evaluate_cli: the truth folder with views.json gets "geometry_visible"
+    d = tmp_path / "truth"
+    d.mkdir()
+    trimesh.Trimesh(v, truth.faces, process=False).export(d / "mesh.ply")
+    lm = np.arange(0, head.n_vertices, head.n_vertices // 10)
+    (d / "landmarks_3d.json").write_text(json.dumps(v[lm].tolist()))
+    trimesh.Trimesh(moved, truth.faces, process=False).export(tmp_path / "pred.ply")
+    (tmp_path / "lm.json").write_text(json.dumps(moved[lm].tolist()))
+    res = ev.evaluate_cli(tmp_path / "pred.ply", d, pred_landmarks=tmp_path / "lm.json")
+    assert "geometry_visible" not in res                      # no truth cameras, no visible protocol
+    (d / "views.json").write_text(json.dumps({f"v{i}": {"camera": c.to_json()}
+                                              for i, c in enumerate(cams)}))
+    res = ev.evaluate_cli(tmp_path / "pred.ply", d, pred_landmarks=tmp_path / "lm.json")
+    gv = res["geometry_visible"]
+    assert gv["median_mm"] < 0.01 and gv["regions"] == {}
+    assert gv["n"] == int((crop & seen).sum()) < res["geometry"]["n"]
+    assert abs(gv["visible_fraction_of_crop"] - seen[crop].mean()) <= 5e-5
+    (d / "views.json").write_text("{not json")
+    with pytest.raises(InputError, match="views.json: cannot read the truth cameras"):
+        ev.evaluate_cli(tmp_path / "pred.ply", d, pred_landmarks=tmp_path / "lm.json")
