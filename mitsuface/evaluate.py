@@ -814,8 +814,8 @@ _VISIBLE_CACHE: dict = {}
 
 def truth_visible(truth_dir, truth_mesh=None) -> np.ndarray | None:
     """(V,) bool :func:`visible_vertices` of ``truth_dir/mesh.ply`` from every camera of
-    ``truth_dir/views.json`` (the capture's cameras, second images included), or None without
-    that file. Cached per process by the two files' paths and modification times."""
+    ``truth_dir/views.json`` (the capture's cameras: second images and a depth scan's included),
+    or None without that file. Cached per process by the two files' paths and modification times."""
     from mitsuface.camera import Camera
     truth_dir = Path(truth_dir)
     vj, mf = truth_dir / "views.json", truth_dir / "mesh.ply"
@@ -825,7 +825,8 @@ def truth_visible(truth_dir, truth_mesh=None) -> np.ndarray | None:
     if key not in _VISIBLE_CACHE:
         try:
             views = json.loads(vj.read_text())
-            cams = [Camera.from_json(r["camera"]) for r in views.values()]
+            cams = [Camera.from_json(r["camera"]) for r in views.values()
+                    if isinstance(r, dict) and "camera" in r]
         except (ValueError, KeyError, TypeError) as exc:
             raise InputError(f"{vj}: cannot read the truth cameras ({type(exc).__name__}: {exc})") from None
         mesh = truth_mesh if truth_mesh is not None else load_mesh_file(mf)

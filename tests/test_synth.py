@@ -126,7 +126,9 @@ def test_depth_scan_is_rough_but_on_the_surface(capture):
 def test_evaluate_truth_against_itself_and_template(capture, tmp_path):
     r = _cli("evaluate", "--pred", str(capture / "truth" / "mesh.ply"), "--truth", str(capture), "--json")
     assert r.returncode == 0, r.stderr
-    assert json.loads(r.stdout)["geometry"]["median_mm"] < 0.005
+    res = json.loads(r.stdout)
+    assert res["geometry"]["median_mm"] < 0.005 and res["geometry_visible"]["median_mm"] < 0.005
+    assert 0.3 < res["geometry_visible"]["visible_fraction_of_crop"] < 0.95
     from mitsuface.synth import write_mesh_files
     write_mesh_files(load_template().mesh, tmp_path)
     r = _cli("evaluate", "--pred", str(tmp_path / "mesh.ply"), "--truth", str(capture), "--json",
