@@ -1169,13 +1169,17 @@ def refine_report(run, truth, out_html, title: str = "mitsuface refine", per_out
         heat = None
         if i in (0, len(meshes) - 1):
             heat = folder / f"{stem}_error_{'before' if i == 0 else 'after'}.png"
-        g = evaluate_cli(path, truth, heatmap_png=heat)["geometry"]
+        res = evaluate_cli(path, truth, heatmap_png=heat)
         if heat is not None:
             maps["before" if i == 0 else "after"] = heat.name
-        rows.append({"mesh": name, "median_mm": round(g["median_mm"], 4), "mean_mm": round(g["mean_mm"], 4),
-                     "p95_mm": round(g["p95_mm"], 4),
-                     "regions_median_mm": {k: round(v["median_mm"], 4) for k, v in g["regions"].items()
-                                           if v.get("n")}})
+        row = {"mesh": name}
+        for key, g in (("", res["geometry"]), ("visible_", res.get("geometry_visible"))):
+            if g is not None:   # "visible_": only the truth vertices a capture camera sees
+                row.update({f"{key}median_mm": round(g["median_mm"], 4), f"{key}mean_mm": round(g["mean_mm"], 4),
+                            f"{key}p95_mm": round(g["p95_mm"], 4),
+                            f"{key}regions_median_mm": {k: round(v["median_mm"], 4)
+                                                        for k, v in g["regions"].items() if v.get("n")}})
+        rows.append(row)
     renders = []
     for rel in log["outer"][-1]["renders"]:
         dst = folder / f"{stem}_render_{Path(rel).name}"
@@ -1188,10 +1192,17 @@ def refine_report(run, truth, out_html, title: str = "mitsuface refine", per_out
     _json_atomic(folder / f"{stem}.json", numbers)
     regions = sorted({k for r in rows for k in r["regions_median_mm"]})
     head = "".join(f"<th>{html.escape(x)}</th>" for x in ["mesh", "median", "mean", "p95"] + regions)
-    body = "".join("<tr>" + "".join(f"<td>{html.escape(str(x))}</td>" for x in
-                                    [r["mesh"], r["median_mm"], r["mean_mm"], r["p95_mm"]]
-                                    + [r["regions_median_mm"].get(k, "") for k in regions]) + "</tr>"
-                   for r in rows)
+
+    def table(key):
+        return "".join("<tr>" + "".join(f"<td>{html.escape(str(x))}</td>" for x in
+                                        [r["mesh"], r[f"{key}median_mm"], r[f"{key}mean_mm"], r[f"{key}p95_mm"]]
+                                        + [r[f"{key}regions_median_mm"].get(k, "") for k in regions]) + "</tr>"
+                       for r in rows)
+    body = table("")
+    visible = ("" if "visible_median_mm" not in rows[0] else
+               "<p>The same on the visible surface only (the truth vertices that one of the capture's "
+               "cameras sees; the truth mesh also holds teeth, tongue, the eyelids' inner sides and "
+               f"the skin under the chin, which no photo shows):</p><table><tr>{head}</tr>{table('visible_')}</table>")
     v = log["validity"]
     doc = f"""<!doctype html><html><head><meta charset="utf-8"><title>{html.escape(title)}</title>
 <style>body{{font-family:sans-serif;margin:2em}}td,th{{padding:2px 8px;text-align:right}}
@@ -1200,6 +1211,7 @@ table{{border-collapse:collapse}}tr:nth-child(even){{background:#eee}}img{{max-w
 <p>Run <code>{html.escape(str(run))}</code>, truth <code>{html.escape(str(truth))}</code>.
 Scan-to-mesh error (mm, face crop, truth points to the mesh; <code>mitsuface evaluate</code>):</p>
 <table><tr>{head}</tr>{body}</table>
+{visible}
 <p>Outer iterations {len(log['outer'])} ({html.escape(', '.join('+'.join(o['views']) for o in log['outer']))}),
 {log['config']['iters']} Adam steps each at {log['config']['size']} px;
 {log['s_per_iter_median']} s per iteration (median), {log['seconds_total']} s in all, peak memory

@@ -267,6 +267,9 @@ def test_report_has_error_maps_and_numbers(run, tmp_path):
     assert [r["mesh"] for r in n["errors"]] == ["start", "outer 1"]
     for r in n["errors"]:
         assert 0 < r["median_mm"] < 20 and str(r["median_mm"]) in html
+        # the visible-surface protocol's table (the subject's truth has its cameras)
+        assert 0 < r["visible_median_mm"] < 20 and f"<td>{r['visible_median_mm']}</td>" in html
+    assert "visible surface only" in html
     for name in ("report_error_before.png", "report_error_after.png", "report_render_front.png",
                  "report_render_left45.png"):
         img = cv2.imread(str(tmp_path / name))
