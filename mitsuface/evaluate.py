@@ -466,7 +466,7 @@ def visible_vertices(truth_mesh, cameras, tol: float = VISIBLE_TOL_M) -> np.ndar
         # nothing in front of the vertex: no first hit nearer to the camera than the vertex
         # less tol. The ray cast is not watertight (a ray through an edge or a vertex can slip
         # between its triangles), so the nearest of three rays, the second and third moved by
-        # JITTER_PX, decides: a crack loses one of them, not the occluder.
+        # _JITTER_PX, decides: a crack loses one of them, not the occluder.
         c = cam.center
         d_hit = np.full(int(ok.sum()), np.inf)
         for off in ((0.0, 0.0), (_JITTER_PX, 0.0), (0.0, _JITTER_PX)):
@@ -888,7 +888,7 @@ def evaluate_cli(pred_path, truth_dir, pred_albedo=None, pred_landmarks=None,
     ge = geometry_errors(pred, truth, truth_lm, pred_lm, regions)
     result = {"pred": str(pred_path), "truth": str(truth_dir), "geometry": summarize_geometry(ge)}
     vis = truth_visible(truth_dir, truth)
-    if vis is not None:
+    if vis is not None and (vis & ge.crop).any():   # no camera sees the crop: all-vertex only
         gv = summarize_geometry(geometry_errors(pred, truth, truth_lm, pred_lm, regions, visible=vis))
         gv["visible_fraction_of_crop"] = round(float(vis[ge.crop].mean()), 4)
         result["geometry_visible"] = gv
