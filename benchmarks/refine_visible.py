@@ -47,15 +47,13 @@ def protocols(mesh: Path, truth: Path) -> dict:
     key = (str(mesh), mesh.stat().st_mtime_ns)
     if key in _DONE:
         return _DONE[key]
+    from benchmarks.refine import _geometry_summary
     res = evaluate_cli(mesh, truth)
-    out = {}
-    for name, key in (("all", "geometry"), ("visible", "geometry_visible")):
-        g = res[key]
-        out[name] = {"median_mm": round(g["median_mm"], 4),
-                     "regions_median_mm": {k: round(v["median_mm"], 4)
-                                           for k, v in g["regions"].items() if v.get("n")}}
+    out = {name: _geometry_summary(res[field])
+           for name, field in (("all", "geometry"), ("visible", "geometry_visible"))}
     out["visible_fraction_of_crop"] = res["geometry_visible"]["visible_fraction_of_crop"]
     out["mtime_ns"] = key[1]
+    _DONE[key] = out
     return out
 
 
