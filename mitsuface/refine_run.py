@@ -77,7 +77,13 @@ class RefineConfig:
     :func:`~mitsuface.refine_geometry.contour_distance_flow`) or "gated" (f, less the samples
     it moves much further than the photo silhouette is,
     :func:`~mitsuface.refine_geometry.contour_flow_gate`); sem_outer: the outer iterations k
-    (0-based) whose refinement has L_sem^k (empty = every one); xview_exclude:
+    (0-based) whose refinement has L_sem^k (empty = every one); resegment_deg: in each prepare_k,
+    the photo segmentation Seg(I^R) of a view without landmarks (a profile, segmented from its
+    prior render, :func:`mitsuface.segment_face.segment_face`) is made again from the render of
+    v^k at the current camera when that camera has turned by more than this many degrees,
+    relative to the front camera, since Seg(I^R) was made (:func:`resegment_turn`,
+    :func:`resegment_photo`; ``prepare_k/<view>_seg_photo.png``, used from then on; 0 = never);
+    xview_exclude:
     template region names whose faces L_xview does not sample in the refinement (the bundle
     adjustment still uses them; ``["ears"]`` measured on seeds 37, 43, 44: the ears of seed 43
     1.53 → 1.23 mm, still not below the landmark-fitted start, seed 37's ears and seed 44's
@@ -167,6 +173,7 @@ class RefineConfig:
     sem_edges: str = "all"
     sem_flow: str = "full"
     sem_outer: tuple = ()
+    resegment_deg: float = 0.0
     xview_exclude: tuple = ()
     stiff_regions: tuple = ()
     stiff_factor: float = 10.0
@@ -206,7 +213,7 @@ _TABLES = {
     "run": {"outer": int, "iters": int, "size": int, "spp": int, "texture_size": int,
             "views": list, "front": str, "seed": int, "template": str, "render_spp": int,
             "sem_band_px": float, "sem_exclude": list, "xview_exclude": list, "sem_edges": str,
-            "sem_flow": str, "sem_outer": list,
+            "sem_flow": str, "sem_outer": list, "resegment_deg": float,
             "stiff_regions": list, "stiff_factor": float,
             "xview_pairs": list, "xview_pnp": bool, "xview_bundle": bool, "xview_rebundle": bool,
             "xview_regauge": str, "xview_bundle_size": int, "xview_bundle_rounds": int,
@@ -280,7 +287,7 @@ def load_config(path=None, **overrides) -> RefineConfig:
 def _check_config(c: RefineConfig, path) -> None:
     where = f"--config '{path}'"
     for name, lo in (("outer", 1), ("iters", 0), ("size", 32), ("spp", 1), ("texture_size", 16),
-                     ("render_spp", 1), ("realign_iters", 0), ("sem_band_px", 0),
+                     ("render_spp", 1), ("realign_iters", 0), ("sem_band_px", 0), ("resegment_deg", 0),
                      ("xview_bundle_size", 0), ("xview_size", 0), ("xview_bundle_rounds", 1),
                      ("xview_rebundle_rounds", 0)):
         if getattr(c, name) < lo:
@@ -444,12 +451,52 @@ class _Run:
 # ------------------------------------------------------------------------------ view data
 @dataclass
 class _Photo:
-    """One aligned photo: name, full-size (H, W, 3) uint8 sRGB, Seg(I^R) (H, W) uint8, landmarks."""
+    """One aligned photo: name, full-size (H, W, 3) uint8 sRGB, Seg(I^R) (H, W) uint8, landmarks,
+    and ``seg_turn``: the (3, 3) rotation R_view R_frontᵀ of the cameras Seg(I^R) was made with
+    (its prior's pose; None when unknown), for :func:`resegment_turn`."""
 
     view: str
     rgb8: np.ndarray
     seg: np.ndarray
     landmarks: object
+    seg_turn: np.ndarray | None = None
+
+
+def _seg_camera(align_dir: Path, view: str) -> Camera | None:
+    """The camera ``mitsuface align`` segmented ``view``'s photo with (the pose of the render
+    that was its prior): the landmark pose kept before the bundle (``poses_landmarks/``) when the
+    view joined it, else its pose."""
+    for sub in ("poses_landmarks", "poses"):
+        f = align_dir / sub / f"{view}.json"
+        if f.is_file():
+            return Camera.from_json(f.read_text())
+    return None
+
+
+def _turn(cam: Camera, front: Camera) -> np.ndarray:
+    """(3, 3) rotation of ``cam`` relative to ``front`` (R_cam R_frontᵀ)."""
+    return np.asarray(cam.R, np.float64) @ np.asarray(front.R, np.float64).T
+
+
+def resegment_turn(photo: _Photo, cam: Camera, front: Camera) -> float | None:
+    """Degrees the camera of ``photo`` has turned, relative to the front camera, since its
+    Seg(I^R) was made (:attr:`_Photo.seg_turn`); None when that is unknown."""
+    if photo.seg_turn is None:
+        return None
+    d = _turn(cam, front) @ photo.seg_turn.T
+    return float(np.degrees(np.arccos(np.clip((np.trace(d) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def resegment_photo(t, mesh: Mesh, photo: _Photo, cam: Camera, front: Camera) -> _Photo:
+    """Seg(I^R) of ``photo`` made again (:func:`mitsuface.segment_face.segment_face`, the prior
+    path: the photo has no landmarks) with the render segmentation of ``mesh`` at the full-size
+    camera ``cam`` as the prior, the way ``mitsuface align`` made it from the aligned pose; the
+    returned photo's ``seg_turn`` is that of ``cam`` against ``front``."""
+    from mitsuface.segment_face import segment_face, truth_to_seg
+    from mitsuface.synth import label_map
+    prior = truth_to_seg(label_map(t, mesh, cam), t.region_names)
+    seg = segment_face(photo.rgb8, photo.landmarks, prior=prior)
+    return replace(photo, seg=seg, seg_turn=_turn(cam, front))
 
 
 def _load_photos(align_dir: Path, capture: Path, views) -> dict:
@@ -472,7 +519,8 @@ def _load_photos(align_dir: Path, capture: Path, views) -> dict:
             d = json.loads(lmf.read_text())
             lm = Landmarks(np.asarray(d["xy"], np.float64), np.asarray(d["z"], np.float64),
                            d["width"], d["height"], d.get("tracker", "mediapipe_face_landmarker_478"))
-        out[v] = _Photo(v, rgb, seg, lm)
+        sc, fc = _seg_camera(align_dir, v), _seg_camera(align_dir, "front")
+        out[v] = _Photo(v, rgb, seg, lm, _turn(sc, fc) if sc is not None and fc is not None else None)
     return out
 
 
@@ -923,6 +971,7 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
                         if cfg.xview_rebundle_rounds else cfg)
                 new, meta["bundle"] = settle_cameras(mesh, used, cams, photos, rcfg, progress, k)
                 cams.update(new)
+            front_cam = cams[cfg.front]
             for v in tqdm(used, desc=f"outer {k}: flow + texture", unit="view", leave=False,
                           disable=not progress):
                 cam = cams[v]
@@ -930,6 +979,16 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
                     ref_tex = textures.get(v, textures.get(cfg.front))
                     cam, diag = realign_view(mesh, photos[v], cam, ref_tex, cfg.realign_iters)
                     meta["realign"][v] = diag
+                turn = resegment_turn(photos[v], cam, front_cam) if v != cfg.front else None
+                if (cfg.resegment_deg > 0 and photos[v].landmarks is None and turn is not None
+                        and turn > cfg.resegment_deg):  # [run] resegment_deg: Seg(I^R) again
+                    t1 = time.perf_counter()
+                    photos[v] = resegment_photo(t, mesh, photos[v], cam, front_cam)
+                    _labels_png(part / f"{v}_seg_photo.png", photos[v].seg)
+                    _json_atomic(part / f"{v}_seg_photo.json", {
+                        "turned_deg": round(turn, 3), "front_camera": json.loads(front_cam.to_json()),
+                        "seconds": round(time.perf_counter() - t1, 2)})
+                    meta.setdefault("resegmented", {})[v] = round(turn, 3)
                 if v in textures:
                     prev = textures[v]
                 else:
@@ -953,6 +1012,13 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
         for v in used:
             cams[v] = Camera.from_json((prep / f"{v}_camera.json").read_text())
             textures[v] = load_image(prep / f"{v}_texture.exr")
+            if (prep / f"{v}_seg_photo.json").is_file():  # re-segmented in this stage (resume)
+                import cv2
+                fc = Camera.from_json(json.dumps(json.loads((prep / f"{v}_seg_photo.json")
+                                                            .read_text())["front_camera"]))
+                photos[v] = replace(photos[v], seg=cv2.imread(str(prep / f"{v}_seg_photo.png"),
+                                                              cv2.IMREAD_UNCHANGED),
+                                    seg_turn=_turn(cams[v], fc))
         if stopped(stage):
             return {"stopped_after": stage}
 

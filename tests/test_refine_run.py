@@ -579,3 +579,84 @@ def test_xview_bundle_resolves_the_cameras_again_in_later_outer_iterations(run, 
         assert (a.width, a.height) == (p.width, p.height) and np.array_equal(a.K, p.K)
         moved = max(moved, float(np.abs(a.t - p.t).max()), float(np.abs(a.R - p.R).max()))
     assert moved > 0
+
+
+def test_resegment_turn_measures_the_turn_relative_to_the_front():
+    """:func:`resegment_turn`: 0° when view and front turned together (a change of gauge), the
+    yaw added to the view alone otherwise, None when the segmentation's cameras are unknown."""
+    from mitsuface.align_rigid import yawed_camera
+    from mitsuface.camera import Camera
+    from mitsuface.refine_run import _Photo, _turn, resegment_turn
+    front = Camera.look_at((0, 0, 0.6), (0, 0, 0), fov_deg=30.0, width=64, height=64)
+    side = yawed_camera(front, 45)
+    p = _Photo("left45", np.zeros((64, 64, 3), np.uint8), np.zeros((64, 64), np.uint8), None,
+               _turn(side, front))
+    assert resegment_turn(p, side, front) == pytest.approx(0, abs=1e-4)
+    assert resegment_turn(p, yawed_camera(side, 20), yawed_camera(front, 20)) == pytest.approx(0, abs=1e-4)
+    assert resegment_turn(p, yawed_camera(side, 8), front) == pytest.approx(8, abs=1e-4)
+    assert resegment_turn(_Photo("x", p.rgb8, p.seg, None), side, front) is None
+
+
+def test_resegment_deg_remakes_a_segmentation_made_at_a_turned_camera(run, tmp_path, monkeypatch):
+    """[run] resegment_deg: the left45 photo without landmarks was segmented from a prior
+    rendered 12° off its camera (as a profile the landmarker misses is, from the pose prior);
+    with resegment_deg = 5 prepare_0 segments it again from the render at the current camera,
+    which matches the truth silhouette better, and refine_0 (also after a resume) uses that
+    segmentation; with resegment_deg = 20 it is kept."""
+    import shutil
+    import mitsuface.refine_geometry as rg
+    from mitsuface.align_rigid import yawed_camera
+    from mitsuface.camera import Camera
+    from mitsuface.detect_landmarks import load_rgb8
+    from mitsuface.project_photons import _photo_path
+    from mitsuface.segment_face import segment_face, truth_to_seg
+    from mitsuface.synth import label_map
+    from mitsuface.template import load_template
+    subj, out, _ = run
+    t = load_template("makehuman")
+    al = tmp_path / "align"
+    shutil.copytree(out / "align", al)
+    (al / "landmarks" / "left45.json").unlink()
+    cam = Camera.from_json((al / "poses" / "left45.json").read_text())
+    off = yawed_camera(cam, 12)
+    (al / "poses_landmarks").mkdir(exist_ok=True)
+    for v, c in (("front", Camera.from_json((al / "poses" / "front.json").read_text())), ("left45", off)):
+        (al / "poses_landmarks" / f"{v}.json").write_text(c.to_json())
+    mesh0 = t.mesh.with_vertices(np.load(out / "start" / "vertices.npy"))
+    photo = load_rgb8(_photo_path(subj, al, "left45"))
+    bad = segment_face(photo, None, prior=truth_to_seg(label_map(t, mesh0, off), t.region_names))
+    cv2.imwrite(str(al / "segmentation" / "left45_photo.png"), bad)
+    truth = cv2.imread(str(subj / "truth" / "labels_left45.png"), cv2.IMREAD_UNCHANGED)
+    truth = truth_to_seg(truth, t.region_names) > 0
+
+    def sil(seg):
+        return ((seg > 0) & truth).sum() / ((seg > 0) | truth).sum()
+
+    real, seen = rg.refine_views, []
+
+    def record(mesh, views, *a, **kw):
+        seen.append(views[1].mask.copy())
+        return real(mesh, views, *a, **kw)
+    monkeypatch.setattr(rg, "refine_views", record)
+    cfg = RefineConfig(**{**TINY, "outer": 1, "front_first": False, "resegment_deg": 5.0})
+    r = tmp_path / "reseg"
+    refine_capture(subj, r, cfg, progress=False, align_run=al, stop_after="prepare_0")
+    meta = json.loads((r / "prepare_0" / "prepare.json").read_text())
+    assert meta["resegmented"] == {"left45": pytest.approx(12, abs=0.01)}
+    new = cv2.imread(str(r / "prepare_0" / "left45_seg_photo.png"), cv2.IMREAD_UNCHANGED)
+    assert sil(new) > sil(bad) + 0.02, (sil(new), sil(bad))
+    refine_capture(subj, r, cfg, progress=False, align_run=al, resume=True, stop_after="refine_0")
+    small = cv2.resize(new, seen[-1].shape[::-1], interpolation=cv2.INTER_NEAREST) > 0
+    assert np.array_equal(seen[-1], small)
+    kept = tmp_path / "kept"
+    refine_capture(subj, kept, replace_cfg(cfg, resegment_deg=20.0), progress=False, align_run=al,
+                   stop_after="refine_0")
+    assert not (kept / "prepare_0" / "left45_seg_photo.png").exists()
+    assert "resegmented" not in json.loads((kept / "prepare_0" / "prepare.json").read_text())
+    old = cv2.resize(bad, seen[-1].shape[::-1], interpolation=cv2.INTER_NEAREST) > 0
+    assert np.array_equal(seen[-1], old)
+
+
+def replace_cfg(cfg, **kw):
+    from dataclasses import replace
+    return replace(cfg, **kw)
