@@ -12,7 +12,9 @@ One job, in stages, each written to the run folder ``RUN`` atomically (built in
                   views): camera (k > 0: re-aligned on v^k by the sliding landmark refinement with
                   that view's texture from the previous iteration), Seg(I^{S,k}) of v^k, the flow
                   f^k = ``compute_flow(Seg(I^R), Seg(I^{S,k}))``, the warped photo I^W = η(I^R, f^k)
-                  and its projection into the view's surrogate texture T^k (§4.2).
+                  and its projection into the view's surrogate texture T^k (§4.2); with
+                  [run] resegment_deg, first Seg(I^R) of a view without landmarks made again
+                  when its camera has turned since it was made (``<view>_seg_photo.png``).
 * ``refine_k``    :func:`mitsuface.refine_geometry.refine_views` from v^k with every prepared view
                   (E = Σ_views [w L_photo + w L_sem^k (+ w L_xview^k, :mod:`mitsuface.cross_view`)]
                   + w L_edge + w L_laplace): the mesh v^{k+1}
