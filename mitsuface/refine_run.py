@@ -483,10 +483,8 @@ def _turn(cam: Camera, front: Camera) -> np.ndarray:
 def resegment_turn(photo: _Photo, cam: Camera, front: Camera) -> float | None:
     """Degrees the camera of ``photo`` has turned, relative to the front camera, since its
     Seg(I^R) was made (:attr:`_Photo.seg_turn`); None when that is unknown."""
-    if photo.seg_turn is None:
-        return None
-    d = _turn(cam, front) @ photo.seg_turn.T
-    return float(np.degrees(np.arccos(np.clip((np.trace(d) - 1.0) / 2.0, -1.0, 1.0))))
+    from mitsuface.align_rigid import rotation_angle_deg
+    return None if photo.seg_turn is None else rotation_angle_deg(_turn(cam, front), photo.seg_turn)
 
 
 def resegment_photo(t, mesh: Mesh, photo: _Photo, cam: Camera, front: Camera) -> _Photo:
@@ -506,7 +504,7 @@ def _load_photos(align_dir: Path, capture: Path, views) -> dict:
     from mitsuface.detect_landmarks import load_rgb8
     from mitsuface.project_photons import _photo_path
     from mitsuface.types import Landmarks
-    out = {}
+    out, fc = {}, _seg_camera(align_dir, "front")
     for v in views:
         if not (align_dir / "poses" / f"{v}.json").is_file():
             continue
@@ -521,7 +519,7 @@ def _load_photos(align_dir: Path, capture: Path, views) -> dict:
             d = json.loads(lmf.read_text())
             lm = Landmarks(np.asarray(d["xy"], np.float64), np.asarray(d["z"], np.float64),
                            d["width"], d["height"], d.get("tracker", "mediapipe_face_landmarker_478"))
-        sc, fc = _seg_camera(align_dir, v), _seg_camera(align_dir, "front")
+        sc = _seg_camera(align_dir, v)
         out[v] = _Photo(v, rgb, seg, lm, _turn(sc, fc) if sc is not None and fc is not None else None)
     return out
 

@@ -603,6 +603,7 @@ def test_resegment_deg_remakes_a_segmentation_made_at_a_turned_camera(run, tmp_p
     with resegment_deg = 5 prepare_0 segments it again from the render at the current camera,
     which matches the truth silhouette better, and refine_0 (also after a resume) uses that
     segmentation; with resegment_deg = 20 it is kept."""
+    import dataclasses
     import shutil
     import mitsuface.refine_geometry as rg
     from mitsuface.align_rigid import yawed_camera
@@ -649,14 +650,9 @@ def test_resegment_deg_remakes_a_segmentation_made_at_a_turned_camera(run, tmp_p
     small = cv2.resize(new, seen[-1].shape[::-1], interpolation=cv2.INTER_NEAREST) > 0
     assert np.array_equal(seen[-1], small)
     kept = tmp_path / "kept"
-    refine_capture(subj, kept, replace_cfg(cfg, resegment_deg=20.0), progress=False, align_run=al,
+    refine_capture(subj, kept, dataclasses.replace(cfg, resegment_deg=20.0), progress=False, align_run=al,
                    stop_after="refine_0")
     assert not (kept / "prepare_0" / "left45_seg_photo.png").exists()
     assert "resegmented" not in json.loads((kept / "prepare_0" / "prepare.json").read_text())
     old = cv2.resize(bad, seen[-1].shape[::-1], interpolation=cv2.INTER_NEAREST) > 0
     assert np.array_equal(seen[-1], old)
-
-
-def replace_cfg(cfg, **kw):
-    from dataclasses import replace
-    return replace(cfg, **kw)
