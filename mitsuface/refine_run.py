@@ -85,6 +85,10 @@ class RefineConfig:
     v^k at the current camera when that camera has turned by more than this many degrees,
     relative to the front camera, since Seg(I^R) was made (:func:`resegment_turn`,
     :func:`resegment_photo`; ``prepare_k/<view>_seg_photo.png``, used from then on; 0 = never);
+    resegment_guard: keep that new Seg(I^R) only when the flow f^k explains it at least as well as
+    the old one (:func:`flow_iou`: mean class IoU of the warped photo segmentation against
+    Seg(I^{S,k}), new ≥ old; a rejected one is written as ``<view>_seg_photo_rejected.png`` and
+    tried again in the next prepare_k; ``<view>_seg_photo.json`` has both values);
     xview_exclude:
     template region names whose faces L_xview does not sample in the refinement (the bundle
     adjustment still uses them; ``["ears"]`` measured on seeds 37, 43, 44: the ears of seed 43
@@ -176,6 +180,7 @@ class RefineConfig:
     sem_flow: str = "full"
     sem_outer: tuple = ()
     resegment_deg: float = 0.0
+    resegment_guard: bool = False
     xview_exclude: tuple = ()
     stiff_regions: tuple = ()
     stiff_factor: float = 10.0
@@ -215,7 +220,7 @@ _TABLES = {
     "run": {"outer": int, "iters": int, "size": int, "spp": int, "texture_size": int,
             "views": list, "front": str, "seed": int, "template": str, "render_spp": int,
             "sem_band_px": float, "sem_exclude": list, "xview_exclude": list, "sem_edges": str,
-            "sem_flow": str, "sem_outer": list, "resegment_deg": float,
+            "sem_flow": str, "sem_outer": list, "resegment_deg": float, "resegment_guard": bool,
             "stiff_regions": list, "stiff_factor": float,
             "xview_pairs": list, "xview_pnp": bool, "xview_bundle": bool, "xview_rebundle": bool,
             "xview_regauge": str, "xview_bundle_size": int, "xview_bundle_rounds": int,
@@ -536,6 +541,29 @@ def _small(photo: _Photo, cam: Camera):
     return srgb_decode(rgb.astype(np.float32) / 255.0).astype(np.float32), seg
 
 
+def flow_iou(seg_photo: np.ndarray, seg_render: np.ndarray, f: np.ndarray) -> float:
+    """How well the flow f (h, w, 2) px explains Seg(I^R) (h, w) uint8: the mean over classes of
+    the IoU of Seg(I^R) warped by f against Seg(I^{S,k}) (h, w) uint8 (0 with no class)."""
+    from mitsuface.project_photons import class_iou
+    from mitsuface.warp_flow import warp_labels
+    return float(np.mean(list(class_iou(warp_labels(seg_photo, f), seg_render).values()) or [0]))
+
+
+def resegment_check(t, mesh: Mesh, old: _Photo, new: _Photo, cam_full: Camera,
+                    cfg: RefineConfig) -> dict:
+    """[run] resegment_guard: the flow f^k from each of two Seg(I^R) of one photo to the render
+    segmentation Seg(I^{S,k}) of ``mesh`` at ``cam_full`` scaled to ``cfg.size``, and
+    :func:`flow_iou` of each. Returns {"flow_iou_old", "flow_iou_new", "kept": new ≥ old}."""
+    from mitsuface.project_photons import render_segmentation
+    from mitsuface.warp_flow import compute_flow
+    cam = scale_camera(cam_full, cfg.size)
+    seg_render = render_segmentation(t, mesh, cam)
+    iou = [flow_iou(s, seg_render, compute_flow(s, seg_render))
+           for s in (_small(old, cam)[1], _small(new, cam)[1])]
+    return {"flow_iou_old": round(iou[0], 4), "flow_iou_new": round(iou[1], 4),
+            "kept": bool(iou[1] >= iou[0])}
+
+
 def prepare_view(t, mesh: Mesh, photo: _Photo, cam_full: Camera, cfg: RefineConfig,
                  prev_texture: np.ndarray) -> dict:
     """§4.2 for one view of v^k at ``cfg.size``: Seg(I^{S,k}), f^k, I^W, surrogate texture T^k.
@@ -544,7 +572,7 @@ def prepare_view(t, mesh: Mesh, photo: _Photo, cam_full: Camera, cfg: RefineConf
     px or None, "seg_render": (h, w) uint8, "info": dict of timings and flow size}.
     """
     from mitsuface.project_photons import class_iou, project_photons, render_segmentation
-    from mitsuface.warp_flow import compute_flow, warp_image, warp_labels
+    from mitsuface.warp_flow import compute_flow, warp_image
     cam = scale_camera(cam_full, cfg.size)
     img, seg_photo = _small(photo, cam)
     info = {}
@@ -555,7 +583,7 @@ def prepare_view(t, mesh: Mesh, photo: _Photo, cam_full: Camera, cfg: RefineConf
         f = compute_flow(seg_photo, seg_render)
         info["max_flow_px"] = round(float(np.linalg.norm(f, axis=2).max()), 3)
         info["mean_iou_before"] = round(float(np.mean(list(class_iou(seg_photo, seg_render).values()) or [0])), 4)
-        info["mean_iou_after"] = round(float(np.mean(list(class_iou(warp_labels(seg_photo, f), seg_render).values()) or [0])), 4)
+        info["mean_iou_after"] = round(flow_iou(seg_photo, seg_render, f), 4)
     info["flow_s"] = round(time.perf_counter() - t0, 2)
     t0 = time.perf_counter()
     tex, cov = project_photons(warp_image(img, f) if cfg.warp else img, mesh, cam,
@@ -983,12 +1011,20 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
                 if (cfg.resegment_deg > 0 and photos[v].landmarks is None and turn is not None
                         and turn > cfg.resegment_deg):  # [run] resegment_deg: Seg(I^R) again
                     t1 = time.perf_counter()
-                    photos[v] = resegment_photo(t, mesh, photos[v], cam, front_cam)
-                    _labels_png(part / f"{v}_seg_photo.png", photos[v].seg)
-                    _json_atomic(part / f"{v}_seg_photo.json", {
-                        "turned_deg": round(turn, 3), "front_camera": json.loads(front_cam.to_json()),
-                        "seconds": round(time.perf_counter() - t1, 2)})
-                    meta.setdefault("resegmented", {})[v] = round(turn, 3)
+                    new = resegment_photo(t, mesh, photos[v], cam, front_cam)
+                    rec = {"turned_deg": round(turn, 3), "front_camera": json.loads(front_cam.to_json())}
+                    if cfg.resegment_guard:  # kept only when the flow explains it as well
+                        rec.update(resegment_check(t, mesh, photos[v], new, cam, cfg))
+                    rec["seconds"] = round(time.perf_counter() - t1, 2)
+                    if rec.get("kept", True):
+                        photos[v] = new
+                        _labels_png(part / f"{v}_seg_photo.png", new.seg)
+                        meta.setdefault("resegmented", {})[v] = round(turn, 3)
+                    else:      # kept for a look, not used
+                        _labels_png(part / f"{v}_seg_photo_rejected.png", new.seg)
+                        meta.setdefault("resegment_rejected", {})[v] = {
+                            k: rec[k] for k in ("turned_deg", "flow_iou_old", "flow_iou_new")}
+                    _json_atomic(part / f"{v}_seg_photo.json", rec)
                 if v in textures:
                     prev = textures[v]
                 else:
@@ -1012,7 +1048,7 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
         for v in used:
             cams[v] = Camera.from_json((prep / f"{v}_camera.json").read_text())
             textures[v] = load_image(prep / f"{v}_texture.exr")
-            if (prep / f"{v}_seg_photo.json").is_file():  # re-segmented in this stage (resume)
+            if (prep / f"{v}_seg_photo.png").is_file():  # re-segmented in this stage (resume)
                 import cv2
                 fc = Camera.from_json(json.dumps(json.loads((prep / f"{v}_seg_photo.json")
                                                             .read_text())["front_camera"]))

@@ -656,3 +656,82 @@ def test_resegment_deg_remakes_a_segmentation_made_at_a_turned_camera(run, tmp_p
     assert "resegmented" not in json.loads((kept / "prepare_0" / "prepare.json").read_text())
     old = cv2.resize(bad, seen[-1].shape[::-1], interpolation=cv2.INTER_NEAREST) > 0
     assert np.array_equal(seen[-1], old)
+
+
+def test_resegment_check_keeps_the_segmentation_the_flow_explains_better(run):
+    """:func:`resegment_check` ([run] resegment_guard): of two segmentations of the left45 photo,
+    one rendered at its camera and one rendered 12° off, the flow to the render at the camera
+    explains the first better, whichever of the two is the new one."""
+    from mitsuface.align_rigid import yawed_camera
+    from mitsuface.camera import Camera
+    from mitsuface.refine_run import _Photo, resegment_check
+    from mitsuface.segment_face import truth_to_seg
+    from mitsuface.synth import label_map
+    from mitsuface.template import load_template
+    subj, out, _ = run
+    t = load_template("makehuman")
+    mesh0 = t.mesh.with_vertices(np.load(out / "start" / "vertices.npy"))
+    cam = Camera.from_json((out / "align" / "poses" / "left45.json").read_text())
+    good, off = (truth_to_seg(label_map(t, mesh0, c), t.region_names) for c in (cam, yawed_camera(cam, 12)))
+    rgb = np.zeros(good.shape + (3,), np.uint8)
+    pg, po = _Photo("left45", rgb, good, None), _Photo("left45", rgb, off, None)
+    cfg = RefineConfig(**TINY)
+    worse = resegment_check(t, mesh0, pg, po, cam, cfg)
+    better = resegment_check(t, mesh0, po, pg, cam, cfg)
+    assert not worse["kept"] and better["kept"], (worse, better)
+    assert better["flow_iou_new"] == worse["flow_iou_old"] > better["flow_iou_old"]
+
+
+def test_resegment_guard_rejects_a_segmentation_made_at_a_camera_turned_off(run, tmp_path, monkeypatch):
+    """[run] resegment_guard: the left45 photo without landmarks was segmented at its right camera,
+    but the refinement starts from a camera 12° off it (as a profile the bundle turned the wrong
+    way); resegment_deg = 5 segments it again at that camera, which fits the truth silhouette
+    worse. Without the guard that segmentation is used; with it, it is rejected
+    (``left45_seg_photo_rejected.png``) and refine_0 (also after a resume) keeps the old one."""
+    import shutil
+    import mitsuface.refine_geometry as rg
+    from mitsuface.align_rigid import yawed_camera
+    from mitsuface.camera import Camera
+    from mitsuface.segment_face import truth_to_seg
+    from mitsuface.template import load_template
+    subj, out, _ = run
+    t = load_template("makehuman")
+    al = tmp_path / "align"
+    shutil.copytree(out / "align", al)
+    (al / "landmarks" / "left45.json").unlink()
+    cam = Camera.from_json((al / "poses" / "left45.json").read_text())
+    (al / "poses_landmarks").mkdir(exist_ok=True)
+    (al / "poses_landmarks" / "front.json").write_text((al / "poses" / "front.json").read_text())
+    (al / "poses_landmarks" / "left45.json").write_text(cam.to_json())
+    (al / "poses" / "left45.json").write_text(yawed_camera(cam, 12).to_json())
+    old = cv2.imread(str(al / "segmentation" / "left45_photo.png"), cv2.IMREAD_UNCHANGED)
+    truth = cv2.imread(str(subj / "truth" / "labels_left45.png"), cv2.IMREAD_UNCHANGED)
+    truth = truth_to_seg(truth, t.region_names) > 0
+
+    def sil(seg):
+        return ((seg > 0) & truth).sum() / ((seg > 0) | truth).sum()
+
+    real, seen = rg.refine_views, []
+
+    def record(mesh, views, *a, **kw):
+        seen.append(views[1].mask.copy())
+        return real(mesh, views, *a, **kw)
+    monkeypatch.setattr(rg, "refine_views", record)
+    base = {**TINY, "outer": 1, "front_first": False, "resegment_deg": 5.0}
+    plain = tmp_path / "plain"
+    refine_capture(subj, plain, RefineConfig(**base), progress=False, align_run=al, stop_after="prepare_0")
+    made = cv2.imread(str(plain / "prepare_0" / "left45_seg_photo.png"), cv2.IMREAD_UNCHANGED)
+    assert sil(made) < sil(old) - 0.02, (sil(made), sil(old))
+    r = tmp_path / "guard"
+    cfg = RefineConfig(**base, resegment_guard=True)
+    refine_capture(subj, r, cfg, progress=False, align_run=al, stop_after="prepare_0")
+    p0 = r / "prepare_0"
+    meta = json.loads((p0 / "prepare.json").read_text())
+    rec = json.loads((p0 / "left45_seg_photo.json").read_text())
+    assert "resegmented" not in meta and meta["resegment_rejected"]["left45"]["turned_deg"] == pytest.approx(12, abs=0.01)
+    assert rec["kept"] is False and rec["flow_iou_new"] < rec["flow_iou_old"]
+    assert not (p0 / "left45_seg_photo.png").exists()
+    assert np.array_equal(cv2.imread(str(p0 / "left45_seg_photo_rejected.png"), cv2.IMREAD_UNCHANGED), made)
+    refine_capture(subj, r, cfg, progress=False, align_run=al, resume=True, stop_after="refine_0")
+    small = cv2.resize(old, seen[-1].shape[::-1], interpolation=cv2.INTER_NEAREST) > 0
+    assert np.array_equal(seen[-1], small)
