@@ -166,6 +166,14 @@ def run_variant(capture: Path, run: Path, cfg: Path, align_run: Path | None) -> 
     cams = camera_pose_errors(run, align_run if align_run is not None else run / "align", truth)
     if cams is not None:
         rec["cameras"] = cams
+    reseg = {}                      # [run] resegment_deg / resegment_guard: per prepare_k
+    for pj in sorted(run.glob("prepare_*/prepare.json")):
+        m = json.loads(pj.read_text())
+        got = {k: m[k] for k in ("resegmented", "resegment_rejected") if k in m}
+        if got:
+            reseg[pj.parent.name] = got
+    if reseg:
+        rec["resegment"] = reseg
     return rec
 
 

@@ -1020,7 +1020,7 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
                         photos[v] = new
                         _labels_png(part / f"{v}_seg_photo.png", new.seg)
                         meta.setdefault("resegmented", {})[v] = round(turn, 3)
-                    else:      # kept for a look, not used
+                    else:      # written for a look, not used
                         _labels_png(part / f"{v}_seg_photo_rejected.png", new.seg)
                         meta.setdefault("resegment_rejected", {})[v] = {
                             k: rec[k] for k in ("turned_deg", "flow_iou_old", "flow_iou_new")}
