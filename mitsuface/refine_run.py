@@ -89,6 +89,10 @@ class RefineConfig:
     the old one (:func:`flow_iou`: mean class IoU of the warped photo segmentation against
     Seg(I^{S,k}), new ≥ old; a rejected one is written as ``<view>_seg_photo_rejected.png`` and
     tried again in the next prepare_k; ``<view>_seg_photo.json`` has both values);
+    xview_min_samples: in the start bundle, a view (not the front) whose L_xview pairs at its
+    aligned camera have fewer samples than this in all (both directions, every pair it is in) is
+    left out of the refinement: no other view confirms that camera (:func:`settle_cameras`,
+    ``bundle/bundle.json`` ``"left_out"``; 0 = never);
     xview_exclude:
     template region names whose faces L_xview does not sample in the refinement (the bundle
     adjustment still uses them; ``["ears"]`` measured on seeds 37, 43, 44: the ears of seed 43
@@ -181,6 +185,7 @@ class RefineConfig:
     sem_outer: tuple = ()
     resegment_deg: float = 0.0
     resegment_guard: bool = False
+    xview_min_samples: int = 0
     xview_exclude: tuple = ()
     stiff_regions: tuple = ()
     stiff_factor: float = 10.0
@@ -221,6 +226,7 @@ _TABLES = {
             "views": list, "front": str, "seed": int, "template": str, "render_spp": int,
             "sem_band_px": float, "sem_exclude": list, "xview_exclude": list, "sem_edges": str,
             "sem_flow": str, "sem_outer": list, "resegment_deg": float, "resegment_guard": bool,
+            "xview_min_samples": int,
             "stiff_regions": list, "stiff_factor": float,
             "xview_pairs": list, "xview_pnp": bool, "xview_bundle": bool, "xview_rebundle": bool,
             "xview_regauge": str, "xview_bundle_size": int, "xview_bundle_rounds": int,
@@ -295,6 +301,7 @@ def _check_config(c: RefineConfig, path) -> None:
     where = f"--config '{path}'"
     for name, lo in (("outer", 1), ("iters", 0), ("size", 32), ("spp", 1), ("texture_size", 16),
                      ("render_spp", 1), ("realign_iters", 0), ("sem_band_px", 0), ("resegment_deg", 0),
+                     ("xview_min_samples", 0),
                      ("xview_bundle_size", 0), ("xview_size", 0), ("xview_bundle_rounds", 1),
                      ("xview_rebundle_rounds", 0)):
         if getattr(c, name) < lo:
@@ -765,12 +772,13 @@ def rebundle_cameras(mesh: Mesh, views, cams: dict, photos: dict, cfg, progress:
     from mitsuface.xview_bundle import SIGMA_PX, bundle_cameras
     small, bcfg = _flow_views(views, cams, photos, cfg, cfg.xview_bundle_size)
     size = bcfg.size
-    prs, _ = _xview_pairs(mesh, views, small, bcfg, progress, k)
+    prs, pinfo = _xview_pairs(mesh, views, small, bcfg, progress, k)
     new, info = bundle_cameras(mesh, {v: c for v, (_, c, _) in small.items()}, prs,
                                regauge_mode=cfg.xview_regauge,
                                sigma_px=SIGMA_PX * size / cfg.size,
                                ref=None if ref is None else {v: scale_camera(ref[v], size) for v in views})
     info["size"] = size
+    info["pair_samples"] = {key: int(p.get("samples", 0)) for key, p in pinfo.items()}
     dropped = (info.get("regauge") or {}).get("robust_dropped")
     if dropped:
         shift = info["regauge"]["robust_shift_deg"][dropped]
@@ -808,7 +816,8 @@ def aligned_bundle(align_dir: Path, views, cfg) -> dict | None:
 BUNDLE_SETTLE_DEG = 0.05
 
 
-def settle_cameras(mesh: Mesh, views, cams: dict, photos: dict, cfg, progress: bool, k: int):
+def settle_cameras(mesh: Mesh, views, cams: dict, photos: dict, cfg, progress: bool, k: int,
+                   min_samples: bool = False):
     """:func:`rebundle_cameras` repeated ``cfg.xview_bundle_rounds`` times, each round's
     cross-view flow and texture projections made with the previous round's cameras (the flow of
     badly aligned cameras is itself biased towards them, so one bundle corrects a bad start only
@@ -817,20 +826,47 @@ def settle_cameras(mesh: Mesh, views, cams: dict, photos: dict, cfg, progress: b
     largest rotation (deg) and camera-centre move (mm) against the round's input cameras.
     With ``"icp_average"`` (a fraction of the ICP map) every round re-gauges onto the first
     round's input cameras (the fractions would otherwise compound over the rounds towards the
-    full ICP fit)."""
+    full ICP fit).
+    With ``cfg.xview_min_samples`` and ``min_samples=True`` the views of :func:`unsupported_views`
+    after the first round are left out and the bundle starts again without them; ``info["left_out"]``
+    is {view: its samples}, and the returned cameras are those of the other views."""
     from mitsuface.align_rigid import pose_change
     from mitsuface.xview_bundle import ICP_FRACTION
-    rounds, info = [], {}
+    rounds, info, left_out = [], {}, {}
     ref = dict(cams) if ICP_FRACTION.get(cfg.xview_regauge, 1.0) < 1.0 else None
-    for r in range(max(1, cfg.xview_bundle_rounds)):
+    views, r = list(views), 0
+    while r < max(1, cfg.xview_bundle_rounds):
         new, info = rebundle_cameras(mesh, views, cams, photos, cfg, progress, k, ref=ref)
+        if r == 0 and min_samples and cfg.xview_min_samples and not left_out:
+            bad = unsupported_views(info["pair_samples"], views, cfg.xview_min_samples, cfg.front)
+            if bad:   # [run] xview_min_samples: no other view confirms these cameras
+                left_out = bad
+                views = [v for v in views if v not in bad]
+                print(f"mitsuface: refine: bundle {k}: too few cross-view samples for "
+                      f"{', '.join(f'{v} ({n})' for v, n in bad.items())} (< {cfg.xview_min_samples}); "
+                      f"left out of the refinement", file=sys.stderr)
+                continue
         moves = [pose_change(new[v], cams[v]) for v in views]
         rounds.append({"max_rotation_deg": round(max(m[0] for m in moves), 4),
                        "max_centre_mm": round(max(m[1] for m in moves), 3)})
         cams = {**cams, **new}
         if r > 0 and rounds[-1]["max_rotation_deg"] < BUNDLE_SETTLE_DEG:
             break
-    return {v: cams[v] for v in views}, {**info, "rounds": rounds}
+        r += 1
+    return {v: cams[v] for v in views}, {**info, "rounds": rounds,
+                                         **({"left_out": left_out} if left_out else {})}
+
+
+def unsupported_views(pair_samples: dict, views, min_samples: int, front: str) -> dict:
+    """{view: samples} of the ``views`` other than ``front`` whose L_xview pairs have fewer than
+    ``min_samples`` samples in all. pair_samples: {"j->d": samples} (:func:`_xview_pairs`'s
+    info); a view counts the pairs it is the source or the destination of."""
+    tot = {v: 0 for v in views}
+    for key, n in pair_samples.items():
+        for v in key.split("->"):
+            if v in tot:
+                tot[v] += int(n)
+    return {v: n for v, n in tot.items() if v != front and n < min_samples}
 
 
 def realign_view(mesh: Mesh, photo: _Photo, cam: Camera, texture: np.ndarray, iters: int):
@@ -972,15 +1008,18 @@ def refine_capture(capture, out, config=None, resume: bool = False, progress: bo
             if done is not None:      # mitsuface align already bundled these views so
                 new, info = dict(cams), {**done, "reused": "align/bundle.json"}
             else:
-                new, info = settle_cameras(mesh0, views_all, cams, photos, cfg, progress, 0)
+                new, info = settle_cameras(mesh0, views_all, cams, photos, cfg, progress, 0,
+                                           min_samples=True)
             (part / "poses").mkdir()
-            for v in views_all:
-                _json_atomic(part / "poses" / f"{v}.json", json.loads(new[v].to_json()))
+            for v in views_all:     # a view left out keeps its aligned camera
+                _json_atomic(part / "poses" / f"{v}.json", json.loads(new.get(v, cams[v]).to_json()))
             _json_atomic(part / "bundle.json", info)
             run.finish("bundle", time.perf_counter() - t0)
         bar.update()
         for v in views_all:
             cams[v] = Camera.from_json((out / "bundle" / "poses" / f"{v}.json").read_text())
+        left_out = json.loads((out / "bundle" / "bundle.json").read_text()).get("left_out", {})
+        views_all = [v for v in views_all if v not in left_out]  # [run] xview_min_samples
         if stopped("bundle"):
             return {"stopped_after": "bundle"}
 

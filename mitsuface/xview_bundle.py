@@ -48,6 +48,8 @@ from mitsuface.camera import Camera
 #: median 0.244 mm with 50 mm and tracks, 0.316 mm with 5 mm, 0.354 mm with the aligned cameras).
 SIGMA_PX, SIGMA_MESH_M, SIGMA_OMEGA, SIGMA_TAU_M = 1.0, 5e-2, np.radians(5.0), 0.02
 MAX_POINTS = 4000
+#: :func:`bundle_cameras` keeps the input cameras when the correspondences give fewer points.
+MIN_POINTS = 50
 
 
 def _rot(w: np.ndarray) -> np.ndarray:
@@ -403,6 +405,9 @@ def bundle_cameras(mesh, cams: dict, pairs, regauge_mode: str = "similarity",
            for p in pairs if len(p.samples.face)]
     if not pts or not info.get("views"):
         return dict(cams), {**info, "regauge": None}
+    if info["points"] < MIN_POINTS:   # too few to place any camera (or to fit the re-gauge)
+        return dict(cams), {**info, "regauge": None, "views": {},
+                            "skipped": f"{info['points']} points (< {MIN_POINTS}): cameras kept"}
     X = np.concatenate(pts)[::4]
     ref = cams if ref is None else ref
     if regauge_mode == "auto":

@@ -735,3 +735,44 @@ def test_resegment_guard_rejects_a_segmentation_made_at_a_camera_turned_off(run,
     refine_capture(subj, r, cfg, progress=False, align_run=al, resume=True, stop_after="refine_0")
     small = cv2.resize(old, seen[-1].shape[::-1], interpolation=cv2.INTER_NEAREST) > 0
     assert np.array_equal(seen[-1], small)
+
+
+def test_xview_min_samples_leaves_out_a_view_no_other_view_confirms(run, tmp_path):
+    """[run] xview_min_samples: the left45 camera turned 25° off its aligned pose gives the L_xview
+    pairs front ↔ left45 few samples (here 39, against 1190 at the aligned pose); with a floor of
+    600 the start bundle leaves left45 out (``bundle.json`` "left_out"), its camera stays as
+    aligned, and refine_0 refines the front view alone; at the aligned pose it stays in."""
+    import dataclasses
+    import shutil
+    from mitsuface.align_rigid import yawed_camera
+    from mitsuface.camera import Camera
+    subj, out, _ = run
+    cfg = RefineConfig(**{**TINY, "outer": 1, "front_first": False, "xview_bundle": True,
+                          "xview_bundle_rounds": 1, "xview_bundle_size": 192, "xview_min_samples": 600})
+    for deg in (0, 25):
+        al = tmp_path / f"align{deg}"
+        shutil.copytree(out / "align", al)
+        (al / "bundle.json").unlink(missing_ok=True)
+        off = yawed_camera(Camera.from_json((al / "poses" / "left45.json").read_text()), deg)
+        (al / "poses" / "left45.json").write_text(off.to_json())
+        r = tmp_path / f"r{deg}"
+        refine_capture(subj, r, cfg, progress=False, align_run=al, stop_after="refine_0")
+        b = json.loads((r / "bundle" / "bundle.json").read_text())
+        h = json.loads((r / "refine_0" / "history.json").read_text())
+        n = sum(b["pair_samples"].values())
+        if deg == 0:
+            assert "left_out" not in b and n >= 600 and h["views"] == ["front", "left45"], (b, h["views"])
+        else:
+            assert set(b["left_out"]) == {"left45"} and b["left_out"]["left45"] < 600, b
+            assert h["views"] == ["front"]
+            kept = Camera.from_json((r / "bundle" / "poses" / "left45.json").read_text())
+            assert np.allclose(kept.R, off.R) and np.allclose(kept.t, off.t)
+    # without the floor the 39 samples are too few points for the bundle (xview_bundle.MIN_POINTS):
+    # it keeps the cameras instead of failing in its re-gauge
+    r = tmp_path / "nofloor"
+    refine_capture(subj, r, dataclasses.replace(cfg, xview_min_samples=0), progress=False,
+                   align_run=tmp_path / "align25", stop_after="bundle")
+    b = json.loads((r / "bundle" / "bundle.json").read_text())
+    assert "left_out" not in b and "skipped" in b and b["points"] < 50, b
+    kept = Camera.from_json((r / "bundle" / "poses" / "left45.json").read_text())
+    assert np.allclose(kept.R, off.R) and np.allclose(kept.t, off.t)
