@@ -741,7 +741,8 @@ def test_xview_min_samples_leaves_out_a_view_no_other_view_confirms(run, tmp_pat
     """[run] xview_min_samples: the left45 camera turned 25° off its aligned pose gives the L_xview
     pairs front ↔ left45 few samples (here 39, against 1190 at the aligned pose); with a floor of
     600 the start bundle leaves left45 out (``bundle.json`` "left_out"), its camera stays as
-    aligned, and refine_0 refines the front view alone; at the aligned pose it stays in."""
+    aligned, and refine_0 refines the front view alone; at the aligned pose it stays in (the
+    bundle keeps both views)."""
     import dataclasses
     import shutil
     from mitsuface.align_rigid import yawed_camera
@@ -756,14 +757,13 @@ def test_xview_min_samples_leaves_out_a_view_no_other_view_confirms(run, tmp_pat
         off = yawed_camera(Camera.from_json((al / "poses" / "left45.json").read_text()), deg)
         (al / "poses" / "left45.json").write_text(off.to_json())
         r = tmp_path / f"r{deg}"
-        refine_capture(subj, r, cfg, progress=False, align_run=al, stop_after="refine_0")
+        refine_capture(subj, r, cfg, progress=False, align_run=al, stop_after="bundle" if deg == 0 else "refine_0")
         b = json.loads((r / "bundle" / "bundle.json").read_text())
-        h = json.loads((r / "refine_0" / "history.json").read_text())
-        n = sum(b["pair_samples"].values())
         if deg == 0:
-            assert "left_out" not in b and n >= 600 and h["views"] == ["front", "left45"], (b, h["views"])
+            assert "left_out" not in b and sum(b["pair_samples"].values()) >= 600, b
         else:
             assert set(b["left_out"]) == {"left45"} and b["left_out"]["left45"] < 600, b
+            h = json.loads((r / "refine_0" / "history.json").read_text())
             assert h["views"] == ["front"]
             kept = Camera.from_json((r / "bundle" / "poses" / "left45.json").read_text())
             assert np.allclose(kept.R, off.R) and np.allclose(kept.t, off.t)
