@@ -438,7 +438,7 @@ def test_xview_rebundle_rounds_set_the_later_outer_iterations_rounds(run, tmp_pa
     subj, out, _ = run
     seen = []
 
-    def record(mesh, views, cams, photos, cfg, progress, k):
+    def record(mesh, views, cams, photos, cfg, progress, k, **kw):
         seen.append((k, cfg.xview_bundle_rounds))
         return {v: cams[v] for v in views}, {"points": 0, "rounds": []}
     monkeypatch.setattr(rr, "settle_cameras", record)
