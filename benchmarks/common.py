@@ -15,7 +15,26 @@ def machine() -> dict:
             "python": platform.python_version(), "mitsuba": mitsuba.__version__,
             "drjit": drjit.__version__, "variant": VARIANT,
             "libllvm": os.environ.get("DRJIT_LIBLLVM_PATH"),
+            "cpu_model": cpu_model(), "jit_target": jit_target(),
             "date": time.strftime("%Y-%m-%d %H:%M:%S")}
+
+
+def cpu_model() -> str | None:
+    """The CPU's model name from /proc/cpuinfo (None elsewhere): results can differ by machine."""
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return None
+
+
+def jit_target() -> dict:
+    """Dr.Jit's LLVM code-generation target ({"cpu", "vector_width", "env"}): kernels compiled
+    for another target give results that differ in the last bits (README)."""
+    from mitsuface.backend import jit_target as jt
+    return dict(jt(), env=os.environ.get("MITSUFACE_JIT_TARGET"))
 
 
 def peak_rss_mib() -> float:

@@ -696,13 +696,16 @@ def main():
         k, v = x.split("=", 1)
         run_cfg[k] = tomllib.loads(f"v = {v}")["v"]
     import mitsuba
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from common import cpu_model, jit_target
     result = {"kind": "SMOKE RUN (small settings, proves the script works; not the benchmark)"
               if a.smoke else "benchmark", "smoke": a.smoke, "seeds": seeds, "capture_size": a.size,
               "synth_spp": a.synth_spp, "stereo": a.stereo, "run": run_cfg, "variants": variants, "tag": tag,
               "base_config": str(a.base_config or "scenes/refine.toml"), "set_weights": set_weights,
               "align_from": a.align_from or a.align_pattern,
               "machine": {"cpus": os.cpu_count(), "platform": platform.platform(),
-                          "mitsuba": mitsuba.__version__, "variant": "llvm_ad_rgb"},
+                          "mitsuba": mitsuba.__version__, "variant": "llvm_ad_rgb",
+                          "cpu_model": cpu_model(), "jit_target": jit_target()},
               "code": _code_state(),
               "timing_note": "one run per subject and variant (no repetitions); full includes the "
                              "alignment, the ablations reuse it", "runs": []}

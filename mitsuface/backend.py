@@ -115,5 +115,63 @@ def mitsuba():
         mi.set_variant(VARIANT)
     except Exception as exc:  # pragma: no cover - depends on the machine
         raise SetupError(f"Mitsuba variant {VARIANT} unavailable with {path}: {exc}; " + FIX_HINT) from None
+    set_jit_target(os.environ.get("MITSUFACE_JIT_TARGET", "host"))
     _MI = mi
     return mi
+
+
+#: LLVM code-generation targets for :func:`set_jit_target`: name → (CPU, features, vector width).
+#: "host" keeps Dr.Jit's own choice (the machine's CPU and widest vectors).
+JIT_TARGETS = {
+    "x86-64-v3": ("haswell",
+                  "+avx,+avx2,+fma,+f16c,+sse4.2,+sse4.1,+ssse3,+sse3,+sse2,+sse,+popcnt,+bmi,"
+                  "+bmi2,+lzcnt,+movbe,-avx512f,-avx512vl,-avx512bw,-avx512dq,-avx512cd,-evex512",
+                  8),
+}
+
+
+def set_jit_target(name: str) -> None:
+    """Pin the CPU, features and vector width Dr.Jit's LLVM backend compiles kernels for.
+
+    Dr.Jit compiles for the host CPU: on an AVX-512 machine 16-wide vectors, on an AVX2 machine
+    8-wide ones, and the two give renders that differ in the last bits (measured in session 32:
+    the same 256² render, seed and scene, byte-identical run to run on one machine, differs
+    between the host target and "x86-64-v3" on the same AVX-512 machine; mean equal to 7
+    digits). The alignment amplifies such differences (README, "Results that depend on the
+    machine"). ``name`` "x86-64-v3" compiles for AVX2 + FMA with 8-wide vectors on any x86-64
+    machine that has them, so runs on different machines of that class compute the same kernels
+    (Embree's ray tracing still picks its own ISA at run time). Set it with the environment
+    variable ``MITSUFACE_JIT_TARGET``; call before the first kernel is compiled.
+    Raises :class:`SetupError` for an unknown name or a Dr.Jit without the entry point."""
+    if name in ("", "host"):
+        return
+    if name not in JIT_TARGETS:
+        raise SetupError(f"MITSUFACE_JIT_TARGET='{name}': unknown target (known: host, "
+                         + ", ".join(JIT_TARGETS) + ")")
+    import ctypes
+    import drjit as dr
+    cpu, features, width = JIT_TARGETS[name]
+    try:
+        lib = ctypes.CDLL(os.path.join(os.path.dirname(dr.__file__), "libdrjit-core.so"))
+        fn = lib._Z19jit_llvm_set_targetPKcS0_j   # jit_llvm_set_target(const char*, const char*, uint32_t)
+    except (OSError, AttributeError) as exc:
+        raise SetupError(f"MITSUFACE_JIT_TARGET='{name}': this Dr.Jit has no jit_llvm_set_target "
+                         f"({exc})") from None
+    fn.argtypes = [ctypes.c_char_p, ctypes.c_char_p, ctypes.c_uint32]
+    fn.restype = None
+    fn(cpu.encode(), features.encode(), width)
+
+
+def jit_target() -> dict:
+    """The target Dr.Jit's LLVM backend compiles for now: {"cpu", "vector_width"} (None where
+    this Dr.Jit does not export the query)."""
+    import ctypes
+    import drjit as dr
+    mitsuba()
+    try:
+        lib = ctypes.CDLL(os.path.join(os.path.dirname(dr.__file__), "libdrjit-core.so"))
+        cpu, width = lib._Z19jit_llvm_target_cpuv, lib._Z21jit_llvm_vector_widthv
+    except (OSError, AttributeError):
+        return {"cpu": None, "vector_width": None}
+    cpu.restype, width.restype = ctypes.c_char_p, ctypes.c_uint32
+    return {"cpu": (cpu() or b"").decode(), "vector_width": int(width())}

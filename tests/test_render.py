@@ -257,3 +257,47 @@ def test_import_sets_single_threaded_blas_unless_the_user_chose():
     assert run("import mitsuface, numpy") == "1 [1]"
     assert run("import numpy, mitsuface") == "1 [1]"
     assert run("import numpy, mitsuface", OPENBLAS_NUM_THREADS="2").startswith("2 ")  # kept
+
+
+# ---------------------------------------------------------------- JIT target
+_TARGET_RENDER = f"""
+import sys, hashlib; sys.path.insert(0, {str(REPO / 'tests')!r})
+from meshes_for_tests import uv_sphere, checker
+from mitsuface.backend import jit_target
+from mitsuface.camera import Camera
+from mitsuface.render import render
+img = render(uv_sphere(12, 16, 0.1), checker(64, 8), Camera.orbit(20, 10, 0.5, width=48, height=48),
+             "ambient", spp=16)
+t = jit_target()
+print(t["cpu"], t["vector_width"], hashlib.sha1(img.tobytes()).hexdigest())
+"""
+
+
+def _render_with_target(tmp_path, target):
+    (tmp_path / target).mkdir(parents=True)
+    env = dict(os.environ, MITSUFACE_JIT_TARGET=target, HOME=str(tmp_path / target))  # own kernel cache
+    r = subprocess.run([sys.executable, "-c", _TARGET_RENDER], capture_output=True, text=True,
+                       timeout=120, cwd=tmp_path, env=env)
+    return r
+
+
+def test_pinned_jit_target_compiles_8_wide_and_renders_the_same_bytes_again(tmp_path):
+    import platform
+    flags = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else ""
+    if platform.machine() != "x86_64" or " avx2" not in flags or " fma" not in flags:
+        pytest.skip("x86-64-v3 needs an x86-64 CPU with AVX2 and FMA")
+    runs = [_render_with_target(tmp_path / str(i), "x86-64-v3") for i in range(2)]
+    for r in runs:
+        assert r.returncode == 0, r.stderr[-2000:]
+    (cpu, width, digest), (_, _, digest2) = (r.stdout.split() for r in runs)
+    assert (cpu, width) == ("haswell", "8")
+    assert digest == digest2
+
+
+def test_unknown_jit_target_is_a_one_line_setup_error(tmp_path):
+    from mitsuface.backend import set_jit_target
+    from mitsuface.errors import SetupError
+    with pytest.raises(SetupError, match="MITSUFACE_JIT_TARGET='avx9'"):
+        set_jit_target("avx9")
+    r = _render_with_target(tmp_path, "avx9")
+    assert r.returncode != 0 and "unknown target" in r.stderr
