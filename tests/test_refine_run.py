@@ -597,6 +597,26 @@ def test_resegment_turn_measures_the_turn_relative_to_the_front():
     assert resegment_turn(_Photo("x", p.rgb8, p.seg, None), side, front) is None
 
 
+def _silhouette_iou_to_truth(subj, t, view):
+    """seg ↦ IoU of its non-background pixels with the truth label map's face of ``view``."""
+    from mitsuface.segment_face import truth_to_seg
+    truth = cv2.imread(str(subj / "truth" / f"labels_{view}.png"), cv2.IMREAD_UNCHANGED)
+    truth = truth_to_seg(truth, t.region_names) > 0
+    return lambda seg: ((seg > 0) & truth).sum() / ((seg > 0) | truth).sum()
+
+
+def _record_view_masks(monkeypatch, k):
+    """Wrap refine_geometry.refine_views: each call appends views[k].mask to the returned list."""
+    import mitsuface.refine_geometry as rg
+    real, seen = rg.refine_views, []
+
+    def record(mesh, views, *a, **kw):
+        seen.append(views[k].mask.copy())
+        return real(mesh, views, *a, **kw)
+    monkeypatch.setattr(rg, "refine_views", record)
+    return seen
+
+
 def test_resegment_deg_remakes_a_segmentation_made_at_a_turned_camera(run, tmp_path, monkeypatch):
     """[run] resegment_deg: the left45 photo without landmarks was segmented from a prior
     rendered 12° off its camera (as a profile the landmarker misses is, from the pose prior);
@@ -605,7 +625,6 @@ def test_resegment_deg_remakes_a_segmentation_made_at_a_turned_camera(run, tmp_p
     segmentation; with resegment_deg = 20 it is kept."""
     import dataclasses
     import shutil
-    import mitsuface.refine_geometry as rg
     from mitsuface.align_rigid import yawed_camera
     from mitsuface.camera import Camera
     from mitsuface.detect_landmarks import load_rgb8
@@ -627,18 +646,8 @@ def test_resegment_deg_remakes_a_segmentation_made_at_a_turned_camera(run, tmp_p
     photo = load_rgb8(_photo_path(subj, al, "left45"))
     bad = segment_face(photo, None, prior=truth_to_seg(label_map(t, mesh0, off), t.region_names))
     cv2.imwrite(str(al / "segmentation" / "left45_photo.png"), bad)
-    truth = cv2.imread(str(subj / "truth" / "labels_left45.png"), cv2.IMREAD_UNCHANGED)
-    truth = truth_to_seg(truth, t.region_names) > 0
-
-    def sil(seg):
-        return ((seg > 0) & truth).sum() / ((seg > 0) | truth).sum()
-
-    real, seen = rg.refine_views, []
-
-    def record(mesh, views, *a, **kw):
-        seen.append(views[1].mask.copy())
-        return real(mesh, views, *a, **kw)
-    monkeypatch.setattr(rg, "refine_views", record)
+    sil = _silhouette_iou_to_truth(subj, t, "left45")
+    seen = _record_view_masks(monkeypatch, 1)
     cfg = RefineConfig(**{**TINY, "outer": 1, "front_first": False, "resegment_deg": 5.0})
     r = tmp_path / "reseg"
     refine_capture(subj, r, cfg, progress=False, align_run=al, stop_after="prepare_0")
@@ -689,10 +698,8 @@ def test_resegment_guard_rejects_a_segmentation_made_at_a_camera_turned_off(run,
     worse. Without the guard that segmentation is used; with it, it is rejected
     (``left45_seg_photo_rejected.png``) and refine_0 (also after a resume) keeps the old one."""
     import shutil
-    import mitsuface.refine_geometry as rg
     from mitsuface.align_rigid import yawed_camera
     from mitsuface.camera import Camera
-    from mitsuface.segment_face import truth_to_seg
     from mitsuface.template import load_template
     subj, out, _ = run
     t = load_template("makehuman")
@@ -705,18 +712,8 @@ def test_resegment_guard_rejects_a_segmentation_made_at_a_camera_turned_off(run,
     (al / "poses_landmarks" / "left45.json").write_text(cam.to_json())
     (al / "poses" / "left45.json").write_text(yawed_camera(cam, 12).to_json())
     old = cv2.imread(str(al / "segmentation" / "left45_photo.png"), cv2.IMREAD_UNCHANGED)
-    truth = cv2.imread(str(subj / "truth" / "labels_left45.png"), cv2.IMREAD_UNCHANGED)
-    truth = truth_to_seg(truth, t.region_names) > 0
-
-    def sil(seg):
-        return ((seg > 0) & truth).sum() / ((seg > 0) | truth).sum()
-
-    real, seen = rg.refine_views, []
-
-    def record(mesh, views, *a, **kw):
-        seen.append(views[1].mask.copy())
-        return real(mesh, views, *a, **kw)
-    monkeypatch.setattr(rg, "refine_views", record)
+    sil = _silhouette_iou_to_truth(subj, t, "left45")
+    seen = _record_view_masks(monkeypatch, 1)
     base = {**TINY, "outer": 1, "front_first": False, "resegment_deg": 5.0}
     plain = tmp_path / "plain"
     refine_capture(subj, plain, RefineConfig(**base), progress=False, align_run=al, stop_after="prepare_0")
