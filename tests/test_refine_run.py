@@ -605,6 +605,17 @@ def _silhouette_iou_to_truth(subj, t, view):
     return lambda seg: ((seg > 0) & truth).sum() / ((seg > 0) | truth).sum()
 
 
+def _align_without_landmarks(out, tmp_path, view):
+    """A copy of the run's alignment in which ``view`` has no landmarks (as a profile the
+    landmarker misses); returns (its folder, that view's aligned Camera)."""
+    import shutil
+    from mitsuface.camera import Camera
+    al = tmp_path / "align"
+    shutil.copytree(out / "align", al)
+    (al / "landmarks" / f"{view}.json").unlink()
+    return al, Camera.from_json((al / "poses" / f"{view}.json").read_text())
+
+
 def _record_view_masks(monkeypatch, k):
     """Wrap refine_geometry.refine_views: each call appends views[k].mask to the returned list."""
     import mitsuface.refine_geometry as rg
@@ -624,7 +635,6 @@ def test_resegment_deg_remakes_a_segmentation_made_at_a_turned_camera(run, tmp_p
     which matches the truth silhouette better, and refine_0 (also after a resume) uses that
     segmentation; with resegment_deg = 20 it is kept."""
     import dataclasses
-    import shutil
     from mitsuface.align_rigid import yawed_camera
     from mitsuface.camera import Camera
     from mitsuface.detect_landmarks import load_rgb8
@@ -634,10 +644,7 @@ def test_resegment_deg_remakes_a_segmentation_made_at_a_turned_camera(run, tmp_p
     from mitsuface.template import load_template
     subj, out, _ = run
     t = load_template("makehuman")
-    al = tmp_path / "align"
-    shutil.copytree(out / "align", al)
-    (al / "landmarks" / "left45.json").unlink()
-    cam = Camera.from_json((al / "poses" / "left45.json").read_text())
+    al, cam = _align_without_landmarks(out, tmp_path, "left45")
     off = yawed_camera(cam, 12)
     (al / "poses_landmarks").mkdir(exist_ok=True)
     for v, c in (("front", Camera.from_json((al / "poses" / "front.json").read_text())), ("left45", off)):
@@ -697,16 +704,11 @@ def test_resegment_guard_rejects_a_segmentation_made_at_a_camera_turned_off(run,
     way); resegment_deg = 5 segments it again at that camera, which fits the truth silhouette
     worse. Without the guard that segmentation is used; with it, it is rejected
     (``left45_seg_photo_rejected.png``) and refine_0 (also after a resume) keeps the old one."""
-    import shutil
     from mitsuface.align_rigid import yawed_camera
-    from mitsuface.camera import Camera
     from mitsuface.template import load_template
     subj, out, _ = run
     t = load_template("makehuman")
-    al = tmp_path / "align"
-    shutil.copytree(out / "align", al)
-    (al / "landmarks" / "left45.json").unlink()
-    cam = Camera.from_json((al / "poses" / "left45.json").read_text())
+    al, cam = _align_without_landmarks(out, tmp_path, "left45")
     (al / "poses_landmarks").mkdir(exist_ok=True)
     (al / "poses_landmarks" / "front.json").write_text((al / "poses" / "front.json").read_text())
     (al / "poses_landmarks" / "left45.json").write_text(cam.to_json())
