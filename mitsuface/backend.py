@@ -151,6 +151,11 @@ def set_jit_target(name: str) -> None:
     import ctypes
     import drjit as dr
     cpu, features, width = JIT_TARGETS[name]
+    flags = _cpu_flags()
+    missing = [f for f in ("avx2", "fma") if flags is not None and f not in flags]
+    if missing:   # the kernels would stop the process with an illegal instruction
+        raise SetupError(f"MITSUFACE_JIT_TARGET='{name}': this CPU lacks {', '.join(missing)}; "
+                         "use 'host'")
     try:
         lib = ctypes.CDLL(os.path.join(os.path.dirname(dr.__file__), "libdrjit-core.so"))
         fn = lib._Z19jit_llvm_set_targetPKcS0_j   # jit_llvm_set_target(const char*, const char*, uint32_t)
@@ -160,6 +165,17 @@ def set_jit_target(name: str) -> None:
     fn.argtypes = [ctypes.c_char_p, ctypes.c_char_p, ctypes.c_uint32]
     fn.restype = None
     fn(cpu.encode(), features.encode(), width)
+
+
+def _cpu_flags() -> set | None:
+    """The CPU's feature flags from /proc/cpuinfo (None where there is none: not checked)."""
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("flags"):
+                return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return None
 
 
 def jit_target() -> dict:

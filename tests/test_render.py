@@ -301,3 +301,11 @@ def test_unknown_jit_target_is_a_one_line_setup_error(tmp_path):
         set_jit_target("avx9")
     r = _render_with_target(tmp_path, "avx9")
     assert r.returncode != 0 and "unknown target" in r.stderr
+
+
+def test_pinned_jit_target_on_a_cpu_without_avx2_is_refused_not_run(monkeypatch):
+    import mitsuface.backend as backend
+    from mitsuface.errors import SetupError
+    monkeypatch.setattr(backend, "_cpu_flags", lambda: {"sse2", "sse4_2", "avx"})
+    with pytest.raises(SetupError, match="lacks avx2, fma"):
+        backend.set_jit_target("x86-64-v3")
