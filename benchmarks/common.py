@@ -21,13 +21,8 @@ def machine() -> dict:
 
 def cpu_model() -> str | None:
     """The CPU's model name from /proc/cpuinfo (None elsewhere): results can differ by machine."""
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return None
+    from mitsuface.backend import cpu_info
+    return cpu_info("model name")
 
 
 def jit_target() -> dict:

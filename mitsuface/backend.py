@@ -149,16 +149,15 @@ def set_jit_target(name: str) -> None:
         raise SetupError(f"MITSUFACE_JIT_TARGET='{name}': unknown target (known: host, "
                          + ", ".join(JIT_TARGETS) + ")")
     import ctypes
-    import drjit as dr
     cpu, features, width = JIT_TARGETS[name]
-    flags = _cpu_flags()
+    flags = cpu_info("flags")
+    flags = None if flags is None else set(flags.split())
     missing = [f for f in ("avx2", "fma") if flags is not None and f not in flags]
     if missing:   # the kernels would stop the process with an illegal instruction
         raise SetupError(f"MITSUFACE_JIT_TARGET='{name}': this CPU lacks {', '.join(missing)}; "
                          "use 'host'")
     try:
-        lib = ctypes.CDLL(os.path.join(os.path.dirname(dr.__file__), "libdrjit-core.so"))
-        fn = lib._Z19jit_llvm_set_targetPKcS0_j   # jit_llvm_set_target(const char*, const char*, uint32_t)
+        fn = _drjit_core()._Z19jit_llvm_set_targetPKcS0_j   # jit_llvm_set_target(const char*, const char*, uint32_t)
     except (OSError, AttributeError) as exc:
         raise SetupError(f"MITSUFACE_JIT_TARGET='{name}': this Dr.Jit has no jit_llvm_set_target "
                          f"({exc})") from None
@@ -167,25 +166,31 @@ def set_jit_target(name: str) -> None:
     fn(cpu.encode(), features.encode(), width)
 
 
-def _cpu_flags() -> set | None:
-    """The CPU's feature flags from /proc/cpuinfo (None where there is none: not checked)."""
+def cpu_info(field: str) -> str | None:
+    """The first ``field`` line of /proc/cpuinfo ("model name", "flags"), None where there is none."""
     try:
         for line in open("/proc/cpuinfo"):
-            if line.startswith("flags"):
-                return set(line.split(":", 1)[1].split())
+            if line.split(":", 1)[0].strip() == field:
+                return line.split(":", 1)[1].strip()
     except OSError:
         pass
     return None
+
+
+def _drjit_core():
+    """Dr.Jit's core library (ctypes), for the LLVM target entry points its Python API lacks."""
+    import ctypes
+    import drjit as dr
+    return ctypes.CDLL(os.path.join(os.path.dirname(dr.__file__), "libdrjit-core.so"))
 
 
 def jit_target() -> dict:
     """The target Dr.Jit's LLVM backend compiles for now: {"cpu", "vector_width"} (None where
     this Dr.Jit does not export the query)."""
     import ctypes
-    import drjit as dr
     mitsuba()
     try:
-        lib = ctypes.CDLL(os.path.join(os.path.dirname(dr.__file__), "libdrjit-core.so"))
+        lib = _drjit_core()
         cpu, width = lib._Z19jit_llvm_target_cpuv, lib._Z21jit_llvm_vector_widthv
     except (OSError, AttributeError):
         return {"cpu": None, "vector_width": None}

@@ -306,6 +306,6 @@ def test_unknown_jit_target_is_a_one_line_setup_error(tmp_path):
 def test_pinned_jit_target_on_a_cpu_without_avx2_is_refused_not_run(monkeypatch):
     import mitsuface.backend as backend
     from mitsuface.errors import SetupError
-    monkeypatch.setattr(backend, "_cpu_flags", lambda: {"sse2", "sse4_2", "avx"})
+    monkeypatch.setattr(backend, "cpu_info", lambda field: "sse2 sse4_2 avx" if field == "flags" else None)
     with pytest.raises(SetupError, match="lacks avx2, fma"):
         backend.set_jit_target("x86-64-v3")
