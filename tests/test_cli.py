@@ -258,6 +258,8 @@ def test_readme_command_runs(cmd, tmp_path):
             argv += ["--size", "32", "--spp", "1"]        # argparse: the last value wins
         if argv[3] in ("synth", "synth-set"):
             argv += ["--size", "64", "--spp", "1", "--views", "front"]
+        if argv[3] == "synth-set":
+            argv += ["--seeds", "1-2"]                     # the set's loop, not 20 subjects
         if argv[3] in ("evaluate", "landmarks"):          # needs a capture: make a small one
             capture = argv[argv.index("--truth") + 1] if argv[3] == "evaluate" else \
                 argv[4].split("/capture/")[0]
