@@ -210,7 +210,8 @@ def cmd_align(args) -> int:
     s = align_capture(args.capture, args.out, template=args.template, iters=args.iters,
                       refine=args.refine, dense=not args.no_dense, max_size=args.max_size,
                       bundle=not args.no_bundle, profile_gate_deg=args.profile_gate,
-                      profile_regauge=args.profile_regauge == "on", head_fit=not args.no_head_fit)
+                      profile_regauge=args.profile_regauge == "on", head_fit=not args.no_head_fit,
+                      profile_replace=args.profile_replace == "on")
     print(f"aligned {len(s['views'])} view(s) ({', '.join(s['views'])}) into {args.out}")
     b = s.get("bundle") or {}
     if "skipped" in b:
@@ -417,6 +418,11 @@ def build_parser() -> argparse.ArgumentParser:
                     help="with profiles in the bundle: keep the front and +-45 deg cameras of the "
                          "three-view bundle and carry the profiles onto them (default "
                          f"{'on' if PROFILE_REGAUGE else 'off'})")
+    from mitsuface.pipeline import PROFILE_REPLACE
+    al.add_argument("--profile-replace", choices=("on", "off"), default="on" if PROFILE_REPLACE else "off",
+                    help="place a profile without landmarks again from the bundled front camera "
+                         "turned by 90 deg before the profile gate (default "
+                         f"{'on' if PROFILE_REPLACE else 'off'}; README: 'Profiles in the bundle')")
     from mitsuface.pipeline import MAX_PHOTO_SIZE
     al.add_argument("--max-size", type=int, default=MAX_PHOTO_SIZE,
                     help=f"align photos larger than this (px, longer side; default {MAX_PHOTO_SIZE}, "

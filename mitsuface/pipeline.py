@@ -251,12 +251,55 @@ PROFILE_REGAUGE = True
 #: whose left 90° camera (7.7° off, 2.4° from the turned front) joined, the five-view bundle
 #: turned the set by 5.3°, and the re-gauged left 90° camera ended 34.4° off.
 PROFILE_REGAUGE_MAX_DEG = 0.6
+#: Photo regions a profile's pose prior is aligned to (:func:`profile_pose`, head fixed): the
+#: face silhouette alone. Measured in session 33 (offline, on the session-32 alignments of seeds
+#: 121–124, whose eight profiles were all placed from the prior; rotation relative to the front
+#: camera against the truth's): with the colour-found lips and eyes as well, 122's profiles ended
+#: 7.5° and 12.7° off, with the silhouette alone 0.9° and 0.6°; on the other six the lips/eye
+#: terms changed nothing (3.1–12.1°).
+PROFILE_REGIONS = ("face",)
+#: In :func:`bundle_aligned`, place every profile that had no landmarks again from the pose prior
+#: of the *bundled* front camera (:func:`profile_pose`), before the profile gate. The align
+#: stage's prior is the landmark/dense front turned by ±90°, and that front can be far off: on
+#: seed 121 it was 9.1° off the truth (bundled 1.1°), and its right profile ended 12.1° off
+#: relative to the front (14.1° from the turned bundled front, left out of the bundle); from the
+#: bundled front 4.1° (gate angle 5.3°). Session 33, same eight profiles: 5 better, 3 worse by
+#: at most 0.4°.
+PROFILE_REPLACE = True
+
+
+def profile_pose(seg, t, identity, photo, view: str, front_camera, scale: float = 1.0,
+                 segment: bool = True):
+    """The pose of a profile photo without landmarks: ``front_camera`` turned by the view's
+    nominal yaw (:data:`_PROFILE_YAW`, :func:`~mitsuface.align_rigid.yawed_camera`), aligned to
+    the photo's :data:`PROFILE_REGIONS` (:func:`~mitsuface.align_rigid.refine_poses_regions`,
+    head fixed at ``identity``), and the photo's segmentation at that pose.
+
+    seg: :mod:`mitsuface.segment_face`; identity (K,) weights; photo (H, W, 3) uint8; cameras in
+    the frame of the head ``scale`` × template shape (metres; the align stage before its metric
+    scale has scale 1). Returns (Camera, (H, W) uint8 photo segmentation, or None without
+    ``segment``)."""
+    from mitsuface.align_rigid import refine_poses_regions, yawed_camera
+    from mitsuface.camera import Camera
+    from mitsuface.synth import label_map
+    w = np.asarray(identity, np.float32)
+    mesh = t.mesh.with_vertices(t.shape(identity=w).astype(np.float32))
+    fc = Camera(front_camera.K, front_camera.width, front_camera.height, front_camera.R,
+                np.asarray(front_camera.t, np.float64) / scale)
+    cam = yawed_camera(fc, _PROFILE_YAW[view])
+    tg = _dense_targets(seg, t, mesh, photo, None, cam, PROFILE_REGIONS)
+    if "face" in tg:
+        _, (cam,), _ = refine_poses_regions([(tg, cam)], t, w, n_identity=0)
+    photo_seg = seg.segment_face(photo, None, prior=seg.truth_to_seg(
+        label_map(t, mesh, cam), t.region_names)) if segment else None
+    return Camera(cam.K, cam.width, cam.height, cam.R, np.asarray(cam.t, np.float64) * scale), photo_seg
 
 
 def bundle_aligned(out: Path, capture: Path, t, views, progress: bool = True,
                    min_px: int = ALIGN_BUNDLE_MIN_PX, bundle_views=ALIGN_BUNDLE_VIEWS,
                    profile_gate_deg: float | None = PROFILE_GATE_DEG,
-                   profile_regauge: bool = PROFILE_REGAUGE) -> dict:
+                   profile_regauge: bool = PROFILE_REGAUGE,
+                   profile_replace: bool = PROFILE_REPLACE) -> dict:
     """Cross-view bundle adjustment of the aligned cameras of :data:`ALIGN_BUNDLE_VIEWS`
     (:func:`mitsuface.refine_run.settle_cameras` with :data:`ALIGN_BUNDLE`: the cross-view flow
     of each photo's projected texture onto the other views on the fitted head of ``out``
@@ -265,7 +308,11 @@ def bundle_aligned(out: Path, capture: Path, t, views, progress: bool = True,
     out of the re-gauge). The landmark alignment gives each view its own error; the bundle makes
     them agree with each other (README: alignment, "Bundle adjustment in the alignment"). Then
     the profile gate: the aligned ``left90``/``right90`` cameras (placed from landmarks or from
-    the pose prior) within ``profile_gate_deg`` of the bundled front turned by ±90°
+    the pose prior; with ``profile_replace``, :data:`PROFILE_REPLACE`, a profile without
+    landmarks is first placed again from the prior of the bundled front, :func:`profile_pose`:
+    its align-stage pose goes to ``out/poses_prior/``, the new one to ``poses_landmarks/`` and,
+    unless it joins, ``poses/``, its photo segmentation is made again at it, and
+    ``"profile_gate"`` ``"replaced"`` logs both gate angles) within ``profile_gate_deg`` of the bundled front turned by ±90°
     (:func:`gated_profiles`, :data:`PROFILE_GATE_DEG`) join, and the bundle is solved again over
     all of them from the poses before it (README: "Profiles in the bundle"); with
     ``profile_regauge`` (:data:`PROFILE_REGAUGE`) the front/±45° cameras stay those of the first
@@ -317,11 +364,25 @@ def bundle_aligned(out: Path, capture: Path, t, views, progress: bool = True,
     cfg = replace(RefineConfig(), views=list(bviews), front="front", **ALIGN_BUNDLE)
     new, info = settle_cameras(mesh, bviews, cams, photos, cfg, progress, 0)
     gate = None
+    replaced = {}
+    seg = _segment_module()
+    if profiles and profile_replace and seg is not None:
+        replaced = _replace_profiles(out, capture, t, [
+            v for v in profiles
+            if json.loads((out / "poses" / f"{v}.info.json").read_text()).get("source") == "prior"],
+            new["front"], seg)
     if profiles:
         pcams = {v: Camera.from_json((out / "poses_landmarks" / f"{v}.json").read_text()) for v in profiles}
         joined, angles = gated_profiles(pcams, new["front"], profile_gate_deg)
         gate = {"max_deg": profile_gate_deg, "angles_deg": {v: round(d, 3) for v, d in angles.items()},
                 "joined": joined}
+        if replaced:
+            gate["replaced"] = {v: {"align_stage_angle_deg": round(d, 3),
+                                    "angle_deg": round(angles[v], 3)} for v, d in replaced.items()}
+            left = [v for v in replaced if v not in joined]
+            if left:   # their segmentation is now that of the new pose: so is their pose
+                write_bundled_poses(out, t, mesh, {v: pcams[v] for v in left},
+                                    _load_photos(out, capture, left))
         if joined:   # again over all of them, from the poses before the bundle
             gate["three_view_change_from_landmarks"] = {
                 v: dict(zip(("rotation_deg", "centre_mm"), (round(x, 4) for x in pose_change(new[v], cams[v]))))
@@ -365,6 +426,36 @@ def write_bundled_poses(out: Path, t, mesh, cams: dict, photos: dict) -> None:
         save_png_srgb8(out / "overlay" / f"{v}.png",
                        _overlay(photos[v].rgb8, photos[v].landmarks, raycast(mesh, cam)["mask"]))
         _write_json_atomic(out / "poses" / f"{v}.json", json.loads(cam.to_json()))
+
+
+def _replace_profiles(out: Path, capture: Path, t, views, front_camera, seg) -> dict:
+    """Place the profile ``views`` (no landmarks) of the run ``out`` again from the pose prior of
+    ``front_camera`` (:func:`profile_pose`, metric frame of ``identity.json``): the align-stage
+    pose is kept once in ``out/poses_prior/<view>.json``, the new pose is written to
+    ``poses_landmarks/<view>.json`` and the photo's segmentation at it to
+    ``segmentation/<view>_photo.png`` (atomically; a resumed bundle places them again from the
+    same inputs). Returns {view: gate angle (deg) of the align-stage pose against
+    ``front_camera`` turned by the nominal yaw}."""
+    import shutil
+    from mitsuface.camera import Camera
+    from mitsuface.detect_landmarks import load_rgb8
+    from mitsuface.project_photons import _photo_path
+    ident = json.loads((out / "identity.json").read_text())
+    scale = float(ident.get("scale") or 1.0)
+    (out / "poses_prior").mkdir(exist_ok=True)
+    done = {}
+    for v in views:
+        kept = out / "poses_prior" / f"{v}.json"
+        if not kept.is_file():
+            shutil.copyfile(out / "poses_landmarks" / f"{v}.json", kept.with_suffix(".tmp"))
+            os.replace(kept.with_suffix(".tmp"), kept)
+        old = Camera.from_json(kept.read_text())
+        cam, photo_seg = profile_pose(seg, t, ident["identity"], load_rgb8(_photo_path(capture, out, v)),
+                                      v, front_camera, scale)
+        _write_png_atomic(out / "segmentation" / f"{v}_photo.png", photo_seg)
+        _write_json_atomic(out / "poses_landmarks" / f"{v}.json", json.loads(cam.to_json()))
+        done[v] = gated_profiles({v: old}, front_camera, None)[1][v]
+    return done
 
 
 def regauge_profiles(five: dict, three: dict, profiles, max_deg: float = PROFILE_REGAUGE_MAX_DEG):
@@ -662,7 +753,8 @@ def _align_dense(seg, t, w, views, rounds):
 def align_capture(capture, out, template="makehuman", iters=0, refine="none", progress=True,
                   dense=True, max_size: int | None = MAX_PHOTO_SIZE, bundle: bool = True,
                   profile_gate_deg: float | None = PROFILE_GATE_DEG,
-                  profile_regauge: bool = PROFILE_REGAUGE, head_fit: bool = True) -> dict:
+                  profile_regauge: bool = PROFILE_REGAUGE, head_fit: bool = True,
+                  profile_replace: bool = PROFILE_REPLACE) -> dict:
     """§4.1 rigid alignment of every photo of a capture, then SH lighting over all views.
 
     Per view: MediaPipe landmarks and :func:`~mitsuface.align_rigid.initial_pose` (PnP on the
@@ -843,12 +935,9 @@ def align_capture(capture, out, template="makehuman", iters=0, refine="none", pr
             if prior is None:
                 continue
             if dense and seg is not None:
-                # profile: the yawed prior aligned to the photo's silhouette and colour regions
-                tg = _dense_targets(seg, t, mesh, photo, None, prior,
-                                    ("face", "lips", "eye_left", "eye_right"))
-                if "face" in tg:
-                    w0 = wid if wid is not None else np.zeros(len(t.identity_names), np.float32)
-                    _, (prior,), _ = refine_poses_regions([(tg, prior)], t, w0, n_identity=0)
+                # profile: the yawed prior aligned to the photo's silhouette (PROFILE_REGIONS)
+                w0 = wid if wid is not None else np.zeros(len(t.identity_names), np.float32)
+                prior, _ = profile_pose(seg, t, w0, photo, view, front_cam, segment=False)
         start_cam = prior if prior is not None else fitted_xv.get(view, cam0)
         if lm is not None and iters > 0:
             cam, sliding = refine_pose_sliding(photo, mesh, t.albedo, start_cam, iters=iters,
@@ -890,7 +979,7 @@ def align_capture(capture, out, template="makehuman", iters=0, refine="none", pr
     step("metric_scale")
     # 5. Cross-view bundle adjustment of the front and ±45° cameras on that head.
     bundle = (bundle_aligned(out, capture, t, sorted(views), progress, profile_gate_deg=profile_gate_deg,
-                             profile_regauge=profile_regauge)
+                             profile_regauge=profile_regauge, profile_replace=profile_replace)
               if bundle else {"skipped": "off"})
     step("bundle")
     # 6. The head moved onto the bundle's structure (§3 displacements D), the cameras kept.

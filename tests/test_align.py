@@ -601,3 +601,76 @@ def test_a_profile_far_from_the_turned_front_pose_is_rejected():
     assert implausible_profile("right90", turned(-90 + PROFILE_PLAUSIBLE_DEG + 5, 0), front) is not None
     assert implausible_profile("right45", turned(-45, 45), front) is None
     assert implausible_profile("left90", turned(90, 45), None) is None
+
+
+@pytest.fixture(scope="module")
+def profile_run(template, tmp_path_factory):
+    """A synthetic front + left 90° capture (seed 7, 192 px) and an align-like run folder for
+    it: identity.json (the truth identity at a metric scale of 1.03) and the left profile's
+    align-stage pose in poses_landmarks/ (the truth front turned by +90°, 6° too far)."""
+    from mitsuface.align_rigid import yawed_camera
+    from mitsuface.synth import synthesize
+    root = tmp_path_factory.mktemp("profile")
+    subj = synthesize(7, root / "subject", views=("front", "left90"), size=192, spp=4, progress=False)
+    truth = {v: Camera.from_json(d["camera"])
+             for v, d in json.loads((subj / "truth" / "views.json").read_text()).items()}
+    w = json.loads((subj / "truth" / "weights.json").read_text())["identity"]
+    run = root / "run"
+    for sub in ("poses_landmarks", "segmentation"):
+        (run / sub).mkdir(parents=True)
+    (run / "identity.json").write_text(json.dumps({"identity": w, "scale": 1.03}))
+    old = yawed_camera(truth["front"], 96.0)
+    (run / "poses_landmarks" / "left90.json").write_text(old.to_json())
+    return subj, run, truth, w
+
+
+def test_profile_pose_turns_the_front_camera_and_scales_with_the_head(template, profile_run):
+    """profile_pose starts from the front camera turned by the view's nominal yaw and aligns it
+    to the photo's face silhouette: the result differs from that prior, and in the frame of a
+    head s times larger (front camera t → s t, scale = s) it is the same pose with t → s t (to
+    round-off), with the same photo segmentation."""
+    from mitsuface.align_rigid import rotation_angle_deg, yawed_camera
+    from mitsuface.detect_landmarks import load_rgb8
+    from mitsuface.pipeline import _segment_module, profile_pose
+    subj, _, truth, w = profile_run
+    seg = _segment_module()
+    photo = load_rgb8(subj / "capture" / "left90.jpg")
+    front = truth["front"]
+    cam, ps = profile_pose(seg, template, w, photo, "left90", front)
+    prior = yawed_camera(front, 90.0)
+    assert ps.shape == photo.shape[:2] and set(np.unique(ps)) > {0}
+    assert pose_change(cam, prior)[0] > 0.05
+    s = 1.03
+    big = Camera(front.K, front.width, front.height, front.R, front.t * s)
+    cam_s, ps_s = profile_pose(seg, template, w, photo, "left90", big, scale=s)
+    assert rotation_angle_deg(cam_s.R, cam.R) < 1e-4 and np.allclose(cam_s.t, s * cam.t, atol=1e-7)
+    assert np.array_equal(ps_s, ps)
+    none = profile_pose(seg, template, w, photo, "left90", front, segment=False)
+    assert none[1] is None and rotation_angle_deg(none[0].R, cam.R) < 1e-4
+
+
+def test_a_profile_placed_from_the_prior_is_placed_again_from_the_bundled_front(template, profile_run):
+    """_replace_profiles (bundle_aligned, PROFILE_REPLACE): the align-stage pose is kept once in
+    poses_prior/, the new pose (profile_pose from the given front, in the run's metric frame)
+    goes to poses_landmarks/ with the photo segmentation at it, the returned angle is the old
+    pose's gate angle (6°), and running it again (a resumed bundle) gives the same files."""
+    from mitsuface.detect_landmarks import load_rgb8
+    from mitsuface.pipeline import _replace_profiles, _segment_module, profile_pose
+    import cv2
+    subj, run, truth, w = profile_run
+    seg = _segment_module()
+    before = (run / "poses_landmarks" / "left90.json").read_text()
+    front = Camera(truth["front"].K, 192, 192, truth["front"].R, truth["front"].t * 1.03)
+    got = _replace_profiles(run, subj / "capture", template, ["left90"], front, seg)
+    assert set(got) == {"left90"} and got["left90"] == pytest.approx(6.0, abs=1e-6)
+    assert (run / "poses_prior" / "left90.json").read_text() == before
+    want, ps = profile_pose(seg, template, w, load_rgb8(subj / "capture" / "left90.jpg"),
+                            "left90", front, 1.03)
+    new = Camera.from_json((run / "poses_landmarks" / "left90.json").read_text())
+    assert pose_change(new, want)[0] < 1e-4 and pose_change(new, want)[1] < 1e-4
+    seg_png = cv2.imread(str(run / "segmentation" / "left90_photo.png"), cv2.IMREAD_UNCHANGED)
+    assert np.array_equal(seg_png, ps)
+    files = {p: p.read_bytes() for p in run.rglob("*.json")} | {p: p.read_bytes() for p in run.rglob("*.png")}
+    again = _replace_profiles(run, subj / "capture", template, ["left90"], front, seg)
+    assert again == got
+    assert {p: p.read_bytes() for p in files} == files
