@@ -3,6 +3,7 @@ import json
 import os
 import platform
 import resource
+import sys
 import time
 from pathlib import Path
 
@@ -61,3 +62,32 @@ def runs_cli(doc: str, benchmark: str, diagnose, **extra) -> dict:
     res = {"benchmark": benchmark, **extra, "runs": [diagnose(r) for r in a.runs]}
     write_json(a.out, res)
     return res
+
+
+def seeds_cli(doc: str, benchmark: str, diagnose, show=None, argv=None) -> int:
+    """The command line of a diagnostic over finished runs of synthetic seeds: ``--seeds S
+    --runs PATTERN [--captures PATTERN] --out JSON`` (patterns with ``{seed}``). For each seed,
+    ``diagnose(seed, run, capture)`` (the capture folder holds ``truth/``) → that seed's entry of
+    ``{"benchmark", "machine", "seeds": {seed: entry}}``, written (atomically) after every seed;
+    ``show(entry)`` is printed per seed (default: the whole entry). A missing run or truth
+    folder: a one-line error and 2."""
+    import argparse
+    from mitsuface.cli import _parse_seeds
+    ap = argparse.ArgumentParser(description=doc.split("\n\n")[0])
+    ap.add_argument("--seeds", required=True, help="e.g. 121-124 or 121,123")
+    ap.add_argument("--runs", required=True, help="run folder pattern with {seed}")
+    ap.add_argument("--captures", default="runs/bench/refine_captures/seed{seed:04d}_1024",
+                    help="capture folder pattern with {seed} (its truth/ is used)")
+    ap.add_argument("--out", required=True, help="JSON to write")
+    a = ap.parse_args(argv)
+    res = {"benchmark": benchmark, "machine": machine(), "seeds": {}}
+    for seed in _parse_seeds(a.seeds):
+        run, cap = Path(a.runs.format(seed=seed)), Path(a.captures.format(seed=seed))
+        for p in (run, cap / "truth"):
+            if not p.is_dir():
+                print(f"{p}: not found", file=sys.stderr)
+                return 2
+        res["seeds"][str(seed)] = entry = diagnose(seed, run, cap)
+        print(seed, json.dumps(entry if show is None else show(entry)), flush=True)
+        write_json(a.out, res)
+    return 0

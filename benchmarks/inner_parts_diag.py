@@ -29,7 +29,6 @@ re-run; one evaluation is ~8 s per protocol.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from pathlib import Path
@@ -147,29 +146,10 @@ def diagnose(seed: int, run: Path, truth_dir: Path) -> dict:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--seeds", required=True, help="e.g. 121-124 or 121,123")
-    ap.add_argument("--runs", required=True, help="run folder pattern with {seed}")
-    ap.add_argument("--captures", default="runs/bench/refine_captures/seed{seed:04d}_1024",
-                    help="capture folder pattern with {seed} (its truth/ is used)")
-    ap.add_argument("--out", required=True, help="JSON to write")
-    a = ap.parse_args(argv)
-    from benchmarks.common import machine, write_json
-    from mitsuface.cli import _parse_seeds
-    res = {"benchmark": "inner_parts_diag", "machine": machine(), "seeds": {}}
-    for seed in _parse_seeds(a.seeds):
-        run = Path(a.runs.format(seed=seed))
-        truth = Path(a.captures.format(seed=seed)) / "truth"
-        for p in (run, truth):
-            if not p.is_dir():
-                print(f"{p}: not found", file=sys.stderr)
-                return 2
-        r = diagnose(seed, run, truth)
-        res["seeds"][str(seed)] = r
-        print(seed, json.dumps(r["all_change_pct"]), flush=True)
-    write_json(a.out, res)
-    return 0
+    from benchmarks.common import seeds_cli
+    return seeds_cli(__doc__, "inner_parts_diag",
+                     lambda seed, run, capture: diagnose(seed, run, capture / "truth"),
+                     show=lambda r: r["all_change_pct"], argv=argv)
 
 
 if __name__ == "__main__":
