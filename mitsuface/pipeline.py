@@ -255,16 +255,16 @@ PROFILE_REGAUGE_MAX_DEG = 0.6
 #: face silhouette alone. Measured in session 33 (offline, on the session-32 alignments of seeds
 #: 121–124, whose eight profiles were all placed from the prior; rotation relative to the front
 #: camera against the truth's): with the colour-found lips and eyes as well, 122's profiles ended
-#: 7.5° and 12.7° off, with the silhouette alone 0.9° and 0.6°; on the other six the lips/eye
-#: terms changed nothing (3.1–12.1°).
+#: 7.5° and 12.7° off, with the silhouette alone 0.9° and 0.6°; on the other six (from the
+#: align stage's front) the lips/eye terms changed nothing.
 PROFILE_REGIONS = ("face",)
 #: In :func:`bundle_aligned`, place every profile that had no landmarks again from the pose prior
 #: of the *bundled* front camera (:func:`profile_pose`), before the profile gate. The align
 #: stage's prior is the landmark/dense front turned by ±90°, and that front can be far off: on
-#: seed 121 it was 9.1° off the truth (bundled 1.1°), and its right profile ended 12.1° off
+#: seed 121 it was 9.1° off the truth (bundled 1.1°), and its right profile ended 12.4° off
 #: relative to the front (14.1° from the turned bundled front, left out of the bundle); from the
-#: bundled front 4.1° (gate angle 5.3°). Session 33, same eight profiles: 5 better, 3 worse by
-#: at most 0.4°.
+#: bundled front 4.1° (gate angle 5.3°). Session 33, same eight profiles (silhouette only): 4
+#: better (121's by 1.9° and 8.0°), 4 worse by at most 0.42°.
 PROFILE_REPLACE = True
 
 
