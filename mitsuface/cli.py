@@ -422,7 +422,8 @@ def build_parser() -> argparse.ArgumentParser:
     al.add_argument("--profile-replace", choices=("on", "off"), default="on" if PROFILE_REPLACE else "off",
                     help="place a profile without landmarks again from the bundled front camera "
                          "turned by 90 deg before the profile gate (default "
-                         f"{'on' if PROFILE_REPLACE else 'off'}; README: 'Profiles in the bundle')")
+                         f"{'on' if PROFILE_REPLACE else 'off'}; README: 'Profiles placed from the prior, "
+                         "again')")
     from mitsuface.pipeline import MAX_PHOTO_SIZE
     al.add_argument("--max-size", type=int, default=MAX_PHOTO_SIZE,
                     help=f"align photos larger than this (px, longer side; default {MAX_PHOTO_SIZE}, "

@@ -312,9 +312,9 @@ def bundle_aligned(out: Path, capture: Path, t, views, progress: bool = True,
     landmarks is first placed again from the prior of the bundled front, :func:`profile_pose`:
     its align-stage pose goes to ``out/poses_prior/``, the new one to ``poses_landmarks/`` and,
     unless it joins, ``poses/``, its photo segmentation is made again at it, and
-    ``"profile_gate"`` ``"replaced"`` logs both gate angles) within ``profile_gate_deg`` of the bundled front turned by ±90°
-    (:func:`gated_profiles`, :data:`PROFILE_GATE_DEG`) join, and the bundle is solved again over
-    all of them from the poses before it (README: "Profiles in the bundle"); with
+    ``"profile_gate"`` ``"replaced"`` logs both gate angles) within ``profile_gate_deg`` of the
+    bundled front turned by ±90° (:func:`gated_profiles`, :data:`PROFILE_GATE_DEG`) join, and
+    the bundle is solved again over all of them from the poses before it (README: "Profiles in the bundle"); with
     ``profile_regauge`` (:data:`PROFILE_REGAUGE`) the front/±45° cameras stay those of the first
     bundle and the profiles are carried onto them, unless the carrying map leaves a front/±45°
     camera more than :data:`PROFILE_REGAUGE_MAX_DEG` off (``"regauge": {"rejected": true}``: the
@@ -813,8 +813,7 @@ def align_capture(capture, out, template="makehuman", iters=0, refine="none", pr
     import cv2
     from tqdm import tqdm
     from mitsuface.align_rigid import (DENSE_ROUNDS, fit_identity_and_poses, head_yaw_from_camera,
-                                       initial_pose, refine_pose_sliding, refine_poses_regions,
-                                       yawed_camera)
+                                       initial_pose, refine_pose_sliding, yawed_camera)
     from mitsuface.camera import Camera
     from mitsuface.detect_landmarks import detect_landmarks, load_rgb8
     from mitsuface.imageio import save_png_srgb8, srgb_decode
