@@ -943,7 +943,9 @@ def evaluate_run(run_dir, truth_dir) -> dict:
     profiles joined the bundle (``RUN/poses_three_view/``) those of the front/±45° bundle before
     they did under ``"three_view_bundle"``, and one whose head fit re-bundled the cameras
     (``RUN/poses_bundle/``, :mod:`mitsuface.structure_fit`) those of the first bundle under
-    ``"first_bundle"`` (all relative to the same head).
+    ``"first_bundle"``, and one whose prior-placed profiles were placed again from the bundled
+    front (``RUN/poses_prior/``, :data:`mitsuface.pipeline.PROFILE_REPLACE`) their align-stage
+    poses under ``"align_stage_profiles"`` (all relative to the same head).
 
     A ``mitsuface refine`` run (``RUN/align/poses`` and a finished ``refine_k`` in
     ``RUN/stages.json``) is evaluated through its ``align`` folder, and its final cameras are added
@@ -1023,9 +1025,10 @@ def evaluate_run(run_dir, truth_dir) -> dict:
                 k: float(np.median([r[k] for r in iv.values()])) for k in keys}}
     # the landmark poses the bundle adjustment of mitsuface align started from, and its
     # front/±45° bundle before the profiles joined (pipeline.bundle_aligned), and the first
-    # bundle before the head fit's second pass re-bundled it (structure_fit)
+    # bundle before the head fit's second pass re-bundled it (structure_fit), and the profiles'
+    # align-stage poses before they were placed again from the bundled front
     for folder, key in (("poses_landmarks", "before_bundle"), ("poses_three_view", "three_view_bundle"),
-                        ("poses_bundle", "first_bundle")):
+                        ("poses_bundle", "first_bundle"), ("poses_prior", "align_stage_profiles")):
         if (run_dir / folder).is_dir():
             before = {pf.stem: pose_record(Camera.from_json(pf.read_text()),
                                            Camera.from_json(truth[pf.stem]["camera"]), gauge)

@@ -150,9 +150,13 @@ def test_bundle_adjustment_step_keeps_the_landmark_poses_and_resumes(capture, te
     assert set(ev["before_bundle"]["views"]) == set(views)
     assert ev["before_bundle"]["views"]["front"] != ev["views"]["front"]
     assert "three_view_bundle" not in ev          # no profile joined (none in this capture)
+    assert "align_stage_profiles" not in ev       # and none was placed again
     shutil.copytree(work / "poses_landmarks", work / "poses_three_view")   # as if one had
-    assert evaluate_run(work, subj / "truth")["three_view_bundle"] == ev["before_bundle"]
+    shutil.copytree(work / "poses_landmarks", work / "poses_prior")        # and been placed again
+    ev2 = evaluate_run(work, subj / "truth")
+    assert ev2["three_view_bundle"] == ev["before_bundle"] == ev2["align_stage_profiles"]
     shutil.rmtree(work / "poses_three_view")
+    shutil.rmtree(work / "poses_prior")
     res = subprocess.run([sys.executable, "-m", "mitsuface", "evaluate", "--run", str(work),
                           "--truth", str(subj)], capture_output=True, text=True)
     r = ev["before_bundle"]["views"]["left45"]
