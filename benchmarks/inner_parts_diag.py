@@ -94,7 +94,7 @@ def measure(t, V, truth_dir, inner):
                         if m.any()}}, ge
 
 
-def diagnose(seed: int, run: Path, truth_dir: Path) -> dict:
+def diagnose(run: Path, truth_dir: Path) -> dict:
     from mitsuface.evaluate import load_mesh_file
     from mitsuface.structure_fit import inner_vertices
     from mitsuface.template import load_template
@@ -114,9 +114,8 @@ def diagnose(seed: int, run: Path, truth_dir: Path) -> dict:
     truth = load_mesh_file(truth_dir / "mesh.ply")
     w_true = np.asarray(json.loads((truth_dir / "weights.json").read_text())["identity"], np.float64)
 
-    out = {"run": str(run), "mesh": str(mesh_file), "truth": str(truth_dir),
-           "inner_fraction_of_crop": None}
-    out["start"], g0 = measure(t, start, truth_dir, inner)
+    out = {"run": str(run), "mesh": str(mesh_file), "truth": str(truth_dir)}
+    out["start"], _ = measure(t, start, truth_dir, inner)
     out["refined"], ge = measure(t, V, truth_dir, inner)
     out["inner_fraction_of_crop"] = round(float(inner[ge.crop].mean()), 4)
 
@@ -148,7 +147,7 @@ def diagnose(seed: int, run: Path, truth_dir: Path) -> dict:
 def main(argv=None) -> int:
     from benchmarks.common import seeds_cli
     return seeds_cli(__doc__, "inner_parts_diag",
-                     lambda seed, run, capture: diagnose(seed, run, capture / "truth"),
+                     lambda seed, run, capture: diagnose(run, capture / "truth"),
                      show=lambda r: r["all_change_pct"], argv=argv)
 
 

@@ -65,12 +65,8 @@ def diagnose(run: Path, capture: Path, t, seg) -> dict:
             prior = yawed_camera(fc, P._PROFILE_YAW[v])
             row = {"prior": {"error_deg": rel(prior, v), "gate_deg": gate(prior, v)}}
             for rname, regs in (("all_regions", ALL_REGIONS), ("face_only", ("face",))):
-                saved = P.PROFILE_REGIONS
-                P.PROFILE_REGIONS = regs
-                try:
-                    c, _ = P.profile_pose(seg, t, ident["identity"], photo, v, fc, s, segment=False)
-                finally:
-                    P.PROFILE_REGIONS = saved
+                c, _ = P.profile_pose(seg, t, ident["identity"], photo, v, fc, s, segment=False,
+                                      regions=regs)
                 row[rname] = {"error_deg": rel(c, v), "gate_deg": gate(c, v)}
             res[name] = row
         out[v] = res

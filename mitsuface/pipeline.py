@@ -269,11 +269,12 @@ PROFILE_REPLACE = True
 
 
 def profile_pose(seg, t, identity, photo, view: str, front_camera, scale: float = 1.0,
-                 segment: bool = True):
+                 segment: bool = True, regions=None):
     """The pose of a profile photo without landmarks: ``front_camera`` turned by the view's
     nominal yaw (:data:`_PROFILE_YAW`, :func:`~mitsuface.align_rigid.yawed_camera`), aligned to
-    the photo's :data:`PROFILE_REGIONS` (:func:`~mitsuface.align_rigid.refine_poses_regions`,
-    head fixed at ``identity``), and the photo's segmentation at that pose.
+    the photo's ``regions`` (default :data:`PROFILE_REGIONS`;
+    :func:`~mitsuface.align_rigid.refine_poses_regions`, head fixed at ``identity``), and the
+    photo's segmentation at that pose.
 
     seg: :mod:`mitsuface.segment_face`; identity (K,) weights; photo (H, W, 3) uint8; cameras in
     the frame of the head ``scale`` × template shape (metres; the align stage before its metric
@@ -287,7 +288,7 @@ def profile_pose(seg, t, identity, photo, view: str, front_camera, scale: float 
     fc = Camera(front_camera.K, front_camera.width, front_camera.height, front_camera.R,
                 np.asarray(front_camera.t, np.float64) / scale)
     cam = yawed_camera(fc, _PROFILE_YAW[view])
-    tg = _dense_targets(seg, t, mesh, photo, None, cam, PROFILE_REGIONS)
+    tg = _dense_targets(seg, t, mesh, photo, None, cam, PROFILE_REGIONS if regions is None else regions)
     if "face" in tg:
         _, (cam,), _ = refine_poses_regions([(tg, cam)], t, w, n_identity=0)
     photo_seg = seg.segment_face(photo, None, prior=seg.truth_to_seg(
